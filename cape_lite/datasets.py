@@ -480,13 +480,14 @@ def load(path, body: BodyModel | None = None) -> ClothingData:
 # splits by whole sequence
 # --------------------------------------------------------------------------------------
 
-def split(data: ClothingData, test_fraction: float = 0.2, heldout_motions=DEFAULT_HELDOUT_MOTIONS,
-          seed: int = 0) -> dict:
+def split(data: ClothingData, test_fraction: float = 0.2, heldout_motions=None, seed: int = 0) -> dict:
     """Train / test / unseen-pose split by whole sequence. Taught in notebook 02.
 
     Returns {'train', 'test', 'unseen_pose'}: sorted int64 index arrays into ``data``.
     'unseen_pose' holds every frame of the ``heldout_motions`` (motion types never seen in
-    training: CAPE's held-out-pose test). Of the other sequences, ``round(test_fraction · n)``
+    training: CAPE's held-out-pose test). None (the default) means those of
+    ``DEFAULT_HELDOUT_MOTIONS`` that occur in the data (a small dataset may lack some); motions
+    named explicitly must occur, and ``()`` holds none out. Of the other sequences, ``round(test_fraction · n)``
     of the n sequences of each outfit type go to 'test' (at least one, and at least one left
     for training, when an outfit has two or more sequences and test_fraction > 0), the rest to
     'train'. Deterministic given ``seed`` (each outfit type draws from its own generator, so
@@ -500,8 +501,10 @@ def split(data: ClothingData, test_fraction: float = 0.2, heldout_motions=DEFAUL
         raise DatasetError(f"test_fraction must be in [0, 1), got {test_fraction}")
     if isinstance(heldout_motions, str):
         heldout_motions = (heldout_motions,)
-    heldout = tuple(heldout_motions or ())
     present = sorted(set(data.motion.tolist()))
+    if heldout_motions is None:
+        heldout_motions = [m for m in DEFAULT_HELDOUT_MOTIONS if m in present]
+    heldout = tuple(heldout_motions)
     absent = [m for m in heldout if m not in present]
     if absent:
         raise DatasetError(f"held-out motions {absent} do not occur in the data; it has {present} "
@@ -732,7 +735,7 @@ def pack_cape_raw(root, out_path, body: BodyModel, subjects=None, outfits=None, 
 # SynthCAPE: generate, measure, pack, cache
 # --------------------------------------------------------------------------------------
 
-SYNTH_VERSION = 1
+SYNTH_VERSION = 2  # bump whenever synth/garments/poses change what a spec generates
 
 
 @dataclass(frozen=True)
@@ -849,7 +852,9 @@ def load_body_cached(name: str) -> BodyModel:
 def synthcape_path(spec: SynthSpec) -> Path:
     """Where the dataset of a spec is cached: ``cache_dir()/synthcape/<key>.npz``."""
     from .config import cache_dir
-    key = json.dumps({**spec.__dict__, "version": SYNTH_VERSION,
+    from dataclasses import asdict
+    from .synth import DrapeParams
+    key = json.dumps({**spec.__dict__, "version": SYNTH_VERSION, "drape": asdict(DrapeParams()),
                       "sim": body_hash(load_body_cached(spec.sim_body))[:16],
                       "out": body_hash(load_body_cached(spec.out_body))[:16]}, sort_keys=True)
     import hashlib
@@ -866,6 +871,8 @@ def make_synthcape(spec: SynthSpec, path=None, force: bool = False, report: bool
             return path, load(path, load_body_cached(spec.out_body))
         except DatasetError:
             pass  # a damaged cache entry is rebuilt
+    from dataclasses import asdict
+    from .synth import DrapeParams
     res = synthesize(spec, progress=progress)
     if report:
         from .synth import quality_report
@@ -874,7 +881,8 @@ def make_synthcape(spec: SynthSpec, path=None, force: bool = False, report: bool
     pack(path, disp=a["disp"], pose=a["pose"], betas=a["betas"], outfit=a["outfit"], seq_id=a["seq_id"],
          motion=a["motion"], frame=a["frame"], body=res["body"], garment_factors=a["garment_factors"],
          covered=a["covered"], meta={"generator": "cape_lite SynthCAPE", "version": SYNTH_VERSION,
-                                     "spec": spec.__dict__, "seed": spec.seed, "quality": res["report"]})
+                                     "spec": spec.__dict__, "drape": asdict(DrapeParams()), "seed": spec.seed,
+                                     "quality": res["report"]})
     return path, load(path, res["body"])
 
 

@@ -79,6 +79,11 @@ def _ring_neighbours(faces: np.ndarray, n: int, rings: int) -> list[np.ndarray]:
     return [R.indices[R.indptr[k]:R.indptr[k + 1]] for k in range(n)]
 
 
+def _top_panel(body: BodyModel, g: Garment) -> np.ndarray:
+    """(N,) bool: the top's torso panel; the top is the outer layer wherever top and bottom overlap."""
+    return (g.top >= 0.5) & np.isin(body.part_labels, [2, 3])
+
+
 class Draper:
     """Drapes garments on one body model, batched over sequences (all of one length).
 
@@ -148,7 +153,7 @@ class Draper:
         J = joints.detach().cpu().numpy()
         for s, g in enumerate(garments):
             left = r[s, :, 0] > 0
-            torso_top = (g.top >= 0.5) & np.isin(parts, [2, 3])  # the top is the outer layer where both cover
+            torso_top = _top_panel(self.body, g)
             along = np.full(N, -1.0)
             for side, sel in (("left", left), ("right", ~left)):
                 sh, wr = J[s, JOINT_NAMES.index(f"{side}_shoulder")], J[s, JOINT_NAMES.index(f"{side}_wrist")]
@@ -185,7 +190,9 @@ class Draper:
         N = body.num_vertices
         g = lambda name: torch.as_tensor(np.stack([getattr(x, name) for x in garments]), device=dev)
         covered0, offset = g("covered"), g("offset").to(dt)
-        pinned = g("waistband")
+        # the waistband is pinned only where the bottom is the outer layer: where the top's hem
+        # hangs over it, pinning would hold the shirt to the waist and stop it rising
+        pinned = g("waistband") & (g("top") < 0.5)
         free = (covered0 & ~pinned)[..., None]
         on_limb = torch.as_tensor(np.isin(body.part_labels, [4, 5, 7, 8]), device=dev)  # arms, legs
         k_tether = torch.where(on_limb, p.sleeve_tether_stiffness, p.tether_stiffness).to(dt).reshape(-1, 1, 1)
@@ -205,6 +212,11 @@ class Draper:
                 a_idx, a_len = a_idx.transpose(0, 1), a_len.transpose(0, 1)[..., None]  # (N, S, 2), (N, S, 2, 1)
                 a_has = a_idx >= 0
                 a_gather = (a_idx.clamp_min(0) * S + torch.arange(S, device=dev)[None, :, None]).reshape(-1)
+                # the bottom hangs from the waistband's skinned rest position (the pin target, also
+                # under a shirt), the top from its sleeves as they are now
+                a_skinned = (torch.as_tensor(np.stack([x.bottom >= 0.5 for x in garments]), device=dev)
+                             & ~torch.as_tensor(np.stack([_top_panel(self.body, x) for x in garments]), device=dev)
+                             ).transpose(0, 1)[..., None, None]  # (N, S, 1, 1)
             cov_v = covered0.transpose(0, 1)[..., None]
             inv_deg = self.inv_deg.reshape(-1, 1, 1)
             down = torch.zeros(1, 1, 3, dtype=dt, device=dev)
@@ -227,15 +239,20 @@ class Draper:
                 xs, vbs, nbs = (t_.transpose(0, 1).contiguous() for t_ in (x_skin, vb, nb))
                 x = x0.transpose(0, 1).contiguous()
                 fixed = torch.where(cov_v, xs, vbs)
+                if p.long_range:
+                    anchor_skinned = xs.reshape(-1, 3).index_select(0, a_gather).reshape(N, S, 2, 3)
                 for _ in range(p.iterations):
                     x = x + down
                     delta = torch.zeros(x.shape, dtype=x.dtype, device=x.device)
                     self._distance_constraints(x, delta, ei, ej, L_edge, k_s, k_c)
                     self._distance_constraints(x, delta, bi, bj, L_bend, k_b, k_b)
                     x = x + p.relax * delta * inv_deg
+                    x = torch.where(free_v, x, fixed)  # pins first: anchors must not be dragged
                     if p.long_range:  # long-range attachments: at most the rest distance from each anchor
+                        anchors = torch.where(a_skinned, anchor_skinned,
+                                              x.reshape(-1, 3).index_select(0, a_gather).reshape(N, S, 2, 3))
                         for k in range(2):
-                            anchor = x.reshape(-1, 3).index_select(0, a_gather).reshape(N, S, 2, 3)[:, :, k]
+                            anchor = anchors[:, :, k]
                             d = x - anchor
                             dl = torch.linalg.vector_norm(d, dim=-1, keepdim=True)
                             over = (dl > a_len[:, :, k]) & a_has[:, :, k, None]

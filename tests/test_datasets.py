@@ -303,6 +303,13 @@ def test_split_by_whole_sequence():
         np.testing.assert_array_equal(s[k], s2[k])
     s3 = ds.split(d, test_fraction=0.2, heldout_motions=("punch", "lunge"), seed=1)
     assert not np.array_equal(s3["test"], s["test"])
+    # the default holds out those of DEFAULT_HELDOUT_MOTIONS that occur
+    s5 = ds.split(d, seed=0)
+    np.testing.assert_array_equal(s5["unseen_pose"], s["unseen_pose"])
+    no_lunge = d.select(d.motion != "lunge")
+    s6 = ds.split(no_lunge)
+    assert set(no_lunge.motion[s6["unseen_pose"]].tolist()) == {"punch"}
+    assert not np.isin(no_lunge.motion[np.concatenate([s6["train"], s6["test"]])], ["punch"]).any()
     # no held-out motions: nothing unseen
     s4 = ds.split(d, heldout_motions=())
     assert len(s4["unseen_pose"]) == 0 and len(s4["train"]) + len(s4["test"]) == len(d)

@@ -80,3 +80,35 @@ def test_drape_refuses_poses_out_of_range(setup):
     bad[1, 2, 4 * 3] = -1.5  # left knee bent backwards
     with pytest.raises(PoseError, match="out of range at frame 5: left_knee"):
         Draper(body).drape(garments, np.zeros((2, 10)), bad, progress=False)
+
+
+def _down_move_hold(motion, n):
+    k = n // 3
+    move = motion_sequence(motion, k + 1, fps=2 * k, cycles_per_second=1.0)
+    return np.concatenate([np.repeat(move[:1], k, 0), move[1:], np.repeat(move[-1:], n - 2 * k, 0)]), k
+
+
+def test_raised_arms_lift_the_shirt_but_not_the_trousers(setup):
+    """The long-range attachments lift the whole torso panel when the arms go up (the front hem
+    rises ≥ 1.5 cm in the canonical pose), while the trousers hang from their skinned waistband:
+    the shirt's pull must not reach the cuffs, and no waist edge is over-stretched."""
+    body = setup[0]
+    g = make_garment(body, np.zeros(10), sample_factors("shortlong", np.random.default_rng(3)))
+    poses, k = _down_move_hold("arm_raise", 12)
+    r = Draper(body).drape([g], np.zeros((1, 10)), poses[None], keep_canonical=True, progress=False)
+    cg = r.canonical_garment[0]
+    front_hem = g.hem & (body.v_template[:, 2].numpy() > 0)
+    rise = (cg[-1, front_hem, 1] - cg[k - 1, front_hem, 1]).mean().item()
+    assert rise > 0.015, f"front hem rose {100 * rise:.2f} cm"
+    shins = (g.bottom >= 0.5) & (body.part_labels == 8)
+    cuff_move = (cg[-1, shins] - cg[k - 1, shins]).norm(dim=-1)
+    assert cuff_move.max() < 1e-3, f"trouser cuffs moved by up to {1000 * cuff_move.max():.1f} mm"
+    from cape_lite.geometry import mesh_edges
+    e = torch.as_tensor(mesh_edges(body.faces))
+    A = body(torch.zeros(1, 10), torch.as_tensor(poses[-1:], dtype=torch.float32)).vertex_transforms_3x4[0]
+    x = (A[..., :3] @ cg[-1][..., None])[..., 0] + A[..., 3]
+    rest = torch.as_tensor(g.rest, dtype=torch.float32)
+    strain = (x[e[:, 1]] - x[e[:, 0]]).norm(dim=-1) / (rest[e[:, 1]] - rest[e[:, 0]]).norm(dim=-1) - 1
+    waist = torch.as_tensor(g.waistband)[e].any(1)
+    over = (strain[waist].abs() > 0.5).double().mean().item()
+    assert over < 0.02, f"{over:.0%} of the waist edges over-stretched by > 50 %"

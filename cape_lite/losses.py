@@ -1,0 +1,78 @@
+"""CAPE's losses (paper Eq. 5–9). Taught in ``notebooks/04_mesh_vae_gan.ipynb``.
+
+All take batched displacements (B, N, 3) in the canonical pose. ``mask`` (N,) bool selects the
+clothed region (``model.clothed_region_mask``: head, hands and feet out, as in the paper).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+__all__ = ["LossWeights", "reconstruction_l1", "edge_loss", "kl_divergence", "generator_gan_loss",
+           "discriminator_gan_loss", "generator_loss"]
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    """Eq. 9's weights, as in the official release."""
+
+    edge: float = 1.0     # γ_edge
+    kl: float = 8e-4      # γ_kl
+    gan: float = 0.1      # γ_gan
+
+
+def _masked(x, mask):
+    return x if mask is None else x[:, torch.as_tensor(mask, device=x.device)]
+
+
+def reconstruction_l1(pred, target, mask=None):
+    """Eq. 5: mean absolute error of the displacements over the masked vertices and xyz (m)."""
+    if pred.shape != target.shape:
+        raise ValueError(f"prediction {tuple(pred.shape)} and target {tuple(target.shape)} differ in shape")
+    return (_masked(pred, mask) - _masked(target, mask)).abs().mean()
+
+
+def edge_loss(pred, target, edges, mask=None):
+    """Eq. 6: squared difference of every mesh edge vector, predicted against true, averaged over
+    the edges (both ends in the mask). The body is the same on both sides, so the edges of the
+    clothed meshes T + D differ exactly as the edges of D do: it is computed on D. edges (E, 2)."""
+    edges = torch.as_tensor(edges, device=pred.device)
+    if mask is not None:
+        m = torch.as_tensor(mask, device=pred.device)
+        edges = edges[m[edges].all(1)]
+    d = pred - target
+    return (d[:, edges[:, 0]] - d[:, edges[:, 1]]).pow(2).sum(-1).mean()
+
+
+def kl_divergence(mu, logvar):
+    """Eq. 7: KL(N(μ, σ²) ‖ N(0, I)), summed over z, averaged over the batch."""
+    if logvar is None:
+        return mu.new_zeros(())
+    return (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp()).sum(-1)).mean()
+
+
+def discriminator_gan_loss(real_logits, fake_logits):
+    """Eq. 8, the discriminator's side: every patch of a real mesh is real, of a generated mesh fake."""
+    return (F.binary_cross_entropy_with_logits(real_logits, torch.ones_like(real_logits))
+            + F.binary_cross_entropy_with_logits(fake_logits, torch.zeros_like(fake_logits)))
+
+
+def generator_gan_loss(fake_logits):
+    """Eq. 8, the generator's side (the non-saturating form): make every patch look real."""
+    return F.binary_cross_entropy_with_logits(fake_logits, torch.ones_like(fake_logits))
+
+
+def generator_loss(pred, target, mu, logvar, edges, mask=None, fake_logits=None, weights: LossWeights = LossWeights()):
+    """Eq. 9: L = L_recon + γ_edge L_edge + γ_kl L_KL (+ γ_gan L_GAN when discriminator logits of
+    ``pred`` are given). Returns a dict of the terms and their weighted sum under 'total'."""
+    terms = {"recon": reconstruction_l1(pred, target, mask),
+             "edge": edge_loss(pred, target, edges, mask),
+             "kl": kl_divergence(mu, logvar)}
+    total = terms["recon"] + weights.edge * terms["edge"] + weights.kl * terms["kl"]
+    if fake_logits is not None:
+        terms["gan"] = generator_gan_loss(fake_logits)
+        total = total + weights.gan * terms["gan"]
+    terms["total"] = total
+    return terms

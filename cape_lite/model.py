@@ -1,0 +1,291 @@
+"""The CAPE Mesh-VAE-GAN: condition networks, graph-convolutional encoder and decoder on the
+body's own mesh, and the patchwise mesh discriminator. Taught in
+``notebooks/04_mesh_vae_gan.ipynb``.
+
+Shapes (B = batch, N = body vertices):
+
+* ``disp`` (B, N, 3) clothing displacements in the canonical pose (``datasets``' ``disp``);
+* ``rot`` (B, 126) the pose condition: rotation matrices of the 14 clothing joints
+  (``poses.pose_condition``); ``clo`` (B, 4) the clothing-type one-hot (``clo_label``);
+* z (B, nz).
+
+The encoder (as in the official release) sees only the displacements; the decoder and the
+discriminator see the conditions, embedded by the small networks C1 (pose) and C2 (clothing) and
+appended both to z and to every vertex's features before each decoder block. The same class with
+``conditional=False, residual=False`` and CoMA's filters is the CoMA baseline.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+
+import numpy as np
+import torch
+from torch import nn
+
+from .graph import ChebConv, MeshSampling, Pool, ResBlock, Unpool, mesh_sampling
+
+__all__ = ["ModelConfig", "MODEL_CONFIGS", "model_config", "CAPE", "PatchDiscriminator", "ConditionNets",
+           "clothed_region_mask", "POSE_DIM", "N_CLOTHING"]
+
+POSE_DIM = 126     # 14 clothing joints × 3 × 3
+N_CLOTHING = 4     # shortlong, shortshort, longshort, longlong
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Everything that defines a network (stored in checkpoints; a checkpoint of another config
+    is refused). ``filters[i]`` are the output channels of encoder layer i; the mesh is
+    down-sampled by ``ds_factor`` after each layer listed in ``pool_after`` (0-based), and the
+    decoder mirrors it. ``reduction``: channels of the 1 × 1 layer before the encoder's linear
+    layers (None: none, as CoMA)."""
+
+    body: str = "openbody-2k"
+    nz: int = 18
+    nz_cond: int = 24
+    nz_cond2: int = 8
+    filters: tuple = (64, 64, 128, 128, 256, 256, 512, 512)
+    pool_after: tuple = (1, 3, 5)
+    ds_factor: float = 2.0
+    K: int = 2
+    reduction: int | None = 16
+    residual: bool = True          # ResBlocks (encoder 'full', decoder 'bottleneck'); False: plain graph convs
+    conditional: bool = True       # False: an unconditional auto-encoder (CoMA)
+    variational: bool = True       # False: z = μ (a plain auto-encoder, as CoMA)
+    discriminator: bool = True     # trained with the patchwise discriminator (the GAN part)
+    disc_filters: tuple = (32, 64, 64)  # three conv + down-sampling blocks, then a conv to one logit
+    name: str = "cape"
+
+    def to_dict(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
+
+    @staticmethod
+    def from_dict(d: dict) -> "ModelConfig":
+        known = {f for f in ModelConfig.__dataclass_fields__}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown model-config fields {sorted(unknown)}: expected a subset of {sorted(known)}")
+        return ModelConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
+
+    @property
+    def sampling_factors(self) -> tuple:
+        n_pool = max(len(self.pool_after), len(self.disc_filters) if self.discriminator else 0)
+        return (float(self.ds_factor),) * n_pool
+
+
+MODEL_CONFIGS = {
+    # the official release's network (8 conv layers, filters 64…512, ×2 down-sampling three times, K = 2)
+    "paper": ModelConfig(body="openbody-7k"),
+    # a smaller network on the 2k body that trains in minutes on a CPU
+    "course": ModelConfig(body="openbody-2k", filters=(16, 16, 32, 32, 64, 64, 96, 96), reduction=8,
+                          disc_filters=(16, 32, 32)),
+    # tiny: seconds
+    "ci": ModelConfig(body="openbody-2k", filters=(4, 4, 8, 8), pool_after=(1, 3), reduction=4, nz_cond=8,
+                      nz_cond2=4, disc_filters=(4, 8, 8)),
+}
+
+
+def model_config(profile=None, **overrides) -> ModelConfig:
+    """The network of a profile (``ci``/``course``/``paper``, default ``$CAPE_LITE_PROFILE``), with
+    field overrides, e.g. ``model_config('course', nz=64)`` (the release's better-detail variant)."""
+    from .config import get_profile
+    name = get_profile(profile).name if not isinstance(profile, ModelConfig) else None
+    base = profile if isinstance(profile, ModelConfig) else MODEL_CONFIGS[name]
+    return replace(base, **overrides)
+
+
+def clothed_region_mask(body) -> np.ndarray:
+    """(N,) bool: the vertices the losses and errors count (head, hands and feet masked out, as
+    in the paper)."""
+    from .body import PART_NAMES
+    excluded = [PART_NAMES.index(p) for p in ("head", "hand", "foot")]
+    return ~np.isin(np.asarray(body.part_labels), excluded)
+
+
+def _check_inputs(disp, rot, clo, n_vertices, conditional):
+    if disp is not None:
+        if not isinstance(disp, torch.Tensor) or disp.ndim != 3 or disp.shape[1:] != (n_vertices, 3):
+            shape = tuple(disp.shape) if isinstance(disp, torch.Tensor) else type(disp).__name__
+            raise ValueError(f"displacements must be a (B, {n_vertices}, 3) tensor for this model's body, got {shape}")
+        if not disp.is_floating_point():
+            raise TypeError(f"displacements must be floating point, got {disp.dtype}")
+    if conditional:
+        if rot is None or clo is None:
+            raise ValueError("a conditional model needs the pose condition rot (B, 126) and the clothing one-hot clo (B, 4)")
+        if rot.ndim != 2 or rot.shape[1] != POSE_DIM:
+            raise ValueError(f"rot must have shape (B, {POSE_DIM}) (14 rotation matrices, poses.pose_condition), got {tuple(rot.shape)}")
+        if clo.ndim != 2 or clo.shape[1] != N_CLOTHING:
+            raise ValueError(f"clo must have shape (B, {N_CLOTHING}) (clothing one-hot), got {tuple(clo.shape)}")
+        if disp is not None and not (len(rot) == len(clo) == len(disp)):
+            raise ValueError(f"batch sizes differ: disp {len(disp)}, rot {len(rot)}, clo {len(clo)}")
+
+
+class ConditionNets(nn.Module):
+    """C1: the 126 pose numbers → a small MLP → ``nz_cond``; C2: the clothing one-hot → ``nz_cond2``."""
+
+    def __init__(self, nz_cond: int, nz_cond2: int):
+        super().__init__()
+        self.pose = nn.Sequential(nn.Linear(POSE_DIM, 2 * nz_cond), nn.LeakyReLU(0.2), nn.Linear(2 * nz_cond, nz_cond))
+        self.clothing = nn.Linear(N_CLOTHING, nz_cond2)
+        self.dim = nz_cond + nz_cond2
+
+    def forward(self, rot, clo):
+        return torch.cat([self.pose(rot), self.clothing(clo)], -1)
+
+
+def _tile(c, n):
+    """(B, C) → (B, n, C): the same condition features on every vertex."""
+    return c[:, None, :].expand(-1, n, -1)
+
+
+class _Plain(nn.Module):
+    """A graph conv + activation (the no-residual ablation and CoMA)."""
+
+    def __init__(self, cin, cout, K, L):
+        super().__init__()
+        self.conv, self.act = ChebConv(cin, cout, K, L), nn.ELU()
+
+    def forward(self, x):
+        return self.act(self.conv(x))
+
+
+class CAPE(nn.Module):
+    """The conditional Mesh-VAE generator (encoder + decoder + condition networks).
+
+    ``CAPE(config, sampling=None)``: ``sampling`` is the body template's
+    :class:`~cape_lite.graph.MeshSampling` (built and cached from the config's body when None).
+    """
+
+    def __init__(self, config: ModelConfig, sampling: MeshSampling | None = None):
+        super().__init__()
+        self.config = c = config
+        if sampling is None:
+            from .datasets import load_body_cached
+            body = load_body_cached(c.body)
+            sampling = mesh_sampling(body.v_template, body.faces, c.sampling_factors)
+        if len(sampling.down) < len(c.pool_after):
+            raise ValueError(f"the config down-samples {len(c.pool_after)} times but the sampling has {len(sampling.down)} levels")
+        self.num_vertices = sampling.sizes[0]
+        Ls = sampling.laplacians()
+        cond = c.nz_cond + c.nz_cond2 if c.conditional else 0
+        self.cond = ConditionNets(c.nz_cond, c.nz_cond2) if c.conditional else None
+        n = len(c.filters)
+        if any(not 0 <= i < n for i in c.pool_after):
+            raise ValueError(f"pool_after {c.pool_after} must index the {n} layers")
+        # encoder
+        level, cin = 0, 3
+        self.enc, self.enc_pool = nn.ModuleList(), nn.ModuleDict()
+        for i, f in enumerate(c.filters):
+            self.enc.append(ResBlock(cin, f, c.K, Ls[level], "full") if c.residual else _Plain(cin, f, c.K, Ls[level]))
+            cin = f
+            if i in c.pool_after:
+                self.enc_pool[str(i)] = Pool(sampling.down[level])
+                level += 1
+        self.coarse_level, self.n_coarse = level, sampling.sizes[level]
+        self.reduce = ChebConv(cin, c.reduction, 1, Ls[level]) if c.reduction else None
+        flat = self.n_coarse * (c.reduction or cin)
+        self.to_mu = nn.Linear(flat, c.nz)
+        self.to_logvar = nn.Linear(flat, c.nz) if c.variational else None
+        # decoder: the mirror image; the condition features join z and every block's input
+        self.from_z = nn.Linear(c.nz + cond, self.n_coarse * c.filters[-1])
+        self.dec, self.dec_unpool = nn.ModuleList(), nn.ModuleDict()
+        cin = c.filters[-1]
+        for i in reversed(range(n)):
+            if i in c.pool_after:
+                self.dec_unpool[str(i)] = Unpool(sampling.up[level - 1])
+                level -= 1
+            f = c.filters[i]
+            self.dec.append(ResBlock(cin + cond, f, c.K, Ls[level], "bottleneck") if c.residual
+                            else _Plain(cin + cond, f, c.K, Ls[level]))
+            cin = f
+        self.out = ChebConv(cin, 3, c.K, Ls[0], bias=False)
+        self.out_bias = nn.Parameter(torch.zeros(self.num_vertices, 3))  # a per-vertex output bias
+        self.register_buffer("_sizes", torch.tensor(sampling.sizes), persistent=False)
+
+    def condition(self, rot, clo):
+        """(B, nz_cond + nz_cond2) condition features, or None for an unconditional model."""
+        return self.cond(rot, clo) if self.cond is not None else None
+
+    def encode(self, disp):
+        """disp (B, N, 3) → (μ, log σ²), each (B, nz) (log σ² None when not variational)."""
+        _check_inputs(disp, None, None, self.num_vertices, False)
+        x = disp
+        for i, block in enumerate(self.enc):
+            x = block(x)
+            if str(i) in self.enc_pool:
+                x = self.enc_pool[str(i)](x)
+        if self.reduce is not None:
+            x = self.reduce(x)
+        x = x.reshape(len(x), -1)
+        return self.to_mu(x), (self.to_logvar(x) if self.to_logvar is not None else None)
+
+    def decode(self, z, rot=None, clo=None):
+        """z (B, nz) [+ conditions] → displacements (B, N, 3)."""
+        c = self.config
+        if z.ndim != 2 or z.shape[1] != c.nz:
+            raise ValueError(f"z must have shape (B, {c.nz}), got {tuple(z.shape)}")
+        _check_inputs(None, rot, clo, self.num_vertices, c.conditional)
+        h = self.condition(rot, clo)
+        x = self.from_z(torch.cat([z, h], -1) if h is not None else z).reshape(len(z), self.n_coarse, -1)
+        n = len(c.filters)
+        for k, block in enumerate(self.dec):
+            i = n - 1 - k
+            if str(i) in self.dec_unpool:
+                x = self.dec_unpool[str(i)](x)
+            x = block(torch.cat([x, _tile(h, x.shape[1])], -1) if h is not None else x)
+        return self.out(x) + self.out_bias
+
+    def forward(self, disp, rot=None, clo=None, sample: bool | None = None):
+        """Auto-encode: returns (reconstruction (B, N, 3), μ, log σ²). z is drawn by the
+        re-parameterisation z = μ + σ·ε in training mode (``sample=None``), z = μ in eval mode."""
+        _check_inputs(disp, rot, clo, self.num_vertices, self.config.conditional)
+        mu, logvar = self.encode(disp)
+        sample = self.training if sample is None else sample
+        z = mu + torch.exp(0.5 * logvar) * torch.randn_like(mu) if (sample and logvar is not None) else mu
+        return self.decode(z, rot, clo), mu, logvar
+
+    @torch.no_grad()
+    def sample(self, rot, clo, z=None, generator: torch.Generator | None = None):
+        """Decode z ~ N(0, I) (or the given z) under the conditions: (B, N, 3)."""
+        if z is None:
+            z = torch.randn(len(rot), self.config.nz, generator=generator, dtype=rot.dtype).to(rot.device)
+        return self.decode(z, rot, clo)
+
+
+class PatchDiscriminator(nn.Module):
+    """The patchwise mesh discriminator: graph conv + down-sampling blocks on [displacements,
+    condition features], then a graph conv to one real/fake logit per vertex of the coarse mesh
+    (each logit judges the patch of the body its receptive field covers). Returns (B, N_coarse)
+    logits."""
+
+    def __init__(self, config: ModelConfig, sampling: MeshSampling | None = None):
+        super().__init__()
+        c = config
+        if sampling is None:
+            from .datasets import load_body_cached
+            body = load_body_cached(c.body)
+            sampling = mesh_sampling(body.v_template, body.faces, c.sampling_factors)
+        n_blocks = len(c.disc_filters)
+        if len(sampling.down) < n_blocks:
+            raise ValueError(f"the discriminator down-samples {n_blocks} times but the sampling has {len(sampling.down)} levels")
+        Ls = sampling.laplacians()
+        self.num_vertices = sampling.sizes[0]
+        self.cond = ConditionNets(c.nz_cond, c.nz_cond2) if c.conditional else None
+        cond = self.cond.dim if self.cond is not None else 0
+        cin = 3 + cond
+        self.convs, self.pools = nn.ModuleList(), nn.ModuleList()
+        for l, f in enumerate(c.disc_filters):
+            self.convs.append(ChebConv(cin, f, c.K, Ls[l]))
+            self.pools.append(Pool(sampling.down[l]))
+            cin = f
+        self.act = nn.LeakyReLU(0.2)
+        self.logit = ChebConv(cin, 1, c.K, Ls[n_blocks])
+        self.n_patches = sampling.sizes[n_blocks]
+
+    def forward(self, disp, rot=None, clo=None):
+        _check_inputs(disp, rot, clo, self.num_vertices, self.cond is not None)
+        x = disp
+        if self.cond is not None:
+            x = torch.cat([x, _tile(self.cond(rot, clo), x.shape[1])], -1)
+        for conv, pool in zip(self.convs, self.pools):
+            x = pool(self.act(conv(x)))
+        return self.logit(x)[..., 0]
