@@ -1,5 +1,5 @@
-"""Command line: ``python -m cape_lite demo | build-body``. Later chapters add synth, train,
-evaluate, sample, fit and study; each command only calls library functions."""
+"""Command line: ``python -m cape_lite demo | build-body | synth | train | evaluate``. Later
+chapters add sample, fit and study; each command only calls library functions."""
 from __future__ import annotations
 
 import argparse
@@ -57,6 +57,66 @@ def _cmd_synth(a) -> int:
     return 0
 
 
+def _training_data(profile, data_path):
+    from .datasets import SynthSpec, load, load_body_cached, make_synthcape
+    if data_path:
+        from .config import get_profile
+        return load(data_path, load_body_cached(get_profile(profile).model_body))
+    return make_synthcape(SynthSpec.from_profile(profile))[1]
+
+
+def _cmd_train(a) -> int:
+    from pathlib import Path
+    from .config import cache_dir, get_profile
+    from .datasets import DatasetError, split
+    from .model import model_config
+    from .train import CheckpointError, Trainer, TrainingDiverged, train_config
+    prof = get_profile(a.profile)
+    overrides = {k: v for k, v in (("epochs", a.epochs), ("seed", a.seed)) if v is not None}
+    mc = model_config(prof.name, nz=a.nz, body=prof.model_body)
+    tc = train_config(prof.name, **overrides)
+    out = Path(a.out) if a.out else cache_dir() / "runs" / f"cape-{prof.name}-nz{a.nz}"
+    try:
+        data = _training_data(prof.name, a.data)
+        parts = split(data, seed=tc.seed)
+        trainer = Trainer(mc, tc, data, parts["train"], out, val_idx=parts["test"])
+        history = trainer.fit(resume=a.resume)
+    except (DatasetError, CheckpointError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except TrainingDiverged as e:
+        print(f"error: training diverged: {e}", file=sys.stderr)
+        return 3
+    last = history[-1] if history else {}
+    print(f"trained {last.get('epoch')} epochs ({last.get('step')} steps) in {sum(r.get('seconds', 0) for r in history) / 60:.1f} min; "
+          f"held-out sequences: {last.get('val_recon_mm', float('nan')):.2f} mm mean per-vertex error")
+    print(f"checkpoint: {trainer.checkpoint_path}\nlog: {trainer.log_path}")
+    if a.export:
+        from .train import export_generator
+        print(f"generator: {export_generator(trainer.checkpoint_path, a.export)}")
+    return 0
+
+
+def _cmd_evaluate(a) -> int:
+    from .config import get_profile
+    from .datasets import DatasetError
+    from .evaluate import run_table2, table2_markdown
+    from .train import CheckpointError, TrainingDiverged
+    prof = get_profile(a.profile)
+    try:
+        data = _training_data(prof.name, a.data)
+        rows = run_table2(prof.name, out_dir=a.out, nz=a.nz, data=data, retrain=a.retrain,
+                          methods=a.methods.split(",") if a.methods else None)
+    except (DatasetError, CheckpointError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except TrainingDiverged as e:
+        print(f"error: training diverged: {e}", file=sys.stderr)
+        return 3
+    print(table2_markdown(rows))
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m cape_lite", description="CAPE-lite: the course's command line")
     sub = p.add_subparsers(dest="command", required=True)
@@ -83,5 +143,24 @@ def main(argv=None) -> int:
     y.add_argument("--force", action="store_true", help="regenerate even if the cached file exists")
     y.add_argument("--report", action="store_true", help="also measure the drape's quality (hem rise, penetration, flips)")
     y.set_defaults(func=_cmd_synth)
+    t = sub.add_parser("train", formatter_class=fmt, help="train CAPE on the profile's SynthCAPE (resumable)")
+    t.add_argument("--profile", default=None, help="ci, course or paper (default: $CAPE_LITE_PROFILE or course)")
+    t.add_argument("--nz", type=int, default=18, help="latent size (the paper: 18; the release's better-detail variant: 64)")
+    t.add_argument("--epochs", type=int, default=None, help="override the profile's epoch count")
+    t.add_argument("--seed", type=int, default=None, help="override the profile's seed")
+    t.add_argument("--data", default=None, help="a packed dataset .npz (default: the profile's SynthCAPE, generated if needed)")
+    t.add_argument("--out", default=None, help="run folder (default: ~/.cache/cape_lite/runs/cape-<profile>-nz<nz>)")
+    t.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoint")
+    t.add_argument("--export", default=None, help="also write the generator alone (no optimiser state) to this .pt")
+    t.set_defaults(func=_cmd_train)
+    e = sub.add_parser("evaluate", formatter_class=fmt,
+                       help="Table 2: CAPE against PCA, CoMA-1, CoMA-4 and the ablations (trains what is missing)")
+    e.add_argument("--profile", default=None, help="ci, course or paper (default: $CAPE_LITE_PROFILE or course)")
+    e.add_argument("--nz", type=int, default=18, help="latent size of every method")
+    e.add_argument("--data", default=None, help="a packed dataset .npz (default: the profile's SynthCAPE)")
+    e.add_argument("--out", default=None, help="folder for the runs and table2.csv/.md (default: ~/.cache/cape_lite/table2/)")
+    e.add_argument("--methods", default=None, help="comma-separated subset of the Table 2 rows")
+    e.add_argument("--retrain", action="store_true", help="retrain even finished runs")
+    e.set_defaults(func=_cmd_evaluate)
     a = p.parse_args(argv)
     return a.func(a)

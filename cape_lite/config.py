@@ -25,6 +25,7 @@ class Profile:
     synth_sequences: int = 2    # SynthCAPE sequences per outfit type
     synth_frames: int = 8       # frames per sequence
     synth_batch: int = 8        # sequences draped at once
+    model_body: str = "openbody-2k"  # the body SynthCAPE is stored on and the network is built on
 
 
 PROFILES = {
@@ -33,7 +34,7 @@ PROFILES = {
     "course": Profile("course", body="openbody-7k", render_size=(900, 600), n_check_samples=16, bench_repeats=10,
                       synth_sequences=32, synth_frames=40, synth_batch=32),
     "paper": Profile("paper", body="openbody-7k", render_size=(1200, 800), n_check_samples=64, bench_repeats=20,
-                     synth_sequences=150, synth_frames=50, synth_batch=32),
+                     synth_sequences=150, synth_frames=50, synth_batch=32, model_body="openbody-7k"),
 }
 
 

@@ -755,7 +755,8 @@ class SynthSpec:
     def from_profile(profile=None, seed: int = 0) -> "SynthSpec":
         from .config import get_profile
         p = get_profile(profile) if not hasattr(profile, "synth_frames") else profile
-        return SynthSpec(sequences_per_outfit=p.synth_sequences, frames=p.synth_frames, batch=p.synth_batch, seed=seed)
+        return SynthSpec(sequences_per_outfit=p.synth_sequences, frames=p.synth_frames, batch=p.synth_batch, seed=seed,
+                         out_body=p.model_body)
 
 
 def _transfer_weights(src: BodyModel, dst: BodyModel):

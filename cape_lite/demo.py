@@ -1,6 +1,6 @@
-"""``python -m cape_lite demo``: the open body in several shapes and poses, as PNG + OBJ.
-
-Later chapters make it dress the body (SynthCAPE garments, then CAPE samples)."""
+"""``python -m cape_lite demo``: the open body in several shapes and poses, then dressed by the
+shipped CAPE generator (several samples of each of the 4 clothing types in a few poses), as
+PNG + OBJ."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -13,6 +13,8 @@ from .poses import named_pose
 
 SHAPES = {"average": [0.0], "tall": [2.0], "short-heavy": [-1.5, 0.0, 2.0], "slender": [0.5, 0.0, -1.5]}
 POSES = ["a-pose", "walk", "squat", "boxer", "arms-up"]
+DRESS_POSES = ["a-pose", "walk", "arms-up"]
+DRESS_SAMPLES = 3
 
 
 def write_obj(path, vertices, faces) -> Path:
@@ -22,7 +24,7 @@ def write_obj(path, vertices, faces) -> Path:
     return atomic_write_bytes(path, data.encode())
 
 
-def run_demo(out="demo_out", body_name="openbody-7k", seed=0) -> list[Path]:
+def run_demo(out="demo_out", body_name="openbody-7k", seed=0, dress: bool = True) -> list[Path]:
     """Render every demo shape in every demo pose. One picture per pose shows all shapes side by
     side at one scale, standing on one floor, so that shape differences (height!) are visible."""
     from .viz import render_meshes
@@ -43,5 +45,39 @@ def run_demo(out="demo_out", body_name="openbody-7k", seed=0) -> list[Path]:
         png = out / f"{p}.png"
         render_meshes(list(verts.numpy()), faces, titles=[f"{shape} · {p}" for shape in SHAPES],
                       view="three-quarter", window_size=(300 * len(SHAPES), 480), path=png)
+        written.append(png)
+    if dress:
+        written += run_dressing(out / "dressed", seed=seed)
+    return written
+
+
+def run_dressing(out, seed=0, model=None) -> list[Path]:
+    """Dress the model's body (the shipped generator's is ``openbody-2k``) with DRESS_SAMPLES
+    draws of z for every clothing type, in each of DRESS_POSES: one picture per clothing type
+    (rows of the same z across poses: the same outfit moving), one OBJ per mesh."""
+    from .garments import OUTFITS
+    from .sample import dress, load_pretrained
+    from .viz import clothing_rgb, render_meshes
+    out = Path(out)
+    if model is None:
+        model = load_pretrained()[0]
+    body = load_body(model.config.body)
+    faces = body.faces.numpy()
+    g = torch.Generator().manual_seed(seed)
+    poses = torch.cat([named_pose(p) for p in DRESS_POSES])
+    written = []
+    for clothing in OUTFITS:
+        z = torch.randn(DRESS_SAMPLES, model.config.nz, generator=g)
+        meshes, rgb, titles = [], [], []
+        for k in range(DRESS_SAMPLES):
+            d = dress(body, torch.zeros(10), poses, clothing, z=z[k], model=model)
+            for p, v, disp in zip(DRESS_POSES, d.vertices, d.disp):
+                written.append(write_obj(out / f"{clothing}_z{k}_{p}.obj", v.numpy(), faces))
+                meshes.append(v.numpy())
+                rgb.append(clothing_rgb(body.part_labels, disp))
+                titles.append(f"{clothing} · z{k} · {p}")
+        png = out / f"{clothing}.png"
+        render_meshes(meshes, faces, titles=titles, rgb=rgb, view="three-quarter",
+                      window_size=(220 * len(meshes), 420), path=png)
         written.append(png)
     return written

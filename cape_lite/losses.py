@@ -23,8 +23,16 @@ class LossWeights:
     gan: float = 0.1      # γ_gan
 
 
+def _mask_tensor(mask, n, device):
+    m = torch.as_tensor(mask, device=device)
+    if m.dtype != torch.bool or m.shape != (n,):
+        raise ValueError(f"mask must be a boolean (N,) = ({n},) vertex mask (model.clothed_region_mask), "
+                         f"got {tuple(m.shape)} {m.dtype}")
+    return m
+
+
 def _masked(x, mask):
-    return x if mask is None else x[:, torch.as_tensor(mask, device=x.device)]
+    return x if mask is None else x[:, _mask_tensor(mask, x.shape[1], x.device)]
 
 
 def reconstruction_l1(pred, target, mask=None):
@@ -38,9 +46,14 @@ def edge_loss(pred, target, edges, mask=None):
     """Eq. 6: squared difference of every mesh edge vector, predicted against true, averaged over
     the edges (both ends in the mask). The body is the same on both sides, so the edges of the
     clothed meshes T + D differ exactly as the edges of D do: it is computed on D. edges (E, 2)."""
+    if pred.shape != target.shape:
+        raise ValueError(f"prediction {tuple(pred.shape)} and target {tuple(target.shape)} differ in shape")
     edges = torch.as_tensor(edges, device=pred.device)
+    if edges.ndim != 2 or edges.shape[1] != 2 or edges.is_floating_point():
+        raise ValueError(f"edges must be an (E, 2) integer array (geometry.mesh_edges), got {tuple(edges.shape)} {edges.dtype}")
+    edges = edges.long()
     if mask is not None:
-        m = torch.as_tensor(mask, device=pred.device)
+        m = _mask_tensor(mask, pred.shape[1], pred.device)
         edges = edges[m[edges].all(1)]
     d = pred - target
     return (d[:, edges[:, 0]] - d[:, edges[:, 1]]).pow(2).sum(-1).mean()

@@ -29,6 +29,9 @@ __all__ = ["ModelConfig", "MODEL_CONFIGS", "model_config", "CAPE", "PatchDiscrim
 
 POSE_DIM = 126     # 14 clothing joints × 3 × 3
 N_CLOTHING = 4     # shortlong, shortshort, longshort, longlong
+#: The decoder's last convolution starts at this fraction of its Xavier initialisation, so that an
+#: untrained generator outputs displacements of millimetres (the data's scale) instead of ~1 m.
+OUTPUT_INIT_SCALE = 1e-2
 
 
 @dataclass(frozen=True)
@@ -97,26 +100,44 @@ def clothed_region_mask(body) -> np.ndarray:
     """(N,) bool: the vertices the losses and errors count (head, hands and feet masked out, as
     in the paper)."""
     from .body import PART_NAMES
+    labels = getattr(body, "part_labels", None)
+    if labels is None:
+        raise ValueError("clothed_region_mask needs a body with per-vertex part_labels (N,) indexing PART_NAMES "
+                         f"{PART_NAMES}; this body has none")
+    labels = np.asarray(labels)
+    if labels.ndim != 1:
+        raise ValueError(f"part_labels must have shape (N,), got {labels.shape}")
     excluded = [PART_NAMES.index(p) for p in ("head", "hand", "foot")]
-    return ~np.isin(np.asarray(body.part_labels), excluded)
+    return ~np.isin(labels, excluded)
 
 
-def _check_inputs(disp, rot, clo, n_vertices, conditional):
+def _check_condition(x, name, dim, what):
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{name} must be a (B, {dim}) torch tensor ({what}), got {type(x).__name__}")
+    if x.ndim != 2 or x.shape[1] != dim:
+        raise ValueError(f"{name} must have shape (B, {dim}) ({what}), got {tuple(x.shape)}")
+    if not x.is_floating_point():
+        raise TypeError(f"{name} must be floating point ({what}), got {x.dtype}")
+
+
+def _check_inputs(disp, rot, clo, n_vertices, conditional, batch=None):
+    """Validate the inputs of the networks; ``batch``: the batch size the conditions must have
+    (that of z in ``decode``). An unconditional model ignores rot and clo."""
     if disp is not None:
         if not isinstance(disp, torch.Tensor) or disp.ndim != 3 or disp.shape[1:] != (n_vertices, 3):
-            shape = tuple(disp.shape) if isinstance(disp, torch.Tensor) else type(disp).__name__
+            shape = tuple(disp.shape) if hasattr(disp, "shape") else type(disp).__name__
             raise ValueError(f"displacements must be a (B, {n_vertices}, 3) tensor for this model's body, got {shape}")
         if not disp.is_floating_point():
             raise TypeError(f"displacements must be floating point, got {disp.dtype}")
+        batch = len(disp)
     if conditional:
         if rot is None or clo is None:
-            raise ValueError("a conditional model needs the pose condition rot (B, 126) and the clothing one-hot clo (B, 4)")
-        if rot.ndim != 2 or rot.shape[1] != POSE_DIM:
-            raise ValueError(f"rot must have shape (B, {POSE_DIM}) (14 rotation matrices, poses.pose_condition), got {tuple(rot.shape)}")
-        if clo.ndim != 2 or clo.shape[1] != N_CLOTHING:
-            raise ValueError(f"clo must have shape (B, {N_CLOTHING}) (clothing one-hot), got {tuple(clo.shape)}")
-        if disp is not None and not (len(rot) == len(clo) == len(disp)):
-            raise ValueError(f"batch sizes differ: disp {len(disp)}, rot {len(rot)}, clo {len(clo)}")
+            raise ValueError(f"a conditional model needs the pose condition rot (B, {POSE_DIM}) and the clothing "
+                             f"one-hot clo (B, {N_CLOTHING})")
+        _check_condition(rot, "rot", POSE_DIM, "14 rotation matrices, poses.pose_condition")
+        _check_condition(clo, "clo", N_CLOTHING, "clothing one-hot, datasets.clo_label")
+        if len(rot) != len(clo) or (batch is not None and len(rot) != batch):
+            raise ValueError(f"batch sizes differ: {'' if batch is None else f'input {batch}, '}rot {len(rot)}, clo {len(clo)}")
 
 
 class ConditionNets(nn.Module):
@@ -198,6 +219,8 @@ class CAPE(nn.Module):
                             else _Plain(cin + cond, f, c.K, Ls[level]))
             cin = f
         self.out = ChebConv(cin, 3, c.K, Ls[0], bias=False)
+        with torch.no_grad():
+            self.out.weight.mul_(OUTPUT_INIT_SCALE)
         self.out_bias = nn.Parameter(torch.zeros(self.num_vertices, 3))  # a per-vertex output bias
         self.register_buffer("_sizes", torch.tensor(sampling.sizes), persistent=False)
 
@@ -221,9 +244,11 @@ class CAPE(nn.Module):
     def decode(self, z, rot=None, clo=None):
         """z (B, nz) [+ conditions] → displacements (B, N, 3)."""
         c = self.config
-        if z.ndim != 2 or z.shape[1] != c.nz:
-            raise ValueError(f"z must have shape (B, {c.nz}), got {tuple(z.shape)}")
-        _check_inputs(None, rot, clo, self.num_vertices, c.conditional)
+        if not isinstance(z, torch.Tensor) or z.ndim != 2 or z.shape[1] != c.nz:
+            raise ValueError(f"z must be a (B, {c.nz}) tensor, got {tuple(z.shape) if hasattr(z, 'shape') else type(z).__name__}")
+        if not z.is_floating_point():
+            raise TypeError(f"z must be floating point, got {z.dtype}")
+        _check_inputs(None, rot, clo, self.num_vertices, c.conditional, batch=len(z))
         h = self.condition(rot, clo)
         x = self.from_z(torch.cat([z, h], -1) if h is not None else z).reshape(len(z), self.n_coarse, -1)
         n = len(c.filters)
@@ -244,10 +269,19 @@ class CAPE(nn.Module):
         return self.decode(z, rot, clo), mu, logvar
 
     @torch.no_grad()
-    def sample(self, rot, clo, z=None, generator: torch.Generator | None = None):
-        """Decode z ~ N(0, I) (or the given z) under the conditions: (B, N, 3)."""
+    def sample(self, rot=None, clo=None, z=None, generator: torch.Generator | None = None, n: int | None = None):
+        """Decode z ~ N(0, I) (or the given z) under the conditions: (B, N, 3). B is the batch of
+        rot (or of z; an unconditional model takes ``n`` samples when neither is given)."""
         if z is None:
-            z = torch.randn(len(rot), self.config.nz, generator=generator, dtype=rot.dtype).to(rot.device)
+            if rot is not None:
+                _check_condition(rot, "rot", POSE_DIM, "14 rotation matrices, poses.pose_condition")
+                B, dtype, dev = len(rot), rot.dtype, rot.device
+            elif n is not None:
+                B, dtype, dev = int(n), self.out_bias.dtype, self.out_bias.device
+            else:
+                raise ValueError("sample needs rot (B, 126) and clo (B, 4) for a conditional model, "
+                                 "or the number of samples n (or z) for an unconditional one")
+            z = torch.randn(B, self.config.nz, generator=generator, dtype=dtype).to(dev)
         return self.decode(z, rot, clo)
 
 

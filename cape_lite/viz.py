@@ -43,6 +43,20 @@ def part_colors(labels):
     return pal[_np(labels) % len(pal)]
 
 
+TOP_RGB, BOTTOM_RGB = (76, 114, 176), (85, 168, 104)   # blue shirts, green trousers and shorts
+
+
+def clothing_rgb(part_labels, disp, threshold: float = 0.002) -> np.ndarray:
+    """(N, 3) uint8 colours of a clothed body: vertices displaced by more than ``threshold`` (m)
+    are cloth (blue on the upper body, green below the waist), the rest skin. disp (N, 3)."""
+    from .body import PART_NAMES
+    upper = np.isin(np.asarray(part_labels), [PART_NAMES.index(p) for p in
+                                              ("head", "neck", "torso", "upper_arm", "forearm", "hand")])
+    cloth = np.linalg.norm(_np(disp), axis=-1) > threshold
+    skin = tuple(int(SKIN[i:i + 2], 16) for i in (1, 3, 5))
+    return np.where(cloth[:, None], np.where(upper[:, None], TOP_RGB, BOTTOM_RGB), skin).astype(np.uint8)
+
+
 def _font_file():
     """DejaVu Sans (shipped with matplotlib): VTK's built-in fonts lack Greek letters and '|'."""
     import matplotlib

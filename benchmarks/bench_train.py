@@ -1,0 +1,176 @@
+"""Benchmark CAPE training steps: steps/s, meshes/s and peak memory for the ``course`` and
+``paper`` networks at batch 16 on this machine, against the same network with every Chebyshev
+convolution replaced by PyG's ``ChebConv`` (same weights), measured in the same run.
+
+    python benchmarks/bench_train.py             # course and paper, 5 timed steps each
+    python benchmarks/bench_train.py --quick     # course only, 3 steps
+    python benchmarks/bench_train.py --configs course --steps 10
+
+One step is what ``cape_lite.train.Trainer`` does per batch: a discriminator update on real and
+(detached) generated meshes, then a generator update with the full loss (L1 + edge + KL + GAN).
+Each (config, implementation) runs in its own process, so that its peak memory is its own.
+The shipped checkpoint's training time (time to its quality) is printed from its own log.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_body import machine_line, print_table  # noqa: E402
+
+BATCH = 16
+
+
+def _rss_mib():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def _use_pyg(model):
+    """Swap every cape_lite ChebConv's forward for PyG's ChebConv with the same weights."""
+    import torch
+    from torch_geometric.nn import ChebConv as PygChebConv
+    from cape_lite.graph import ChebConv
+    for m in model.modules():
+        if not isinstance(m, ChebConv):
+            continue
+        ref = PygChebConv(m.in_channels, m.out_channels, m.K, normalization="sym", bias=m.bias is not None)
+        with torch.no_grad():
+            for k in range(m.K):
+                ref.lins[k].weight.copy_(m.weight[k].T)
+            if m.bias is not None:
+                ref.bias.copy_(m.bias)
+        L = m.L.to_sparse_coo().coalesce()
+        edge_index = L.indices()[:, L.indices()[0] != L.indices()[1]].contiguous()
+        m.pyg = ref  # registered, so the optimiser trains PyG's copy of the weights
+        m.forward = (lambda ref, ei: (lambda x: ref(x, ei, lambda_max=2.0)))(ref, edge_index)
+        m._parameters.pop("weight")  # the PyG module owns the weights now
+        m._parameters.pop("bias", None)
+        m.weight = m.bias = None
+
+
+def worker(config: str, impl: str, steps: int) -> dict:
+    """One (config, impl): build, warm up, time ``steps`` training steps; print a JSON line."""
+    import numpy as np
+    import torch
+    from cape_lite.datasets import load_body_cached
+    from cape_lite.geometry import mesh_edges
+    from cape_lite.losses import LossWeights, discriminator_gan_loss, generator_loss
+    from cape_lite.model import CAPE, PatchDiscriminator, clothed_region_mask, model_config
+    torch.manual_seed(0)
+    cfg = model_config(config)
+    body = load_body_cached(cfg.body)
+    G, D = CAPE(cfg), PatchDiscriminator(cfg)
+    if impl == "pyg":
+        _use_pyg(G)
+        _use_pyg(D)
+    G.train(), D.train()
+    opt_g = torch.optim.Adam([p for p in G.parameters() if p is not None], 1e-3)
+    opt_d = torch.optim.Adam([p for p in D.parameters() if p is not None], 1e-4)
+    mask = torch.as_tensor(clothed_region_mask(body))
+    edges = torch.as_tensor(mesh_edges(body.faces))
+    N = body.num_vertices
+    g = torch.Generator().manual_seed(1)
+    disp = 0.02 * torch.randn(BATCH, N, 3, generator=g)
+    rot = torch.randn(BATCH, 126, generator=g)
+    clo = torch.eye(4)[torch.randint(0, 4, (BATCH,), generator=g)]
+    w = LossWeights()
+
+    def step():
+        recon, mu, logvar = G(disp, rot, clo)
+        opt_d.zero_grad(set_to_none=True)
+        discriminator_gan_loss(D(disp, rot, clo), D(recon.detach(), rot, clo)).backward()
+        opt_d.step()
+        opt_g.zero_grad(set_to_none=True)
+        generator_loss(recon, disp, mu, logvar, edges, mask, fake_logits=D(recon, rot, clo), weights=w)["total"].backward()
+        opt_g.step()
+
+    step()  # warm-up: caches, allocator
+    rss0 = _rss_mib()
+    times = []
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        step()
+        times.append(time.perf_counter() - t0)
+    import resource
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    n_params = sum(p.numel() for p in G.parameters() if p is not None) + sum(p.numel() for p in D.parameters() if p is not None)
+    return {"config": config, "impl": impl, "median_s": float(np.median(times)), "max_over_min": max(times) / min(times),
+            "peak_mib": peak, "step_mib": peak - rss0, "params": n_params, "N": N}
+
+
+def shipped_training_time():
+    try:
+        from cape_lite.sample import PRETRAINED_PATH, load_pretrained
+        if not PRETRAINED_PATH.exists():
+            return None
+        _, info = load_pretrained()
+    except Exception as e:  # the benchmark still reports the steps
+        return f"shipped checkpoint unreadable: {e}"
+    hist = info.get("history") or []
+    if not hist:
+        return None
+    last = hist[-1]
+    return (f"shipped checkpoint ({info['model_config'].get('name', 'cape')}, {PRETRAINED_PATH.name}): trained "
+            f"{last.get('epoch')} epochs, {last.get('step')} steps in {sum(r.get('seconds', 0) for r in hist) / 60:.1f} min "
+            f"(target ≤ 15 min)")
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--configs", default=None, help="comma-separated: course,paper")
+    ap.add_argument("--steps", type=int, default=None)
+    ap.add_argument("--worker", nargs=2, metavar=("CONFIG", "IMPL"), help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    steps = a.steps or (3 if a.quick else 5)
+    if a.worker:
+        print(json.dumps(worker(a.worker[0], a.worker[1], steps)))
+        return
+    configs = (a.configs or ("course" if a.quick else "course,paper")).split(",")
+    try:
+        import torch_geometric  # noqa: F401
+        impls = ["ours", "pyg"]
+    except ImportError:
+        impls = ["ours"]
+        print("torch_geometric not installed: no PyG peer (pip install -e '.[test]')")
+    print(machine_line())
+    print(f"batch {BATCH}, {steps} timed steps after one warm-up step, Adam, float32 CPU\n")
+    res = {}
+    for c in configs:
+        for impl in impls:
+            out = subprocess.run([sys.executable, __file__, "--worker", c, impl, "--steps", str(steps)],
+                                 capture_output=True, text=True)
+            if out.returncode != 0:
+                print(f"{c}/{impl} failed:\n{out.stderr[-2000:]}")
+                continue
+            res[c, impl] = json.loads(out.stdout.strip().splitlines()[-1])
+    rows, noisy = [], []
+    for c in configs:
+        base = res.get((c, "pyg"))
+        for impl in impls:
+            r = res.get((c, impl))
+            if r is None:
+                continue
+            if r["max_over_min"] > 1.5:
+                noisy.append(f"{c}/{impl}")
+            ratio = f"{base['median_s'] / r['median_s']:.2f}×" if base else "—"
+            rows.append([f"{c} ({r['N']} v, {r['params'] / 1e6:.1f} M params)", "cape_lite" if impl == "ours" else "PyG ChebConv",
+                         f"{1000 * r['median_s']:.0f}", f"{1 / r['median_s']:.2f}", f"{BATCH / r['median_s']:.1f}",
+                         f"{r['peak_mib']:.0f}", f"{r['step_mib']:.0f}", ratio])
+    print_table("Training step (discriminator + generator update), batch 16",
+                ["config", "convolutions", "ms/step", "steps/s", "meshes/s", "peak MiB", "Δ MiB in steps", "speed vs PyG"],
+                rows, noisy)
+    line = shipped_training_time()
+    if line:
+        print(line)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,242 @@
+"""Table 2: the PCA baseline, CoMA configs, per-vertex errors, the table, and run_table2."""
+import importlib.util
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from cape_lite.baselines import TABLE2_MODELS, PCABaseline, PCAFileError, coma_config, slug, table2_variants
+from cape_lite.datasets import load_body_cached, load_sample, split
+from cape_lite.evaluate import (evaluate_models, load_table2, model_reconstructor, pca_reconstructor,
+                                per_vertex_errors, save_table2, summarize, table2_markdown)
+from cape_lite.model import CAPE, clothed_region_mask, model_config
+
+
+@pytest.fixture(scope="module")
+def sample():
+    data = load_sample()
+    return data, split(data)
+
+
+@pytest.fixture(scope="module")
+def mask():
+    return clothed_region_mask(load_body_cached("openbody-2k"))
+
+
+# --------------------------------------------------------------------------------------
+# PCA
+# --------------------------------------------------------------------------------------
+
+def test_pca_with_rank_nz_reconstructs_training_frames_and_not_held_out_ones(sample, mask):
+    data, s = sample
+    tr = s["train"]
+    pca = PCABaseline(nz=len(tr) - 1).fit(data.disp[tr])
+    err_tr = per_vertex_errors(pca_reconstructor(pca), data, tr, mask)
+    err_te = per_vertex_errors(pca_reconstructor(pca), data, s["test"], mask)
+    assert err_tr.shape == (len(tr), mask.sum()) and err_te.shape == (len(s["test"]), mask.sum())
+    assert err_tr.max() < 1e-3                      # mm: the training frames span the space exactly
+    assert summarize(err_te)["mean"] > 1.0          # held-out sequences are not in that span
+    codes = pca.encode(data.disp[tr])
+    assert codes.shape == (len(tr), len(tr) - 1)
+    np.testing.assert_allclose(pca.components @ pca.components.T, np.eye(len(tr) - 1), atol=1e-8)
+    # fewer components: the training error grows, and more components never hurt
+    e_small = per_vertex_errors(pca_reconstructor(PCABaseline(3).fit(data.disp[tr])), data, tr, mask).mean()
+    assert e_small > 100 * err_tr.mean() + 0.1
+
+
+def test_pca_refuses_too_few_frames_and_wrong_shapes(sample):
+    data, s = sample
+    with pytest.raises(ValueError, match="at least"):
+        PCABaseline(nz=10).fit(data.disp[:10])
+    pca = PCABaseline(4).fit(data.disp[:12])
+    with pytest.raises(ValueError, match=r"\(M, 1998, 3\)"):
+        pca.encode(data.disp[:2, :100])
+    with pytest.raises(ValueError, match=r"\(M, 4\)"):
+        pca.decode(np.zeros((2, 5)))
+    with pytest.raises(RuntimeError, match="not fitted"):
+        PCABaseline(4).encode(data.disp[:2])
+
+
+def test_pca_save_load_round_trip_and_refusals(sample, tmp_path):
+    data, s = sample
+    pca = PCABaseline(6).fit(data.disp[s["train"]])
+    p = pca.save(tmp_path / "pca.npz")
+    assert not list(tmp_path.glob(".*.tmp"))       # atomic: no temporary left behind
+    back = PCABaseline.load(p, num_vertices=data.num_vertices)
+    assert back.nz == 6 and back.num_vertices == data.num_vertices
+    np.testing.assert_array_equal(back.reconstruct(data.disp[:5]), pca.reconstruct(data.disp[:5]))
+    with pytest.raises(PCAFileError, match="1998 vertices, but 6890"):
+        PCABaseline.load(p, num_vertices=6890)
+    other = tmp_path / "other.npz"
+    np.savez(other, mean=np.zeros(3))
+    with pytest.raises(PCAFileError, match="not a readable"):
+        PCABaseline.load(other)
+    np.savez(other, meta=np.array('{"format": "something.else"}'))
+    with pytest.raises(PCAFileError, match="is not a cape_lite.pca_baseline file"):
+        PCABaseline.load(other)
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    with pytest.raises(PCAFileError):
+        PCABaseline.load(tmp_path / "junk.npz")
+    with pytest.raises(PCAFileError, match="no PCA baseline file"):
+        PCABaseline.load(tmp_path / "missing.npz")
+
+
+# --------------------------------------------------------------------------------------
+# errors and the table
+# --------------------------------------------------------------------------------------
+
+def test_per_vertex_errors_of_a_known_offset(sample, mask):
+    data, s = sample
+    seen = []
+
+    def shifted(batch):
+        seen.append(batch["index"].clone())
+        out = batch["disp"].clone()
+        out[..., 0] += 0.001                       # 1 mm along x everywhere
+        out[:, ~torch.from_numpy(mask)] += 1.0    # 1 m off outside the clothed region: must not count
+        return out
+
+    idx = s["test"]
+    err = per_vertex_errors(shifted, data, idx, mask, batch_size=5)
+    assert err.shape == (len(idx), int(mask.sum())) and 0 < mask.sum() < data.num_vertices
+    np.testing.assert_allclose(err, 1.0, atol=1e-4)
+    assert torch.cat(seen).tolist() == list(idx)     # every frame once, in order, batches of ≤ 5
+    full = per_vertex_errors(shifted, data, idx, None)
+    assert full.shape == (len(idx), data.num_vertices) and full.max() > 999
+    with pytest.raises(ValueError, match="must return"):
+        per_vertex_errors(lambda b: b["disp"][:, :10], data, idx, mask)
+    with pytest.raises(ValueError, match="bool array"):
+        per_vertex_errors(shifted, data, idx, mask[:10])
+
+
+def test_summarize():
+    e = np.array([[1.0, 2.0, 3.0], [4.0, 5.0, 15.0]])
+    s = summarize(e)
+    assert s["mean"] == pytest.approx(5.0) and s["median"] == pytest.approx(3.5)
+    assert s["std"] == pytest.approx(np.sqrt(np.mean((e - 5.0) ** 2)))
+    assert all(math.isnan(v) for v in summarize(np.empty((0, 3))).values())
+
+
+def test_evaluate_models_table_markdown_and_csv(sample, mask, tmp_path):
+    data, s = sample
+
+    def offset(mm):
+        def rec(b):
+            out = b["disp"].clone()
+            out[..., 1] += mm / 1000
+            return out
+        return rec
+
+    rows = evaluate_models({"two": offset(2.0), "half": offset(0.5)}, data, s, mask)
+    assert [(r["name"], r["split"]) for r in rows] == [("two", "test"), ("two", "unseen_pose"),
+                                                         ("half", "test"), ("half", "unseen_pose")]
+    assert rows[0]["mean"] == pytest.approx(2.0, abs=1e-4) and rows[3]["median"] == pytest.approx(0.5, abs=1e-4)
+    assert rows[0]["n_frames"] == len(s["test"]) and rows[1]["n_frames"] == len(s["unseen_pose"])
+    md = table2_markdown(rows)
+    assert "| two | 2.00 ± 0.00 | 2.00 | 2.00 ± 0.00 | 2.00 |" in md
+    assert "held-out sequences" in md and "unseen poses" in md and "| half |" in md
+    assert len([l for l in md.splitlines() if l.startswith("|")]) == 2 + 2
+    p = save_table2(rows, tmp_path / "t" / "table2.csv")
+    back = load_table2(p)
+    assert [(r["name"], r["split"], r["n_frames"]) for r in back] == [(r["name"], r["split"], r["n_frames"]) for r in rows]
+    np.testing.assert_array_equal([r["mean"] for r in back], [r["mean"] for r in rows])
+    with pytest.raises(ValueError, match="lacks"):
+        evaluate_models({"two": offset(2.0)}, data, {"test": s["test"]}, mask)
+
+
+def test_table2_markdown_shows_every_method_and_a_dash_for_an_empty_split():
+    rows = [{"name": n, "split": sp, "mean": 1.0 + i, "std": 0.5, "median": 0.9, "n_frames": 7}
+            for i, n in enumerate(TABLE2_MODELS) for sp in ("test", "unseen_pose")]
+    rows[-1] = {**rows[-1], "mean": float("nan"), "std": float("nan"), "median": float("nan"), "n_frames": 0}
+    md = table2_markdown(rows)
+    for n in TABLE2_MODELS:
+        assert f"| {n} |" in md
+    assert "| PCA | 1.00 ± 0.50 | 0.90 | 1.00 ± 0.50 | 0.90 |" in md
+    assert md.splitlines()[-3].endswith("| — | — |")   # CAPE on the empty split
+
+
+# --------------------------------------------------------------------------------------
+# CoMA and the variants
+# --------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("down", [1, 4])
+def test_coma_configs_build_and_auto_encode(sample, down):
+    data, _ = sample
+    base = model_config("ci", nz=18)
+    cfg = coma_config(base, down)
+    assert (cfg.filters, cfg.conditional, cfg.residual, cfg.variational, cfg.discriminator, cfg.reduction) == \
+        ((16, 16, 16, 32), False, False, False, False, None)
+    assert (cfg.body, cfg.K, cfg.nz) == (base.body, base.K, base.nz)
+    assert cfg.sampling_factors == ((4.0,) * 4 if down == 4 else ())
+    torch.manual_seed(0)
+    m = CAPE(cfg)
+    disp = torch.from_numpy(data.disp[:3])
+    rec = model_reconstructor(m)({"disp": disp, "rot": None, "clo_label": None})
+    assert rec.shape == (3, data.num_vertices, 3) and torch.isfinite(rec).all() and m.training
+    rec2, mu, logvar = m.eval()(disp)
+    assert mu.shape == (3, 18) and logvar is None
+    torch.testing.assert_close(rec, rec2)
+    if down == 4:
+        assert m.coarse_level == 4 and len(m._sizes) == 5
+        sizes = m._sizes.tolist()
+        assert all(a > b for a, b in zip(sizes, sizes[1:])) and sizes[-1] <= data.num_vertices / 4 ** 3
+    else:
+        assert m.coarse_level == 0 and m.n_coarse == data.num_vertices
+    with pytest.raises(ValueError, match="down"):
+        coma_config(base, 0)
+
+
+def test_table2_variants():
+    v = table2_variants("ci", nz=12, train_overrides={"max_steps": 3})
+    assert list(v) == ["PCA", "CoMA-1", "CoMA-4", "CAPE w/o discriminator", "CAPE w/o res-block",
+                       "CAPE w/o edge loss", "CAPE"]
+    assert v["PCA"][0] is None
+    assert all(cfg.nz == 12 for cfg, _ in list(v.values())[1:])
+    assert all(over["max_steps"] == 3 for _, over in v.values())
+    full = v["CAPE"][0]
+    assert full == model_config("ci", nz=12)
+    assert v["CAPE w/o discriminator"][0].discriminator is False and full.discriminator is True
+    assert v["CAPE w/o res-block"][0].residual is False and full.residual is True
+    assert v["CAPE w/o edge loss"][1]["loss_weights"].edge == 0.0 and "loss_weights" not in v["CAPE"][1]
+    assert v["CoMA-4"][0].pool_after == (0, 1, 2, 3) and v["CoMA-1"][0].pool_after == ()
+    assert len({slug(n) for n in v}) == len(v) and slug("CAPE w/o edge loss") == "cape-wo-edge-loss"
+
+
+# --------------------------------------------------------------------------------------
+# the whole table, tiny
+# --------------------------------------------------------------------------------------
+
+@pytest.mark.skipif(importlib.util.find_spec("cape_lite.train") is None, reason="cape_lite/train.py not written yet")
+def test_run_table2_tiny(sample, mask, tmp_path):
+    from cape_lite.evaluate import run_table2
+    data, s = sample
+    out = tmp_path / "t2"
+    over = {"max_steps": 2, "epochs": 1}
+    rows = run_table2("ci", out, nz=8, data=data, progress=False, train_overrides=over)
+    names = list(TABLE2_MODELS)
+    assert [(r["name"], r["split"]) for r in rows] == [(n, sp) for n in names for sp in ("test", "unseen_pose")]
+    assert all(np.isfinite(r["mean"]) and r["mean"] > 0 for r in rows)
+    assert all(r["n_frames"] == len(s[r["split"]]) for r in rows)
+    # the PCA row is exactly an independent PCA of the training frames
+    pca = PCABaseline(8).fit(data.disp[s["train"]])
+    ref = summarize(per_vertex_errors(pca_reconstructor(pca), data, s["test"], mask))
+    assert rows[0]["mean"] == pytest.approx(ref["mean"], rel=1e-9)
+    md = (out / "table2.md").read_text()
+    assert all(f"| {n} |" in md for n in names)
+    assert len(load_table2(out / "table2.csv")) == len(rows)
+    ckpts = {n: out / slug(n) / "checkpoint.pt" for n in names[1:]}
+    assert all(p.exists() for p in ckpts.values())
+    # a second run reuses the finished runs: the same numbers, no checkpoint rewritten
+    stamps = {n: p.stat().st_mtime_ns for n, p in ckpts.items()}
+    again = run_table2("ci", out, nz=8, data=data, progress=False, train_overrides=over)
+    assert [r["mean"] for r in again] == pytest.approx([r["mean"] for r in rows], rel=1e-6)
+    assert {n: p.stat().st_mtime_ns for n, p in ckpts.items()} == stamps
+    # a longer run of the same configuration continues that run instead of reusing the short one
+    from cape_lite.train import load_checkpoint
+    assert load_checkpoint(ckpts["CoMA-4"])[1]["step"] == 2
+    longer = run_table2("ci", out, nz=8, data=data, progress=False, train_overrides={**over, "max_steps": 3},
+                        methods=["CoMA-4"])
+    assert [r["name"] for r in longer] == ["CoMA-4", "CoMA-4"]
+    assert load_checkpoint(ckpts["CoMA-4"])[1]["step"] == 3
+    assert load_checkpoint(ckpts["CAPE"])[1]["step"] == 2          # the others untouched

@@ -1,0 +1,255 @@
+"""The Mesh-VAE-GAN (cape_lite.model): shapes through every module, conditioning, input checks,
+configs, the discriminator's locality and the paper configuration."""
+import re
+
+import numpy as np
+import pytest
+import torch
+
+from cape_lite import model
+from cape_lite.datasets import load_body_cached
+from cape_lite.graph import ChebConv, ResBlock, mesh_sampling
+from cape_lite.model import CAPE, N_CLOTHING, POSE_DIM, ModelConfig, PatchDiscriminator, model_config
+
+B = 3
+
+
+def _sampling(cfg):
+    body = load_body_cached(cfg.body)
+    return mesh_sampling(body.v_template, body.faces, cfg.sampling_factors)
+
+
+@pytest.fixture(scope="module", params=["ci", "nz64"])
+def cfg(request):
+    base = model_config("ci")
+    return base if request.param == "ci" else model_config(base, nz=64)
+
+
+@pytest.fixture(scope="module")
+def nets(cfg):
+    torch.manual_seed(0)
+    s = _sampling(cfg)
+    return cfg, s, CAPE(cfg, s).eval(), PatchDiscriminator(cfg, s).eval()
+
+
+def _inputs(n, batch=B, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    disp = 0.01 * torch.randn(batch, n, 3, generator=g)
+    rot = torch.randn(batch, POSE_DIM, generator=g)
+    clo = torch.eye(N_CLOTHING)[torch.arange(batch) % N_CLOTHING]
+    return disp, rot, clo
+
+
+def _shapes(module, run):
+    """Output shapes of every direct child that is called, in call order (forward hooks)."""
+    seen = []
+    top = re.compile(r"^(\w+|(enc|dec|enc_pool|dec_unpool|convs|pools)\.\d+)$")
+    hooks = [m.register_forward_hook(lambda m, i, o, name=name: seen.append((name, tuple(o.shape))))
+             for name, m in module.named_modules() if top.match(name)]
+    try:
+        with torch.no_grad():
+            run()
+    finally:
+        for h in hooks:
+            h.remove()
+    return seen
+
+
+def test_encoder_shapes_every_layer(nets):
+    cfg, s, net, _ = nets
+    disp, _, _ = _inputs(net.num_vertices)
+    seen = dict(_shapes(net, lambda: net.encode(disp)))
+    level = 0
+    for i, f in enumerate(cfg.filters):
+        assert seen[f"enc.{i}"] == (B, s.sizes[level], f)
+        if i in cfg.pool_after:
+            level += 1
+            assert seen[f"enc_pool.{i}"] == (B, s.sizes[level], f)
+    assert level == len(cfg.pool_after) and net.n_coarse == s.sizes[level]
+    assert seen["reduce"] == (B, net.n_coarse, cfg.reduction)
+    assert seen["to_mu"] == seen["to_logvar"] == (B, cfg.nz)
+    mu, logvar = net.encode(disp)
+    assert mu.shape == logvar.shape == (B, cfg.nz)
+
+
+def test_decoder_shapes_every_layer(nets):
+    cfg, s, net, _ = nets
+    _, rot, clo = _inputs(net.num_vertices)
+    z = torch.randn(B, cfg.nz)
+    seen = _shapes(net, lambda: net.decode(z, rot, clo))
+    d = dict(seen)
+    cond = cfg.nz_cond + cfg.nz_cond2
+    assert d["cond"] == (B, cond)
+    assert d["from_z"] == (B, net.n_coarse * cfg.filters[-1])
+    assert net.from_z.in_features == cfg.nz + cond
+    level = len(cfg.pool_after)
+    for k, i in enumerate(reversed(range(len(cfg.filters)))):
+        if i in cfg.pool_after:
+            level -= 1
+            assert d[f"dec_unpool.{i}"][1] == s.sizes[level]
+        assert d[f"dec.{k}"] == (B, s.sizes[level], cfg.filters[i])
+        # the condition features join every block's input
+        block = net.dec[k]
+        cin = block.lin1.in_channels if cfg.residual else block.conv.in_channels
+        assert cin == (cfg.filters[-1] if k == 0 else cfg.filters[i + 1]) + cond
+    assert level == 0
+    assert d["out"] == (B, net.num_vertices, 3)
+    assert net.out_bias.shape == (net.num_vertices, 3)
+
+
+def test_forward_sample_and_discriminator_shapes(nets):
+    cfg, s, net, disc = nets
+    disp, rot, clo = _inputs(net.num_vertices)
+    rec, mu, logvar = net(disp, rot, clo)
+    assert rec.shape == disp.shape and mu.shape == logvar.shape == (B, cfg.nz)
+    g = torch.Generator().manual_seed(1)
+    smp = net.sample(rot, clo, generator=g)
+    assert smp.shape == (B, net.num_vertices, 3)
+    assert torch.equal(smp, net.sample(rot, clo, generator=torch.Generator().manual_seed(1)))  # seeded
+    logits = disc(disp, rot, clo)
+    assert logits.shape == (B, s.sizes[len(cfg.disc_filters)]) == (B, disc.n_patches)
+    assert torch.isfinite(logits).all() and torch.isfinite(rec).all()
+
+
+def test_decoder_depends_on_the_conditions(nets):
+    cfg, _, net, disc = nets
+    disp, rot, clo = _inputs(net.num_vertices)
+    z = torch.randn(B, cfg.nz, generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        base = net.decode(z, rot, clo)
+        other_rot = net.decode(z, rot + 0.5, clo)
+        other_clo = net.decode(z, rot, clo.roll(1, dims=1))
+        d0, d1 = disc(disp, rot, clo), disc(disp, rot, clo.roll(1, dims=1))
+    assert (other_rot - base).abs().max() > 1e-6
+    assert (other_clo - base).abs().max() > 1e-6
+    assert (d1 - d0).abs().max() > 1e-6
+
+
+def test_unconditional_model_ignores_conditions():
+    cfg = model_config("ci", conditional=False, residual=False, variational=False)
+    torch.manual_seed(0)
+    net = CAPE(cfg, _sampling(cfg)).eval()
+    assert net.cond is None and net.from_z.in_features == cfg.nz
+    disp, rot, clo = _inputs(net.num_vertices)
+    z = torch.randn(B, cfg.nz)
+    with torch.no_grad():
+        a = net.decode(z)
+        b = net.decode(z, rot, clo)
+        rec, mu, logvar = net(disp)
+    assert torch.equal(a, b)
+    assert logvar is None and rec.shape == disp.shape
+    assert net.sample(n=2).shape == (2, net.num_vertices, 3)
+    with pytest.raises(ValueError, match="number of samples n"):
+        net.sample()
+    assert all(isinstance(blk, model._Plain) for blk in net.dec)
+    disc = PatchDiscriminator(cfg, _sampling(cfg))
+    assert disc.cond is None and disc.convs[0].in_channels == 3
+    assert disc(disp).shape == (B, disc.n_patches)
+
+
+def test_eval_mode_gives_z_equal_mu(nets):
+    cfg, _, net, _ = nets
+    disp, rot, clo = _inputs(net.num_vertices)
+    with torch.no_grad():
+        mu, _ = net.encode(disp)
+        rec1, _, _ = net.eval()(disp, rot, clo)
+        rec2, _, _ = net(disp, rot, clo)
+        assert torch.equal(rec1, rec2)
+        assert torch.allclose(rec1, net.decode(mu, rot, clo), atol=1e-6)
+        torch.manual_seed(3)
+        r_train, _, _ = net.train()(disp, rot, clo)
+        torch.manual_seed(4)
+        r_train2, _, _ = net(disp, rot, clo)
+    net.eval()
+    assert (r_train - r_train2).abs().max() > 1e-7  # training mode draws z = μ + σ ε
+    assert (r_train - rec1).abs().max() > 1e-7
+
+
+def test_bad_input_is_refused_with_the_expected_shape(nets):
+    cfg, _, net, disc = nets
+    n = net.num_vertices
+    disp, rot, clo = _inputs(n)
+    with pytest.raises(ValueError, match=rf"\(B, {n}, 3\)"):
+        net(disp[:, :-1], rot, clo)
+    with pytest.raises(ValueError, match=rf"\(B, {n}, 3\)"):
+        disc(disp[:, :, :2], rot, clo)
+    with pytest.raises(ValueError, match=r"rot must have shape \(B, 126\)"):
+        net(disp, rot[:, :72], clo)
+    with pytest.raises(ValueError, match=r"rot must have shape \(B, 126\)"):
+        net.decode(torch.zeros(B, cfg.nz), rot.reshape(B, 14, 9), clo)
+    with pytest.raises(ValueError, match=r"clo must have shape \(B, 4\)"):
+        net(disp, rot, clo[:, :3])
+    with pytest.raises(ValueError, match=r"clo must have shape \(B, 4\)"):
+        disc(disp, rot, clo[:, 0])
+    with pytest.raises(TypeError, match="floating point"):
+        net(disp.to(torch.int64), rot, clo)
+    with pytest.raises(TypeError, match="clo must be floating point"):
+        net(disp, rot, clo.long())
+    with pytest.raises(TypeError, match="rot must be a"):
+        net(disp, rot.numpy(), clo)
+    with pytest.raises(ValueError, match=r"needs the pose condition rot \(B, 126\)"):
+        net(disp)
+    with pytest.raises(ValueError, match=r"needs the pose condition rot \(B, 126\)"):
+        net.decode(torch.zeros(B, cfg.nz), rot)
+    with pytest.raises(ValueError, match=r"needs the pose condition"):
+        disc(disp)
+    with pytest.raises(ValueError, match=rf"z must be a \(B, {cfg.nz}\)"):
+        net.decode(torch.zeros(B, cfg.nz + 1), rot, clo)
+    with pytest.raises(ValueError, match="batch sizes differ"):
+        net(disp, rot[:2], clo[:2])
+    with pytest.raises(ValueError, match="batch sizes differ"):
+        net.decode(torch.zeros(B + 1, cfg.nz), rot, clo)
+
+
+def test_config_round_trip_and_unknown_fields():
+    for c in list(model.MODEL_CONFIGS.values()) + [model_config("ci", nz=64, reduction=None)]:
+        d = c.to_dict()
+        assert all(not isinstance(v, tuple) for v in d.values())  # JSON-friendly
+        assert ModelConfig.from_dict(d) == c
+    with pytest.raises(ValueError, match="unknown model-config fields.*'nz_bogus'"):
+        ModelConfig.from_dict({**model_config("ci").to_dict(), "nz_bogus": 3})
+    assert model_config("course", nz=64).nz == 64 and model_config("course", nz=64).filters == model.MODEL_CONFIGS["course"].filters
+
+
+def test_discriminator_receptive_field_is_local():
+    cfg = model_config("ci")
+    s = _sampling(cfg)
+    torch.manual_seed(0)
+    disc = PatchDiscriminator(cfg, s).double()
+    disp, rot, clo = _inputs(disc.num_vertices, batch=1)
+    disp = disp.double().requires_grad_(True)
+    logits = disc(disp, rot.double(), clo.double())
+    p = 0
+    logits[0, p].backward()
+    g = disp.grad[0].abs().sum(1)
+    v = s.vertices[0]
+    centre = s.vertices[len(cfg.disc_filters)][p]
+    dist = np.linalg.norm(v - centre, axis=1)
+    field = g.numpy() > 0
+    assert field.sum() > 0 and field.sum() < 0.2 * len(v)   # a patch, not the body
+    assert dist[field].max() < 0.5 * dist.max()
+    far = dist > 0.5                                         # half a metre away: untouched
+    assert far.sum() > 0 and g[torch.as_tensor(far)].max() == 0
+
+
+def test_paper_config_builds_on_7k():
+    cfg = model_config("paper")
+    assert cfg.body == "openbody-7k"
+    net = CAPE(cfg)
+    assert len(net.enc) == 8 and len(net.dec) == 8
+    assert [b.conv1.out_channels for b in net.enc] == [64, 64, 128, 128, 256, 256, 512, 512]
+    assert all(isinstance(b, ResBlock) for b in net.enc)
+    assert sorted(int(k) for k in net.enc_pool) == [1, 3, 5]
+    sizes = [net.num_vertices] + [p.n_out for _, p in sorted(net.enc_pool.items())]
+    assert net.num_vertices == load_body_cached("openbody-7k").num_vertices
+    assert all(abs(a / b - 2) < 0.05 for a, b in zip(sizes, sizes[1:]))   # three ×2 down-samplings
+    assert all(isinstance(m, ChebConv) and m.K == 2 for m in [net.enc[0].conv1, net.out])
+    assert net.to_mu.in_features == net.n_coarse * cfg.reduction and net.to_mu.out_features == 18
+
+
+def test_untrained_decoder_outputs_millimetres(nets):
+    cfg, _, net, _ = nets
+    _, rot, clo = _inputs(net.num_vertices)
+    with torch.no_grad():
+        out = net.decode(torch.randn(B, cfg.nz, generator=torch.Generator().manual_seed(0)), rot, clo)
+    assert 1e-4 < out.abs().mean().item() < 0.05   # the data's scale (mm to cm), not ~1 m

@@ -1,0 +1,271 @@
+"""Training: over-fitting, bit-identical resume, checkpoint refusal, the NaN guard, the log."""
+import csv
+import dataclasses
+import fractions
+import hashlib
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from cape_lite import datasets, model, train
+from cape_lite.train import CheckpointError, Trainer, TrainingDiverged
+
+FRAMES = np.array([0, 5, 10, 15, 20, 25, 30, 35])   # 8 frames over all four outfits
+VAL = np.array([2, 13, 40])
+
+
+@pytest.fixture(scope="module")
+def data():
+    return datasets.load_sample()
+
+
+def _tc(**kw):
+    return train.train_config("ci", **{"epochs": 3, "batch_size": 4, "lr": 3e-3, "seed": 1, **kw})
+
+
+def _dense(sd):
+    return {k: (v.to_dense() if v.layout != torch.strided else v) for k, v in sd.items()}
+
+
+def _params(tr):
+    """Every parameter and buffer of both networks (sparse Laplacians made dense for torch.equal)."""
+    sd = _dense(tr.model.state_dict())
+    if tr.discriminator is not None:
+        sd.update({f"D.{k}": v for k, v in _dense(tr.discriminator.state_dict()).items()})
+    return sd
+
+
+def _assert_same_weights(a, b):
+    pa, pb = _params(a), _params(b)
+    assert pa.keys() == pb.keys()
+    differing = [k for k in pa if not torch.equal(pa[k], pb[k])]
+    assert not differing, f"weights differ: {differing[:5]}"
+
+
+@pytest.fixture(scope="module")
+def reference(data, tmp_path_factory):
+    """An uninterrupted 3-epoch run of the tiny conditional VAE-GAN (2 steps per epoch)."""
+    out = tmp_path_factory.mktemp("reference")
+    tr = Trainer(model.model_config("ci"), _tc(), data, FRAMES, out, val_idx=VAL, progress=False)
+    history = tr.fit()
+    return tr, history, out
+
+
+def _losses(history):
+    return [{k: v for k, v in r.items() if k != "seconds"} for r in history]
+
+
+# ---- 1. over-fitting -------------------------------------------------------------------
+
+def test_overfits_a_few_meshes(data, tmp_path):
+    idx = np.array([0, 21])
+    mc = model.model_config("ci", discriminator=False, variational=False)
+    tc = train.train_config("ci", epochs=300, batch_size=2, lr=1e-2, lr_decay=0.995, checkpoint_every=1000)
+    h = Trainer(mc, tc, data, idx, tmp_path, progress=False).fit()
+    first, last = h[0], h[-1]
+    assert last["recon"] * 10 <= first["recon"], (first["recon"], last["recon"])
+    assert last["total"] * 10 <= first["total"], (first["total"], last["total"])
+    # and far better than predicting no displacement at all
+    mask = model.clothed_region_mask(datasets.load_body_cached("openbody-2k"))
+    zero_l1 = float(np.abs(data.disp[idx][:, mask]).mean())
+    assert last["recon"] < 0.3 * zero_l1, (last["recon"], zero_l1)
+
+
+# ---- 2. kill and resume ----------------------------------------------------------------
+
+def test_interrupted_and_resumed_run_matches_uninterrupted(data, tmp_path, reference):
+    ref, ref_history, _ = reference
+
+    def kill_after_epoch_1(trainer, row):
+        if row["epoch"] == 1:
+            raise KeyboardInterrupt
+
+    tr = Trainer(model.model_config("ci"), _tc(), data, FRAMES, tmp_path, val_idx=VAL, progress=False,
+                 callbacks=[kill_after_epoch_1])
+    with pytest.raises(KeyboardInterrupt):
+        tr.fit()
+    assert train.load_checkpoint(tmp_path / "checkpoint.pt")[1]["epoch"] == 1
+    # whatever ran in between must not matter: the RNG state comes from the checkpoint
+    torch.manual_seed(12345)
+    torch.randn(100)
+    resumed = Trainer(model.model_config("ci"), _tc(), data, FRAMES, tmp_path, val_idx=VAL, progress=False)
+    history = resumed.fit(resume=True)
+    _assert_same_weights(resumed, ref)
+    assert _losses(history) == _losses(ref_history)
+    assert resumed.step == ref.step == 6
+
+
+def test_resume_mid_epoch_after_max_steps(data, tmp_path, reference):
+    ref, ref_history, _ = reference
+    # 3 steps: stops in the middle of epoch 2
+    part = Trainer(model.model_config("ci"), _tc(max_steps=3), data, FRAMES, tmp_path, val_idx=VAL, progress=False)
+    h = part.fit()
+    assert part.step == 3 and h[-1]["complete"] == 0 and h[-1]["epoch"] == 2
+    # resuming with the same max_steps has nothing left to do
+    same = Trainer(model.model_config("ci"), _tc(max_steps=3), data, FRAMES, tmp_path, val_idx=VAL, progress=False)
+    assert _losses(same.fit(resume=True)) == _losses(h) and same.step == 3
+    rest = Trainer(model.model_config("ci"), _tc(), data, FRAMES, tmp_path, val_idx=VAL, progress=False)
+    history = rest.fit(resume=True)
+    _assert_same_weights(rest, ref)
+    assert _losses(history) == _losses(ref_history)
+
+
+def test_fresh_runs_with_the_same_seed_agree_and_other_seeds_differ(data, tmp_path, reference):
+    ref, _, _ = reference
+    mc = model.model_config("ci")
+    again = Trainer(mc, _tc(), data, FRAMES, tmp_path / "a", val_idx=VAL, progress=False)
+    again.fit()
+    _assert_same_weights(again, ref)
+    again.fit()   # a second fresh fit starts again from the initial weights, not from the trained ones
+    _assert_same_weights(again, ref)
+    other = Trainer(mc, _tc(seed=2, epochs=1), data, FRAMES, tmp_path / "b", progress=False)
+    other.fit()
+    assert not torch.equal(other.model.out.weight, ref.model.out.weight)
+
+
+# ---- 3. checkpoints that must be refused ---------------------------------------------
+
+def test_load_checkpoint_roundtrip(reference, data):
+    ref, history, out = reference
+    cape, info = train.load_checkpoint(out / "checkpoint.pt", body=datasets.load_body_cached("openbody-2k"),
+                                       model_config=model.model_config("ci"), data=data)
+    assert not cape.training
+    assert info["epoch"] == 3 and info["step"] == 6 and info["same_dataset"] is True
+    assert info["train_config"] == _tc() and info["model_config"] == model.model_config("ci")
+    assert info["dataset_sha256"] == data.meta["sha256"] and info["body_name"] == "openbody-2k"
+    mine, theirs = _dense(cape.state_dict()), _dense(ref.model.state_dict())
+    assert mine.keys() == theirs.keys() and all(torch.equal(mine[k], theirs[k]) for k in mine)
+
+
+def test_exported_generator_loads_but_does_not_resume(reference, data, tmp_path):
+    ref, _, out = reference
+    path = train.export_generator(out / "checkpoint.pt", tmp_path / "checkpoint.pt")
+    assert path.stat().st_size < (out / "checkpoint.pt").stat().st_size
+    cape, info = train.load_checkpoint(path, model_config=model.model_config("ci"))
+    assert info["step"] == 6 and not info["has_discriminator"]
+    assert torch.equal(cape.out.weight, ref.model.out.weight)
+    with pytest.raises(CheckpointError, match="exported generator"):
+        Trainer(model.model_config("ci"), _tc(), data, FRAMES, tmp_path, progress=False).fit(resume=True)
+
+
+def test_corrupt_and_foreign_files_are_refused(reference, tmp_path):
+    _, _, out = reference
+    raw = (out / "checkpoint.pt").read_bytes()
+    bad = tmp_path / "truncated.pt"
+    bad.write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(CheckpointError, match="not a readable cape_lite checkpoint"):
+        train.load_checkpoint(bad)
+    bad.write_bytes(np.random.default_rng(0).bytes(4096))
+    with pytest.raises(CheckpointError, match="not a readable cape_lite checkpoint"):
+        train.load_checkpoint(bad)
+    torch.save({"weights": torch.zeros(3)}, bad)
+    with pytest.raises(CheckpointError, match="not a cape_lite checkpoint"):
+        train.load_checkpoint(bad)
+    torch.save({"x": fractions.Fraction(1, 3)}, bad)   # an object weights_only must not unpickle
+    with pytest.raises(CheckpointError, match="not a readable"):
+        train.load_checkpoint(bad)
+
+
+def test_checkpoint_of_another_config_or_body_is_refused(reference, tmp_path):
+    _, _, out = reference
+    path = out / "checkpoint.pt"
+    with pytest.raises(CheckpointError, match=r"another network.*nz: 18 \(checkpoint\) vs 7"):
+        train.load_checkpoint(path, model_config=model.model_config("ci", nz=7))
+    with pytest.raises(CheckpointError, match=r"trained on body 'openbody-2k' \(1998 vertices\), not on 'openbody-7k'"):
+        train.load_checkpoint(path, body=datasets.load_body_cached("openbody-7k"))
+    # same vertex count, another body version: the content hash tells
+    ck = torch.load(path, weights_only=True)
+    ck["body"]["content_hash"] = "0" * 64
+    other = tmp_path / "other_body.pt"
+    torch.save(ck, other)
+    with pytest.raises(CheckpointError, match="another body or version"):
+        train.load_checkpoint(other)
+
+
+def test_resume_refuses_other_configs(data, reference, tmp_path):
+    _, _, out = reference
+    target = tmp_path / "run"
+    target.mkdir()
+    (target / "checkpoint.pt").write_bytes((out / "checkpoint.pt").read_bytes())
+    with pytest.raises(CheckpointError, match=r"train config differs.*lr: 0.003 \(checkpoint\) vs 0.01"):
+        Trainer(model.model_config("ci"), _tc(lr=1e-2), data, FRAMES, target, progress=False).fit(resume=True)
+    with pytest.raises(CheckpointError, match=r"model config differs.*nz"):
+        Trainer(model.model_config("ci", nz=7), _tc(), data, FRAMES, target, progress=False).fit(resume=True)
+    with pytest.raises(CheckpointError, match="other frames"):
+        Trainer(model.model_config("ci"), _tc(), data, FRAMES[:-1], target, progress=False).fit(resume=True)
+    # epochs may grow: a longer run continues from the checkpoint
+    longer = Trainer(model.model_config("ci"), _tc(epochs=4), data, FRAMES, target, progress=False)
+    h = longer.fit(resume=True)
+    assert len(h) == 4 and longer.step == 8
+
+
+def test_data_of_another_body_is_refused(data, tmp_path):
+    sub = data.select(FRAMES)
+    wrong = dataclasses.replace(sub, disp=np.ascontiguousarray(sub.disp[:, :1000]))
+    with pytest.raises(ValueError, match="1000 vertices per frame but the model config's body 'openbody-2k' has 1998"):
+        Trainer(model.model_config("ci"), _tc(), wrong, np.arange(len(FRAMES)), tmp_path, progress=False)
+    renamed = dataclasses.replace(sub, meta={**sub.meta, "body": {**sub.meta["body"], "name": "smpl"}})
+    with pytest.raises(ValueError, match="made for body 'smpl'"):
+        Trainer(model.model_config("ci"), _tc(), renamed, np.arange(len(FRAMES)), tmp_path, progress=False)
+
+
+# ---- 4. the NaN guard ------------------------------------------------------------------
+
+def _digest(path):
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+@pytest.mark.parametrize("discriminator, term", [(True, "disc"), (False, "recon")])
+def test_nan_guard(data, tmp_path, discriminator, term):
+    sub = data.select(FRAMES)   # a copy: the fixture stays clean
+    seen = {}
+
+    def poison(trainer, row):   # a NaN turns up in the data after epoch 1's checkpoint
+        seen["digest"] = _digest(tmp_path / "checkpoint.pt")
+        trainer.data.disp[:, 100, 1] = np.nan
+
+    tr = Trainer(model.model_config("ci", discriminator=discriminator), _tc(), sub, np.arange(len(FRAMES)),
+                 tmp_path, progress=False, callbacks=[poison])
+    with pytest.raises(TrainingDiverged, match=rf"epoch 2, step 3: the loss term '{term}' is nan"):
+        tr.fit()
+    assert _digest(tmp_path / "checkpoint.pt") == seen["digest"]
+    cape, info = train.load_checkpoint(tmp_path / "checkpoint.pt")
+    assert info["epoch"] == 1 and info["step"] == 2
+    assert all(torch.isfinite(p).all() for p in cape.parameters())
+
+
+def test_huge_learning_rate_diverges(data, tmp_path):
+    tc = _tc(optimizer="sgd", lr=1e6, momentum=0.0, epochs=5)
+    with pytest.raises(TrainingDiverged, match=r"training diverged at epoch \d+, step \d+: the loss term"):
+        Trainer(model.model_config("ci", discriminator=False), tc, data, FRAMES, tmp_path, progress=False).fit()
+
+
+# ---- 5. the log -------------------------------------------------------------------------
+
+def test_csv_log_has_a_row_per_epoch(reference):
+    _, history, out = reference
+    with open(out / "log.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["epoch"]) for r in rows] == [1, 2, 3]
+    assert [int(r["step"]) for r in rows] == [2, 4, 6]
+    for col in ("recon", "edge", "kl", "gan", "disc", "total", "val_recon_mm", "lr", "disc_lr", "seconds"):
+        vals = [float(r[col]) for r in rows]
+        assert all(math.isfinite(v) for v in vals), col
+        assert vals == pytest.approx([h[col] for h in history], rel=1e-12), col
+    lrs = [float(r["lr"]) for r in rows]
+    assert lrs == pytest.approx([3e-3 * 0.99 ** e for e in range(3)])
+    assert not list(out.glob(".*.tmp")), "temporary files left behind"
+
+
+def test_train_config_roundtrip_and_profiles():
+    tc = train.train_config("paper")
+    assert (tc.optimizer, tc.lr, tc.weight_decay, tc.batch_size, tc.epochs) == ("sgd", 8e-3, 2e-3, 16, 60)
+    assert train.TrainConfig.from_dict(tc.to_dict()) == tc
+    assert train.train_config("course").optimizer == "adam"
+    assert train.train_config("ci", epochs=5).epochs == 5
+    with pytest.raises(ValueError, match="optimizer must be 'adam' or 'sgd'"):
+        train.train_config("ci", optimizer="rmsprop")
+    with pytest.raises(ValueError, match="unknown train-config fields"):
+        train.TrainConfig.from_dict({"epochs": 1, "learning_rate": 1})
