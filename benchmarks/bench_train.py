@@ -5,6 +5,7 @@ convolution replaced by PyG's ``ChebConv`` (same weights), measured in the same 
     python benchmarks/bench_train.py             # course and paper, 5 timed steps each
     python benchmarks/bench_train.py --quick     # course only, 3 steps
     python benchmarks/bench_train.py --configs course --steps 10
+    python benchmarks/bench_train.py --quick --time-to-quality   # + retrain the course model, timed
 
 One step is what ``cape_lite.train.Trainer`` does per batch: a discriminator update on real and
 (detached) generated meshes, then a generator update with the full loss (L1 + edge + KL + GAN).
@@ -117,9 +118,39 @@ def shipped_training_time():
     if not hist:
         return None
     last = hist[-1]
-    return (f"shipped checkpoint ({info['model_config'].get('name', 'cape')}, {PRETRAINED_PATH.name}): trained "
-            f"{last.get('epoch')} epochs, {last.get('step')} steps in {sum(r.get('seconds', 0) for r in hist) / 60:.1f} min "
-            f"(target ≤ 15 min)")
+    secs = [r.get("seconds", 0) for r in hist]
+    return (f"shipped checkpoint ({PRETRAINED_PATH.name}, {info['model_config'].name} network): trained {last.get('epoch')} "
+            f"epochs, {last.get('step')} steps in {sum(secs) / 60:.1f} min as logged (epochs took {min(secs):.0f}–"
+            f"{max(secs):.0f} s: the slow ones shared the CPU; fastest epoch × epochs = {len(secs) * min(secs) / 60:.1f} min); "
+            f"held-out sequences {last.get('val_recon_mm', float('nan')):.2f} mm (target: that quality in ≤ 15 min)")
+
+
+def time_to_quality():
+    """Train the course network on the course SynthCAPE from scratch (as the shipped model was) and
+    report the wall time until its held-out error first reaches the shipped checkpoint's."""
+    import tempfile
+    from cape_lite.datasets import SynthSpec, make_synthcape, split
+    from cape_lite.model import model_config
+    from cape_lite.sample import load_pretrained
+    from cape_lite.train import Trainer, train_config
+    _, info = load_pretrained()
+    target = info["history"][-1]["val_recon_mm"]
+    _, data = make_synthcape(SynthSpec.from_profile("course"), progress=False)
+    parts = split(data)
+    t0, reached = time.perf_counter(), {}
+
+    def stop_at_target(trainer, row):
+        if row["val_recon_mm"] <= target + 1e-6 and not reached:
+            reached.update(minutes=(time.perf_counter() - t0) / 60, epoch=row["epoch"])
+    with tempfile.TemporaryDirectory() as d:
+        Trainer(model_config("course"), train_config("course"), data, parts["train"], d, val_idx=parts["test"],
+                progress=False, callbacks=[stop_at_target]).fit()
+    total = (time.perf_counter() - t0) / 60
+    if reached:
+        print(f"time to the shipped quality ({target:.2f} mm held-out): {reached['minutes']:.1f} min (epoch "
+              f"{reached['epoch']}); whole schedule {total:.1f} min (target ≤ 15 min)")
+    else:
+        print(f"the shipped quality ({target:.2f} mm) was not reached in {total:.1f} min")
 
 
 def main():
@@ -127,6 +158,8 @@ def main():
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--configs", default=None, help="comma-separated: course,paper")
     ap.add_argument("--steps", type=int, default=None)
+    ap.add_argument("--time-to-quality", action="store_true",
+                    help="also retrain the course model from scratch and time it to the shipped checkpoint's quality (~13 min)")
     ap.add_argument("--worker", nargs=2, metavar=("CONFIG", "IMPL"), help=argparse.SUPPRESS)
     a = ap.parse_args()
     steps = a.steps or (3 if a.quick else 5)
@@ -170,6 +203,8 @@ def main():
     line = shipped_training_time()
     if line:
         print(line)
+    if a.time_to_quality:
+        time_to_quality()
 
 
 if __name__ == "__main__":

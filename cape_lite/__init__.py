@@ -7,11 +7,17 @@ The whole pipeline so far, in a few lines (``notebooks/00_welcome.ipynb``)::
     body = cape_lite.load_body("openbody-7k")          # the open SMPL-format body
     out = body(betas=torch.zeros(1, 10), pose=torch.zeros(1, 72))
     out.vertices.shape                                  # (1, N, 3), metres, y up
+
+and, once trained (``notebooks/05_training_and_evaluation.ipynb``), dressed::
+
+    body = cape_lite.load_body("openbody-2k")
+    d = cape_lite.dress(body, torch.zeros(10), torch.zeros(72), "shortlong", n=4)
 """
 from .body import BodyModel, BodyOutput, load_body, shipped_bodies, JOINT_NAMES, PARENTS, PART_NAMES, CLOTHING_JOINTS
 from .config import get_profile
+from .sample import dress, load_pretrained
 
 __version__ = "0.1.0"
 
-__all__ = ["BodyModel", "BodyOutput", "load_body", "shipped_bodies", "get_profile",
+__all__ = ["BodyModel", "BodyOutput", "load_body", "shipped_bodies", "get_profile", "load_pretrained", "dress",
            "JOINT_NAMES", "PARENTS", "PART_NAMES", "CLOTHING_JOINTS", "__version__"]

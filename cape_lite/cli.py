@@ -57,11 +57,11 @@ def _cmd_synth(a) -> int:
     return 0
 
 
-def _training_data(profile, data_path):
+def _training_data(profile, data_path, body_name=None):
     from .datasets import SynthSpec, load, load_body_cached, make_synthcape
     if data_path:
         from .config import get_profile
-        return load(data_path, load_body_cached(get_profile(profile).model_body))
+        return load(data_path, load_body_cached(body_name or get_profile(profile).model_body))
     return make_synthcape(SynthSpec.from_profile(profile))[1]
 
 
@@ -73,11 +73,13 @@ def _cmd_train(a) -> int:
     from .train import CheckpointError, Trainer, TrainingDiverged, train_config
     prof = get_profile(a.profile)
     overrides = {k: v for k, v in (("epochs", a.epochs), ("seed", a.seed)) if v is not None}
-    mc = model_config(prof.name, nz=a.nz, body=prof.model_body)
+    mc = model_config(prof.name, nz=a.nz, body=a.body or prof.model_body)
     tc = train_config(prof.name, **overrides)
     out = Path(a.out) if a.out else cache_dir() / "runs" / f"cape-{prof.name}-nz{a.nz}"
     try:
-        data = _training_data(prof.name, a.data)
+        if a.body and not a.data:
+            raise FileNotFoundError("--body needs --data: a dataset packed on that body (datasets.pack_cape_raw)")
+        data = _training_data(prof.name, a.data, a.body)
         parts = split(data, seed=tc.seed)
         trainer = Trainer(mc, tc, data, parts["train"], out, val_idx=parts["test"])
         history = trainer.fit(resume=a.resume)
@@ -149,6 +151,8 @@ def main(argv=None) -> int:
     t.add_argument("--epochs", type=int, default=None, help="override the profile's epoch count")
     t.add_argument("--seed", type=int, default=None, help="override the profile's seed")
     t.add_argument("--data", default=None, help="a packed dataset .npz (default: the profile's SynthCAPE, generated if needed)")
+    t.add_argument("--body", default=None, help="the body the data is on and the network is built on: a shipped "
+                   "name or an SMPL .pkl/.npz path, e.g. for real CAPE data (default: the profile's)")
     t.add_argument("--out", default=None, help="run folder (default: ~/.cache/cape_lite/runs/cape-<profile>-nz<nz>)")
     t.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoint")
     t.add_argument("--export", default=None, help="also write the generator alone (no optimiser state) to this .pt")

@@ -257,7 +257,7 @@ def _fit_pca(folder: Path, nz, data, train_idx, retrain):
     return pca
 
 
-def _train_model(folder: Path, cfg, train_overrides, profile, data, train_idx, retrain, device, progress):
+def _train_model(folder: Path, cfg, train_overrides, profile, data, train_idx, retrain, device, progress, val_idx=None):
     """A finished run with the same key and target (epochs, max_steps) is loaded; one with the
     same key but unfinished or shorter is resumed; anything else is trained afresh."""
     from .train import Trainer, load_checkpoint, train_config
@@ -275,14 +275,14 @@ def _train_model(folder: Path, cfg, train_overrides, profile, data, train_idx, r
             warnings.warn(f"{ckpt}: could not reuse the checkpoint ({e}); training again")
             same = False
     _write_run(folder, key, False, target)
-    trainer = Trainer(cfg, tcfg, data, train_idx, folder, device=device, progress=progress)
+    trainer = Trainer(cfg, tcfg, data, train_idx, folder, val_idx=val_idx, device=device, progress=progress)
     try:
         trainer.fit(resume=same)
     except ValueError as e:  # train.CheckpointError: an unusable checkpoint to resume from
         if not same or type(e).__name__ != "CheckpointError":
             raise
         warnings.warn(f"{ckpt}: could not resume ({e}); training afresh")
-        trainer = Trainer(cfg, tcfg, data, train_idx, folder, device=device, progress=progress)
+        trainer = Trainer(cfg, tcfg, data, train_idx, folder, val_idx=val_idx, device=device, progress=progress)
         trainer.fit(resume=False)
     _write_run(folder, key, True, target)
     return trainer.model.eval()
@@ -341,7 +341,8 @@ def run_table2(profile=None, out_dir=None, nz: int = 18, data=None, retrain: boo
         if cfg is None:
             rec = pca_reconstructor(_fit_pca(folder, nz, data, train_idx, retrain))
         else:
-            rec = model_reconstructor(_train_model(folder, cfg, over, pname, data, train_idx, retrain, device, progress))
+            rec = model_reconstructor(_train_model(folder, cfg, over, pname, data, train_idx, retrain, device, progress,
+                                                      val_idx=splits["test"]))
         rows += evaluate_models({name: rec}, data, splits, mask, batch_size=batch_size)
         save_table2(rows, out_dir / "table2.csv")  # the rows so far: an interrupted run keeps them
     atomic_write_bytes(out_dir / "table2.md", table2_markdown(rows).encode())

@@ -223,6 +223,31 @@ class CAPE(nn.Module):
             self.out.weight.mul_(OUTPUT_INIT_SCALE)
         self.out_bias = nn.Parameter(torch.zeros(self.num_vertices, 3))  # a per-vertex output bias
         self.register_buffer("_sizes", torch.tensor(sampling.sizes), persistent=False)
+        # the networks see standardised displacements (as CoMA's data loader): raw D is a few mm,
+        # so an encoder fed metres gives μ ~ 1e-3 next to ε ~ 1 and the decoder learns only the mean
+        self.register_buffer("disp_mean", torch.zeros(self.num_vertices, 3))
+        self.register_buffer("disp_scale", torch.ones(()))
+
+    def normalize(self, disp):
+        """(disp − per-vertex mean) / scale: the units the networks and the training losses use."""
+        return (disp - self.disp_mean) / self.disp_scale
+
+    @torch.no_grad()
+    def set_normalization(self, disp) -> None:
+        """Standardise with the training displacements (M, N, 3): the per-vertex mean and one
+        global scale (the std of D − mean over every vertex and coordinate; per-vertex stds would
+        blow up on bare skin, where D is 0). Stored as buffers, so checkpoints carry them."""
+        d = np.asarray(disp.detach().cpu() if isinstance(disp, torch.Tensor) else disp)
+        if d.ndim != 3 or d.shape[1:] != (self.num_vertices, 3) or len(d) == 0:
+            raise ValueError(f"set_normalization needs training displacements (M, {self.num_vertices}, 3), got {d.shape}")
+        mean = np.zeros((self.num_vertices, 3))
+        for i in range(0, len(d), 512):  # float64 sums in chunks: M·N·3 can be large
+            mean += d[i:i + 512].astype(np.float64).sum(0)
+        mean /= len(d)
+        sq = sum(float(((d[i:i + 512].astype(np.float64) - mean) ** 2).sum()) for i in range(0, len(d), 512))
+        scale = max(np.sqrt(sq / d[..., 0].size / 3), 1e-6)
+        self.disp_mean.copy_(torch.as_tensor(mean))
+        self.disp_scale.fill_(scale)
 
     def condition(self, rot, clo):
         """(B, nz_cond + nz_cond2) condition features, or None for an unconditional model."""
@@ -231,7 +256,7 @@ class CAPE(nn.Module):
     def encode(self, disp):
         """disp (B, N, 3) → (μ, log σ²), each (B, nz) (log σ² None when not variational)."""
         _check_inputs(disp, None, None, self.num_vertices, False)
-        x = disp
+        x = self.normalize(disp)
         for i, block in enumerate(self.enc):
             x = block(x)
             if str(i) in self.enc_pool:
@@ -257,7 +282,7 @@ class CAPE(nn.Module):
             if str(i) in self.dec_unpool:
                 x = self.dec_unpool[str(i)](x)
             x = block(torch.cat([x, _tile(h, x.shape[1])], -1) if h is not None else x)
-        return self.out(x) + self.out_bias
+        return (self.out(x) + self.out_bias) * self.disp_scale + self.disp_mean
 
     def forward(self, disp, rot=None, clo=None, sample: bool | None = None):
         """Auto-encode: returns (reconstruction (B, N, 3), μ, log σ²). z is drawn by the

@@ -25,6 +25,7 @@ import csv
 import hashlib
 import io
 import math
+import warnings
 import random
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -127,7 +128,7 @@ TRAIN_CONFIGS = {
     "paper": TrainConfig(epochs=60, batch_size=16, optimizer="sgd", lr=8e-3, momentum=0.9, lr_decay=0.99,
                          weight_decay=2e-3, disc_lr=8e-4),
     # Adam converges in far fewer epochs than the release's SGD: minutes on a laptop CPU
-    "course": TrainConfig(epochs=30, batch_size=16, optimizer="adam", lr=1e-3, lr_decay=0.97, disc_lr=1e-4),
+    "course": TrainConfig(epochs=10, batch_size=16, optimizer="adam", lr=1e-3, lr_decay=0.9, disc_lr=1e-4),
     # seconds
     "ci": TrainConfig(epochs=2, batch_size=8, optimizer="adam", lr=1e-3, disc_lr=1e-4),
 }
@@ -228,7 +229,9 @@ def _read_checkpoint(path) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
     try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # the sampling matrices are sparse CSR buffers: torch calls them beta
+            warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
+            ck = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # truncated zip, not a torch file, or pickled objects weights_only refuses
         raise CheckpointError(f"{path} is not a readable cape_lite checkpoint (truncated, corrupt or not a "
                               f"torch.save file): {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}") from e
@@ -321,7 +324,9 @@ class Trainer:
 
         # the networks' initial weights depend on the seed only
         _seed_all(train_config.seed)
-        self.model = CAPE(model_config).to(self.device)
+        self.model = CAPE(model_config)
+        self.model.set_normalization(data.disp[self.train_idx])  # the training frames' statistics only
+        self.model = self.model.to(self.device)
         self.discriminator = PatchDiscriminator(model_config).to(self.device) if model_config.discriminator else None
 
         tc = train_config
@@ -408,7 +413,7 @@ class Trainer:
         if D is not None:
             D.train()
             D.requires_grad_(True)
-            d_loss = discriminator_gan_loss(D(disp, rot, clo), D(recon.detach(), rot, clo))
+            d_loss = discriminator_gan_loss(D(G.normalize(disp), rot, clo), D(G.normalize(recon.detach()), rot, clo))
             self._guard({"disc": d_loss.item()}, epoch)
             self.disc_optimizer.zero_grad(set_to_none=True)
             d_loss.backward()
@@ -416,11 +421,14 @@ class Trainer:
             out["disc"] = d_loss.item()
             # the generator's step needs gradients through D, not of D's own weights
             D.requires_grad_(False)
-            fake_logits = D(recon, rot, clo)
+            fake_logits = D(G.normalize(recon), rot, clo)
         else:
             fake_logits = None
-        terms = generator_loss(recon, disp, mu, logvar, self.edges, self.mask, fake_logits=fake_logits,
-                               weights=tc.loss_weights)
+        # the losses are taken on standardised displacements (units of the data's std, as the
+        # release's normalised data): in metres an L1 of ~3e-3 would leave γ_kl·KL dominant and
+        # collapse the posterior; the discriminator sees the same units
+        terms = generator_loss(G.normalize(recon), G.normalize(disp), mu, logvar, self.edges, self.mask,
+                               fake_logits=fake_logits, weights=tc.loss_weights)
         # one device sync for all terms
         values = dict(zip(terms, torch.stack([terms[k].detach() for k in terms]).tolist()))
         self._guard(values, epoch)
@@ -546,6 +554,7 @@ class Trainer:
         if tc.max_steps is not None:
             total = max(0, min(total, tc.max_steps - self.step))
         bar = tqdm(total=total, desc="training", unit="step", disable=not self.progress)
+        l1_mm = 1000.0 * float(self.model.disp_scale)  # the losses are in units of the data's std
         try:
             while self.epoch < tc.epochs:
                 if tc.max_steps is not None and self.step >= tc.max_steps:
@@ -572,7 +581,7 @@ class Trainer:
                         for k, v in values.items():
                             writer.add_scalar(f"train_step/{k}", v, self.step)
                     bar.update(1)
-                    bar.set_postfix(epoch=epoch + 1, total=f"{values['total']:.4g}", recon_mm=f"{values['recon'] * 1e3:.2f}")
+                    bar.set_postfix(epoch=epoch + 1, total=f"{values['total']:.4g}", l1_mm=f"{values['recon'] * l1_mm:.2f}")
                 sums["seconds"] = sums["seconds"] + time.perf_counter() - t0
                 row = {"epoch": epoch + 1, "step": self.step, "complete": int(not stopped)}
                 row.update({k: v / max(sums["n"], 1) for k, v in sums["terms"].items()})

@@ -62,15 +62,17 @@ def _losses(history):
 def test_overfits_a_few_meshes(data, tmp_path):
     idx = np.array([0, 21])
     mc = model.model_config("ci", discriminator=False, variational=False)
-    tc = train.train_config("ci", epochs=300, batch_size=2, lr=1e-2, lr_decay=0.995, checkpoint_every=1000)
-    h = Trainer(mc, tc, data, idx, tmp_path, progress=False).fit()
+    tc = train.train_config("ci", epochs=800, batch_size=2, lr=1e-2, lr_decay=0.997, checkpoint_every=1000)
+    tr = Trainer(mc, tc, data, idx, tmp_path, progress=False)
+    h = tr.fit()
     first, last = h[0], h[-1]
     assert last["recon"] * 10 <= first["recon"], (first["recon"], last["recon"])
     assert last["total"] * 10 <= first["total"], (first["total"], last["total"])
-    # and far better than predicting no displacement at all
+    # and far better than predicting no displacement at all (the loss is in units of the data's std)
     mask = model.clothed_region_mask(datasets.load_body_cached("openbody-2k"))
     zero_l1 = float(np.abs(data.disp[idx][:, mask]).mean())
-    assert last["recon"] < 0.3 * zero_l1, (last["recon"], zero_l1)
+    recon_m = last["recon"] * float(tr.model.disp_scale)
+    assert recon_m < 0.3 * zero_l1, (recon_m, zero_l1)
 
 
 # ---- 2. kill and resume ----------------------------------------------------------------
