@@ -65,58 +65,67 @@ def _training_data(profile, data_path, body_name=None):
     return make_synthcape(SynthSpec.from_profile(profile))[1]
 
 
+def _guarded(run) -> int:
+    """Run a command's work; bad data or checkpoints exit 2, a diverged training 3, with the message."""
+    from .datasets import DatasetError
+    from .train import CheckpointError, TrainingDiverged
+    try:
+        return run()
+    except (DatasetError, CheckpointError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except TrainingDiverged as e:
+        print(f"error: training diverged: {e}", file=sys.stderr)
+        return 3
+
+
 def _cmd_train(a) -> int:
     from pathlib import Path
     from .config import cache_dir, get_profile
-    from .datasets import DatasetError, split
+    from .datasets import split
     from .model import model_config
-    from .train import CheckpointError, Trainer, TrainingDiverged, train_config
+    from .train import Trainer, train_config
     prof = get_profile(a.profile)
     overrides = {k: v for k, v in (("epochs", a.epochs), ("seed", a.seed)) if v is not None}
     mc = model_config(prof.name, nz=a.nz, body=a.body or prof.model_body)
     tc = train_config(prof.name, **overrides)
     out = Path(a.out) if a.out else cache_dir() / "runs" / f"cape-{prof.name}-nz{a.nz}"
-    try:
-        if a.body and not a.data:
-            raise FileNotFoundError("--body needs --data: a dataset packed on that body (datasets.pack_cape_raw)")
+    if a.body and not a.data:
+        print("error: --body needs --data: a dataset packed on that body (datasets.pack_cape_raw)", file=sys.stderr)
+        return 2
+
+    def run():
         data = _training_data(prof.name, a.data, a.body)
         parts = split(data, seed=tc.seed)
         trainer = Trainer(mc, tc, data, parts["train"], out, val_idx=parts["test"])
-        history = trainer.fit(resume=a.resume)
-    except (DatasetError, CheckpointError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except TrainingDiverged as e:
-        print(f"error: training diverged: {e}", file=sys.stderr)
-        return 3
+        trainer.fit(resume=a.resume)
+        return _report_training(trainer, a.export)
+    return _guarded(run)
+
+
+def _report_training(trainer, export) -> int:
+    history = trainer.history
     last = history[-1] if history else {}
     print(f"trained {last.get('epoch')} epochs ({last.get('step')} steps) in {sum(r.get('seconds', 0) for r in history) / 60:.1f} min; "
           f"held-out sequences: {last.get('val_recon_mm', float('nan')):.2f} mm mean per-vertex error")
     print(f"checkpoint: {trainer.checkpoint_path}\nlog: {trainer.log_path}")
-    if a.export:
+    if export:
         from .train import export_generator
-        print(f"generator: {export_generator(trainer.checkpoint_path, a.export)}")
+        print(f"generator: {export_generator(trainer.checkpoint_path, export)}")
     return 0
 
 
 def _cmd_evaluate(a) -> int:
     from .config import get_profile
-    from .datasets import DatasetError
     from .evaluate import run_table2, table2_markdown
-    from .train import CheckpointError, TrainingDiverged
     prof = get_profile(a.profile)
-    try:
+    def run():
         data = _training_data(prof.name, a.data)
         rows = run_table2(prof.name, out_dir=a.out, nz=a.nz, data=data, retrain=a.retrain,
                           methods=a.methods.split(",") if a.methods else None)
-    except (DatasetError, CheckpointError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except TrainingDiverged as e:
-        print(f"error: training diverged: {e}", file=sys.stderr)
-        return 3
-    print(table2_markdown(rows))
-    return 0
+        print(table2_markdown(rows))
+        return 0
+    return _guarded(run)
 
 
 def main(argv=None) -> int:

@@ -538,6 +538,19 @@ def split(data: ClothingData, test_fraction: float = 0.2, heldout_motions=None, 
 # torch Dataset
 # --------------------------------------------------------------------------------------
 
+def frame_indices(data: ClothingData, indices=None, what: str = "indices") -> np.ndarray:
+    """Validated int64 frame indices into ``data``: a 1-D integer or boolean array (from
+    :func:`split`), or None for every frame. Raises DatasetError naming ``what``."""
+    idx = np.arange(len(data)) if indices is None else np.asarray(indices)
+    if idx.dtype == bool:
+        idx = np.where(idx)[0]
+    if idx.ndim != 1 or (idx.size and idx.dtype.kind not in "iu"):
+        raise DatasetError(f"{what} must be a 1-D integer array (from split()), got shape {idx.shape} dtype {idx.dtype}")
+    if idx.size and (idx.min() < 0 or idx.max() >= len(data)):
+        raise DatasetError(f"{what} out of range 0…{len(data) - 1}")
+    return idx.astype(np.int64)
+
+
 class ClothingDataset(torch.utils.data.Dataset):
     """The frames ``indices`` of a :class:`ClothingData` (all when None) as a torch Dataset.
 
@@ -548,14 +561,7 @@ class ClothingDataset(torch.utils.data.Dataset):
     def __init__(self, data: ClothingData, indices=None, dtype: torch.dtype = torch.float32):
         if not dtype.is_floating_point:
             raise DatasetError(f"dtype must be a floating-point torch dtype, got {dtype}")
-        idx = np.arange(len(data)) if indices is None else np.asarray(indices)
-        if idx.dtype == bool:
-            idx = np.where(idx)[0]
-        if idx.ndim != 1 or (idx.size and idx.dtype.kind not in "iu"):
-            raise DatasetError(f"indices must be a 1-D integer array (from split()), got shape {idx.shape} dtype {idx.dtype}")
-        if idx.size and (idx.min() < 0 or idx.max() >= len(data)):
-            raise DatasetError(f"indices out of range 0…{len(data) - 1}")
-        self.data, self.indices, self.dtype = data, idx.astype(np.int64), dtype
+        self.data, self.indices, self.dtype = data, frame_indices(data, indices), dtype
         self._outfit = data.outfit
 
     def __len__(self) -> int:

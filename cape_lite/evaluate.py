@@ -60,13 +60,8 @@ def per_vertex_errors(reconstruct, data, indices=None, mask=None, batch_size: in
     docstring); ``mask`` (N,) bool, None for every vertex."""
     N = data.num_vertices
     m = _mask_array(mask, N)
-    idx = np.arange(len(data)) if indices is None else np.asarray(indices)
-    if idx.dtype == bool:
-        idx = np.where(idx)[0]
-    if idx.ndim != 1 or (idx.size and idx.dtype.kind not in "iu"):
-        raise ValueError(f"indices must be a 1-D integer array (from datasets.split), got shape {idx.shape} dtype {idx.dtype}")
-    if idx.size and (idx.min() < 0 or idx.max() >= len(data)):
-        raise ValueError(f"indices out of range 0…{len(data) - 1}")
+    from .datasets import frame_indices
+    idx = frame_indices(data, indices)
     if batch_size < 1:
         raise ValueError(f"batch_size must be ≥ 1, got {batch_size}")
     out = np.empty((len(idx), int(m.sum())), dtype=np.float64)

@@ -356,15 +356,8 @@ class Trainer:
 
     # ---- set-up ----
     def _indices(self, idx, name) -> np.ndarray:
-        a = np.asarray(idx)
-        if a.dtype == bool:
-            a = np.where(a)[0]
-        if a.ndim != 1 or (a.size and a.dtype.kind not in "iu"):
-            raise ValueError(f"{name} must be a 1-D integer index array into the data (datasets.split), got "
-                             f"shape {a.shape} dtype {a.dtype}")
-        if a.size and (a.min() < 0 or a.max() >= len(self.data)):
-            raise ValueError(f"{name} out of range 0…{len(self.data) - 1}")
-        return a.astype(np.int64)
+        from .datasets import frame_indices
+        return frame_indices(self.data, idx, name)
 
     def _make_optimizer(self, params, lr):
         tc = self.train_config

@@ -1,0 +1,27 @@
+"""The train and evaluate commands: a tiny run on the shipped sample, resumable, and clear exits."""
+from cape_lite import cli, train
+from cape_lite.datasets import SAMPLE_PATH
+
+
+def test_train_command_runs_resumes_and_exports(tmp_path, capsys):
+    out = tmp_path / "run"
+    args = ["train", "--profile", "ci", "--data", str(SAMPLE_PATH), "--out", str(out), "--epochs", "1"]
+    assert cli.main(args) == 0
+    assert "held-out sequences" in capsys.readouterr().out
+    assert train.load_checkpoint(out / "checkpoint.pt")[1]["epoch"] == 1
+    gen = tmp_path / "gen.pt"
+    assert cli.main(args[:-1] + ["2", "--resume", "--export", str(gen)]) == 0
+    _, info = train.load_checkpoint(gen)
+    assert info["epoch"] == 2 and not info["has_discriminator"]
+
+
+def test_commands_exit_2_on_bad_input(tmp_path, capsys):
+    missing = tmp_path / "nope.npz"
+    assert cli.main(["train", "--profile", "ci", "--data", str(missing), "--out", str(tmp_path / "r")]) == 2
+    assert "nope.npz" in capsys.readouterr().err
+    assert cli.main(["train", "--profile", "ci", "--body", "openbody-7k", "--out", str(tmp_path / "r")]) == 2
+    assert "--body needs --data" in capsys.readouterr().err
+    # a dataset packed on another body than the network's
+    assert cli.main(["train", "--profile", "ci", "--data", str(SAMPLE_PATH), "--body", "openbody-7k",
+                     "--out", str(tmp_path / "r")]) == 2
+    assert "error:" in capsys.readouterr().err
