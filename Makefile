@@ -42,7 +42,7 @@ test: setup
 notebooks: setup
 	cd notebooks && for nb in [0-9][0-9]_*.ipynb; do \
 		echo "== $$nb"; CAPE_LITE_PROFILE=$(PROFILE) ../$(BIN)/jupyter nbconvert --to notebook --execute --inplace \
-		--ExecutePreprocessor.timeout=900 "$$nb" || exit 1; done
+		--ExecutePreprocessor.timeout=1800 "$$nb" || exit 1; done
 
 bench: setup
 	for b in benchmarks/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done

@@ -15,6 +15,7 @@ import torch
 
 from .body import BodyModel
 from .garments import OUTFITS
+from .model import clothed_region_mask
 from .poses import pose_condition
 
 __all__ = ["PRETRAINED_PATH", "load_pretrained", "dress", "Dressed", "clothing_one_hot"]
@@ -91,7 +92,8 @@ def dress(body: BodyModel, betas, pose, clothing_type, z=None, n: int = 1, model
     betas (10,) or (B, 10); pose (72,), (B, 72) or (B, 24, 3); clothing_type a name in
     ``OUTFITS`` (or one per pose). With ``z=None``, ``n`` codes z ~ N(0, I) are drawn for every
     pose (M = B·n, pose-major); a given z (nz,) or (M, nz) is paired with the poses (one pose
-    broadcasts to every z, one z to every pose). Returns a :class:`Dressed`.
+    broadcasts to every z, one z to every pose). Head, hands and feet get no displacement (they are
+    outside the clothed region the model was trained on). Returns a :class:`Dressed`.
     """
     if model is None:
         model = load_pretrained()[0]
@@ -137,6 +139,9 @@ def dress(body: BodyModel, betas, pose, clothing_type, z=None, n: int = 1, model
     with torch.no_grad():
         rot = pose_condition(pose.double()).to(p.dtype)
         disp = model.decode(z.to(p), rot.to(p.device), clo.to(p)).to(body.dtype).to(body.device)
+        # head, hands and feet are outside the losses, so the decoder's output there is unconstrained;
+        # no CAPE outfit covers them
+        disp = disp * torch.as_tensor(clothed_region_mask(body), device=disp.device)[:, None]
         out = body(betas.to(body.dtype), pose.to(body.dtype), displacements=disp)
         bare = body(betas.to(body.dtype), pose.to(body.dtype)).vertices
     names = [OUTFITS[int(i)] for i in clo.argmax(1)]

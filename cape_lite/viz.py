@@ -46,9 +46,11 @@ def part_colors(labels):
 TOP_RGB, BOTTOM_RGB = (76, 114, 176), (85, 168, 104)   # blue shirts, green trousers and shorts
 
 
-def clothing_rgb(part_labels, disp, threshold: float = 0.002) -> np.ndarray:
+def clothing_rgb(part_labels, disp, threshold: float = 0.0025) -> np.ndarray:
     """(N, 3) uint8 colours of a clothed body: vertices displaced by more than ``threshold`` (m)
-    are cloth (blue on the upper body, green below the waist), the rest skin. disp (N, 3)."""
+    are cloth (blue on the upper body, green below the waist), the rest skin. disp (N, 3). The
+    default sits under SynthCAPE's 3 mm collision margin (real cloth is never closer) and above
+    most of a trained decoder's residue on bare skin."""
     from .body import PART_NAMES
     upper = np.isin(np.asarray(part_labels), [PART_NAMES.index(p) for p in
                                               ("head", "neck", "torso", "upper_arm", "forearm", "hand")])

@@ -31,6 +31,9 @@ def test_dress_several_outfits_for_one_pose(setup):
     again = body(torch.zeros(3, 10), d.pose, displacements=d.disp).vertices
     torch.testing.assert_close(again, d.vertices)
     assert (d.vertices - d.body_vertices).norm(dim=-1).max() > 0
+    from cape_lite.model import clothed_region_mask
+    outside = torch.as_tensor(~clothed_region_mask(body))
+    assert d.disp[:, outside].abs().max() == 0            # no outfit covers head, hands or feet
 
 
 def test_one_z_across_poses_and_types(setup):
