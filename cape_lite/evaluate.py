@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ._io import atomic_write_bytes, content_hash
+from ._io import atomic_write_bytes
 
 __all__ = ["per_vertex_errors", "model_reconstructor", "pca_reconstructor", "summarize", "evaluate_models",
            "table2_markdown", "save_table2", "load_table2", "run_table2", "SPLITS", "SPLIT_TITLES"]
@@ -202,7 +202,6 @@ def load_table2(path_csv) -> list:
 _RUN_FILE = "table2_run.json"
 
 
-_RESUMABLE = ("epochs", "max_steps", "checkpoint_every")  # may change between a run and its resumption
 
 
 def _plain(x):
@@ -213,10 +212,10 @@ def _plain(x):
 
 def _run_key(cfg, train_cfg, data, train_idx) -> dict:
     """What a finished run must share with this one to be reused (or an unfinished one to be resumed)."""
-    tc = {k: v for k, v in _plain(train_cfg).items() if k not in _RESUMABLE}
+    from .train import RESUMABLE_FIELDS, dataset_hash, index_hash  # the checkpoint's own identity of a run
+    tc = {k: v for k, v in _plain(train_cfg).items() if k not in RESUMABLE_FIELDS}
     return {"model_config": None if cfg is None else _plain(cfg), "train_config": tc,
-            "data": str(data.meta.get("sha256") or content_hash({"disp": data.disp})),
-            "train_idx": content_hash({"idx": np.asarray(train_idx, dtype=np.int64)})}
+            "data": dataset_hash(data), "train_idx": index_hash(np.asarray(train_idx, dtype=np.int64))}
 
 
 def _target(train_cfg) -> dict:

@@ -48,7 +48,7 @@ LOG_NAME = "log.csv"
 
 # fields that may change between a run and its resumption: they change how long it trains or how
 # often it saves, not what any step computes
-_RESUMABLE_FIELDS = ("epochs", "max_steps", "checkpoint_every")
+RESUMABLE_FIELDS = ("epochs", "max_steps", "checkpoint_every")
 
 
 class TrainingDiverged(RuntimeError):
@@ -146,7 +146,7 @@ def train_config(profile=None, **overrides) -> TrainConfig:
 # helpers
 # --------------------------------------------------------------------------------------
 
-def _dataset_hash(data) -> str:
+def dataset_hash(data) -> str:
     """The dataset's recorded sha256 (``meta['sha256']``); for an in-memory dataset without one,
     a hash of the arrays the training reads."""
     h = (data.meta or {}).get("sha256")
@@ -156,7 +156,7 @@ def _dataset_hash(data) -> str:
     return content_hash({"disp": data.disp, "rot": data.rot, "clo_label": data.clo_label})
 
 
-def _index_hash(idx: np.ndarray) -> str:
+def index_hash(idx: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(idx, dtype=np.int64).tobytes()).hexdigest()
 
 
@@ -476,7 +476,7 @@ class Trainer:
         return {"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION,
                 "cape_lite_version": cape_lite.__version__,
                 "model_config": self.model_config.to_dict(), "train_config": self.train_config.to_dict(),
-                "dataset_sha256": _dataset_hash(self.data), "train_idx_sha256": _index_hash(self.train_idx),
+                "dataset_sha256": dataset_hash(self.data), "train_idx_sha256": index_hash(self.train_idx),
                 "body": _body_record(self.body),
                 "epoch": self.epoch, "batch": self._batch, "step": self.step,
                 "history": [dict(r) for r in self.history], "partial": self._partial,
@@ -495,15 +495,15 @@ class Trainer:
         diffs = _diff_dicts(ck["model_config"], self.model_config.to_dict())
         if diffs:
             raise CheckpointError(f"cannot resume from {path}: the model config differs: " + "; ".join(diffs))
-        keep = lambda d: {k: v for k, v in d.items() if k not in _RESUMABLE_FIELDS}  # noqa: E731
+        keep = lambda d: {k: v for k, v in d.items() if k not in RESUMABLE_FIELDS}  # noqa: E731
         diffs = _diff_dicts(keep(ck["train_config"]), keep(self.train_config.to_dict()))
         if diffs:
             raise CheckpointError(f"cannot resume from {path}: the train config differs (only "
-                                  f"{', '.join(_RESUMABLE_FIELDS)} may change): " + "; ".join(diffs))
-        if ck.get("dataset_sha256") != _dataset_hash(self.data):
+                                  f"{', '.join(RESUMABLE_FIELDS)} may change): " + "; ".join(diffs))
+        if ck.get("dataset_sha256") != dataset_hash(self.data):
             raise CheckpointError(f"cannot resume from {path}: it was trained on another dataset (sha256 "
-                                  f"{str(ck.get('dataset_sha256'))[:12]}… vs {_dataset_hash(self.data)[:12]}…)")
-        if ck.get("train_idx_sha256") != _index_hash(self.train_idx):
+                                  f"{str(ck.get('dataset_sha256'))[:12]}… vs {dataset_hash(self.data)[:12]}…)")
+        if ck.get("train_idx_sha256") != index_hash(self.train_idx):
             raise CheckpointError(f"cannot resume from {path}: it was trained on other frames (train_idx differs)")
         try:
             _check_body(ck, self.body, path)
@@ -664,7 +664,7 @@ def load_checkpoint(path, body=None, model_config: ModelConfig | None = None, da
         if drec.get("content_hash") not in (None, rec["content_hash"]):
             raise CheckpointError(f"the data was made for body {drec.get('name')!r} (hash {drec['content_hash'][:12]}…) "
                                   f"but {path} was trained on {rec['name']!r} (hash {rec['content_hash'][:12]}…)")
-        same = _dataset_hash(data) == ck.get("dataset_sha256")
+        same = dataset_hash(data) == ck.get("dataset_sha256")
     model = CAPE(mc)
     try:
         model.load_state_dict(ck["model"])
