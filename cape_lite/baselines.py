@@ -184,7 +184,8 @@ def coma_config(base: ModelConfig, down: int) -> ModelConfig:
     down = int(down)
     return replace(base, filters=COMA_FILTERS, pool_after=tuple(range(len(COMA_FILTERS))) if down > 1 else (),
                    ds_factor=float(down) if down > 1 else base.ds_factor, reduction=None, residual=False,
-                   conditional=False, variational=False, discriminator=False, name=f"coma-{down}")
+                   encoder_residual=False, condition_encoder=False, narrow_decoder=False, conditional=False,
+                   variational=False, discriminator=False, name=f"coma-{down}")
 
 
 # --------------------------------------------------------------------------------------
@@ -198,7 +199,7 @@ TABLE2_MODELS = {
     "CoMA-1": ("coma-1", {}, {}),
     "CoMA-4": ("coma-4", {}, {}),
     "CAPE w/o discriminator": ("cape", {"discriminator": False}, {}),
-    "CAPE w/o res-block": ("cape", {"residual": False}, {}),
+    "CAPE w/o res-block": ("cape", {"residual": False, "encoder_residual": False}, {}),
     "CAPE w/o edge loss": ("cape", {}, {"edge": 0.0}),
     "CAPE": ("cape", {}, {}),
 }
@@ -207,7 +208,7 @@ TABLE2_MODELS = {
 def slug(name: str) -> str:
     """A folder name for a Table 2 row: 'CAPE w/o edge loss' → 'cape-wo-edge-loss'."""
     s = name.lower().replace("w/o", "wo")
-    return "-".join("".join(ch if ch.isalnum() or ch == "-" else " " for ch in s).split())
+    return "-".join("".join(ch if (ch.isascii() and ch.isalnum()) or ch == "-" else " " for ch in s).split())
 
 
 def _base_loss_weights(profile, train_overrides):

@@ -44,6 +44,13 @@ def _cmd_demo(a) -> int:
 def _cmd_synth(a) -> int:
     from .datasets import DatasetError, SynthSpec, make_synthcape
     spec = SynthSpec.from_profile(a.profile, seed=a.seed)
+    import dataclasses
+    for name, v in (("sequences_per_outfit", a.sequences), ("frames", a.frames)):
+        if v is not None:
+            if v < 1:
+                print(f"error: --{'sequences' if name != 'frames' else 'frames'} must be ≥ 1, got {v}", file=sys.stderr)
+                return 2
+            spec = dataclasses.replace(spec, **{name: v})
     try:
         path, data = make_synthcape(spec, path=a.out, force=a.force, report=a.report)
     except DatasetError as e:
@@ -150,6 +157,8 @@ def main(argv=None) -> int:
     y = sub.add_parser("synth", formatter_class=fmt, help="generate (or reuse) a SynthCAPE dataset sized by the profile")
     y.add_argument("--profile", default=None, help="ci, course or paper (default: $CAPE_LITE_PROFILE or course)")
     y.add_argument("--seed", type=int, default=0, help="random seed")
+    y.add_argument("--sequences", type=int, default=None, help="sequences (garments) per outfit type (default: the profile's)")
+    y.add_argument("--frames", type=int, default=None, help="frames per sequence (default: the profile's)")
     y.add_argument("--out", default=None, help="output .npz (default: the cache, ~/.cache/cape_lite/synthcape/)")
     y.add_argument("--force", action="store_true", help="regenerate even if the cached file exists")
     y.add_argument("--report", action="store_true", help="also measure the drape's quality (hem rise, penetration, flips)")

@@ -31,8 +31,10 @@ class Profile:
 PROFILES = {
     "ci": Profile("ci", body="openbody-2k", render_size=(480, 360), n_check_samples=4, bench_repeats=3,
                   synth_sequences=2, synth_frames=6, synth_batch=8),
+    # many short sequences rather than few long ones: each sequence is one garment, and the
+    # networks learn garments (notebook 05: 128 × 10 beats 32 × 40 frames at the same cost)
     "course": Profile("course", body="openbody-7k", render_size=(900, 600), n_check_samples=16, bench_repeats=10,
-                      synth_sequences=32, synth_frames=40, synth_batch=32),
+                      synth_sequences=128, synth_frames=10, synth_batch=32),
     "paper": Profile("paper", body="openbody-7k", render_size=(1200, 800), n_check_samples=64, bench_repeats=20,
                      synth_sequences=150, synth_frames=50, synth_batch=32, model_body="openbody-7k"),
 }

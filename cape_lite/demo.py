@@ -15,6 +15,9 @@ SHAPES = {"average": [0.0], "tall": [2.0], "short-heavy": [-1.5, 0.0, 2.0], "sle
 POSES = ["a-pose", "walk", "squat", "boxer", "arms-up"]
 DRESS_POSES = ["a-pose", "walk", "arms-up"]
 DRESS_SAMPLES = 3
+#: z ~ N(0, T² I) for the demo's outfits: at T = 1 (the paper's prior) about 3 in 10 samples of the
+#: shipped model wear another clothing type's lengths, at 0.5 about 1 in 10 (notebook 05 measures it)
+DRESS_TEMPERATURE = 0.5
 
 
 def write_obj(path, vertices, faces) -> Path:
@@ -51,10 +54,10 @@ def run_demo(out="demo_out", body_name="openbody-7k", seed=0, dress: bool = True
     return written
 
 
-def run_dressing(out, seed=0, model=None) -> list[Path]:
+def run_dressing(out, seed=0, model=None, temperature: float = DRESS_TEMPERATURE) -> list[Path]:
     """Dress the model's body (the shipped generator's is ``openbody-2k``) with DRESS_SAMPLES
-    draws of z for every clothing type, in each of DRESS_POSES: one picture per clothing type
-    (rows of the same z across poses: the same outfit moving), one OBJ per mesh."""
+    draws of z ~ N(0, temperature² I) for every clothing type, in each of DRESS_POSES: one picture
+    per clothing type (rows of the same z across poses: the same outfit moving), one OBJ per mesh."""
     from .garments import OUTFITS
     from .sample import dress, load_pretrained
     from .viz import clothing_rgb, render_meshes
@@ -67,7 +70,7 @@ def run_dressing(out, seed=0, model=None) -> list[Path]:
     poses = torch.cat([named_pose(p) for p in DRESS_POSES])
     written = []
     for clothing in OUTFITS:
-        z = torch.randn(DRESS_SAMPLES, model.config.nz, generator=g)
+        z = temperature * torch.randn(DRESS_SAMPLES, model.config.nz, generator=g)
         meshes, rgb, titles = [], [], []
         for k in range(DRESS_SAMPLES):
             d = dress(body, torch.zeros(10), poses, clothing, z=z[k], model=model)
@@ -78,6 +81,6 @@ def run_dressing(out, seed=0, model=None) -> list[Path]:
                 titles.append(f"{clothing} · z{k} · {p}")
         png = out / f"{clothing}.png"
         render_meshes(meshes, faces, titles=titles, rgb=rgb, view="three-quarter",
-                      window_size=(220 * len(meshes), 420), path=png)
+                      window_size=(270 * len(meshes), 460), path=png)
         written.append(png)
     return written

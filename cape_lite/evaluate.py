@@ -27,6 +27,7 @@ import torch
 from ._io import atomic_write_bytes
 
 __all__ = ["per_vertex_errors", "model_reconstructor", "pca_reconstructor", "summarize", "evaluate_models",
+           "ClothingTypeJudge", "sample_type_accuracy",
            "table2_markdown", "save_table2", "load_table2", "run_table2", "SPLITS", "SPLIT_TITLES"]
 
 SPLITS = ("test", "unseen_pose")
@@ -138,6 +139,67 @@ def evaluate_models(models: dict, data, splits: dict, mask=None, split_names=SPL
             err = per_vertex_errors(rec, data, idx, mask, batch_size=batch_size, progress=progress) if idx.size else np.empty((0, 0))
             rows.append({"name": str(name), "split": s, **summarize(err), "n_frames": int(idx.size)})
     return rows
+
+
+class ClothingTypeJudge:
+    """Which clothing type does a displacement field look like? A logistic regression on the
+    ``nz`` PCA codes of real training displacements (scikit-learn), fitted once per dataset.
+    ``judge(disp)`` (M, N, 3) → (M,) int indices into ``OUTFITS``; ``judge.accuracy(data, idx)``
+    its accuracy on real frames (the reference for :func:`sample_type_accuracy`)."""
+
+    def __init__(self, data, train_idx, nz: int = 18, seed: int = 0):
+        from sklearn.linear_model import LogisticRegression
+        from .baselines import PCABaseline
+        from .datasets import frame_indices
+        idx = frame_indices(data, train_idx)
+        labels = np.asarray(data.outfit)[idx]
+        if len(set(labels.tolist())) < 2:
+            raise ValueError("the judge needs training frames of at least two clothing types")
+        self.pca = PCABaseline(nz, seed=seed).fit(data.disp[idx])
+        self.classifier = LogisticRegression(max_iter=5000).fit(self.pca.encode(data.disp[idx]), labels)
+
+    def __call__(self, disp) -> np.ndarray:
+        d = disp.detach().cpu().numpy() if isinstance(disp, torch.Tensor) else np.asarray(disp)
+        return self.classifier.predict(self.pca.encode(d)).astype(np.int64)
+
+    def accuracy(self, data, indices) -> float:
+        from .datasets import frame_indices
+        idx = frame_indices(data, indices)
+        return float((self(data.disp[idx]) == np.asarray(data.outfit)[idx]).mean())
+
+
+def sample_type_accuracy(model, data, judge: ClothingTypeJudge, pose_indices, n_per_type: int = 200,
+                         temperature: float = 1.0, seed: int = 0) -> dict:
+    """How often a prior sample honours its clothing type: for each type c, decode ``n_per_type``
+    codes z ~ N(0, temperature² I) under c and the poses of random frames of ``pose_indices``,
+    and let ``judge`` say which type each looks like. Returns {'per_type': {name: fraction},
+    'mean': float, 'confusion': (4, 4) int array, rows requested, columns judged}."""
+    from .datasets import frame_indices
+    from .garments import OUTFITS
+    if not model.config.conditional:
+        raise ValueError("sample_type_accuracy needs a conditional model (the clothing type is its condition)")
+    if n_per_type < 1 or not (temperature >= 0 and math.isfinite(temperature)):
+        raise ValueError(f"n_per_type must be ≥ 1 and temperature a finite number ≥ 0, got {n_per_type}, {temperature}")
+    idx = frame_indices(data, pose_indices)
+    rng = np.random.default_rng(seed)
+    g = torch.Generator().manual_seed(seed)
+    p = next(model.parameters())
+    rot = torch.from_numpy(np.ascontiguousarray(data.rot[rng.choice(idx, n_per_type)])).to(p)
+    conf = np.zeros((len(OUTFITS), len(OUTFITS)), dtype=np.int64)
+    was = model.training
+    model.eval()
+    try:
+        for c in range(len(OUTFITS)):
+            clo = torch.zeros(n_per_type, len(OUTFITS)).to(p)
+            clo[:, c] = 1
+            z = (float(temperature) * torch.randn(n_per_type, model.config.nz, generator=g)).to(p)
+            with torch.no_grad():
+                judged = judge(model.decode(z, rot, clo))
+            conf[c] = np.bincount(judged, minlength=len(OUTFITS))
+    finally:
+        model.train(was)
+    per_type = {OUTFITS[c]: float(conf[c, c] / n_per_type) for c in range(len(OUTFITS))}
+    return {"per_type": per_type, "mean": float(np.mean(list(per_type.values()))), "confusion": conf}
 
 
 def _ordered(rows):

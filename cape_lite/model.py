@@ -40,7 +40,16 @@ class ModelConfig:
     is refused). ``filters[i]`` are the output channels of encoder layer i; the mesh is
     down-sampled by ``ds_factor`` after each layer listed in ``pool_after`` (0-based), and the
     decoder mirrors it. ``reduction``: channels of the 1 × 1 layer before the encoder's linear
-    layers (None: none, as CoMA)."""
+    layers (the release's ``reduce_dim``; None: none, as CoMA); with ``narrow_decoder`` the
+    decoder's first linear layer makes that many channels too and a 1 × 1 layer widens them to
+    ``filters[-1]`` (as the release). ``residual``: the decoder's residual blocks (the paper's
+    ablation); ``encoder_residual``: residual blocks in the encoder too (the release's
+    ``use_res_block``, off there). ``condition_encoder``: the encoder sees the condition features
+    too, q(z | x, c) (the release's ``cond_encoder``, off there).
+
+    The ``paper`` configuration is the release's network; ``course`` departs from it where a
+    measurement on SynthCAPE said so (notebook 05): a residual encoder and a full-width decoder
+    input converge faster in a CPU budget."""
 
     body: str = "openbody-2k"
     nz: int = 18
@@ -51,7 +60,10 @@ class ModelConfig:
     ds_factor: float = 2.0
     K: int = 2
     reduction: int | None = 16
-    residual: bool = True          # ResBlocks (encoder 'full', decoder 'bottleneck'); False: plain graph convs
+    residual: bool = True          # decoder ResBlocks ('bottleneck'); False: plain graph convs
+    encoder_residual: bool = True  # encoder ResBlocks ('full'); False: plain graph convs (the release's default)
+    condition_encoder: bool = False  # q(z | x, c): condition features appended to the encoder's input
+    narrow_decoder: bool = False   # True: the decoder's linear layer makes `reduction` channels, then a 1 × 1 layer widens them (the release)
     conditional: bool = True       # False: an unconditional auto-encoder (CoMA)
     variational: bool = True       # False: z = μ (a plain auto-encoder, as CoMA)
     discriminator: bool = True     # trained with the patchwise discriminator (the GAN part)
@@ -77,7 +89,7 @@ class ModelConfig:
 
 MODEL_CONFIGS = {
     # the official release's network (8 conv layers, filters 64…512, ×2 down-sampling three times, K = 2)
-    "paper": ModelConfig(body="openbody-7k"),
+    "paper": ModelConfig(body="openbody-7k", encoder_residual=False, narrow_decoder=True),
     # a smaller network on the 2k body that trains in minutes on a CPU
     "course": ModelConfig(body="openbody-2k", filters=(16, 16, 32, 32, 64, 64, 96, 96), reduction=8,
                           disc_filters=(16, 32, 32)),
@@ -193,10 +205,13 @@ class CAPE(nn.Module):
         if any(not 0 <= i < n for i in c.pool_after):
             raise ValueError(f"pool_after {c.pool_after} must index the {n} layers")
         # encoder
-        level, cin = 0, 3
+        if c.condition_encoder and not c.conditional:
+            raise ValueError("condition_encoder=True needs a conditional model (conditional=True)")
+        level, cin = 0, 3 + (cond if c.condition_encoder else 0)
         self.enc, self.enc_pool = nn.ModuleList(), nn.ModuleDict()
         for i, f in enumerate(c.filters):
-            self.enc.append(ResBlock(cin, f, c.K, Ls[level], "full") if c.residual else _Plain(cin, f, c.K, Ls[level]))
+            self.enc.append(ResBlock(cin, f, c.K, Ls[level], "full") if c.encoder_residual
+                            else _Plain(cin, f, c.K, Ls[level]))
             cin = f
             if i in c.pool_after:
                 self.enc_pool[str(i)] = Pool(sampling.down[level])
@@ -206,8 +221,15 @@ class CAPE(nn.Module):
         flat = self.n_coarse * (c.reduction or cin)
         self.to_mu = nn.Linear(flat, c.nz)
         self.to_logvar = nn.Linear(flat, c.nz) if c.variational else None
-        # decoder: the mirror image; the condition features join z and every block's input
-        self.from_z = nn.Linear(c.nz + cond, self.n_coarse * c.filters[-1])
+        # decoder: the mirror image; the condition features join z and every block's input. With a
+        # reduction, the linear layer makes only `reduction` channels per coarse vertex and a 1 × 1
+        # layer widens them (as the release): the full-width layer would hold most of the network's
+        # weights (n_coarse · filters[-1] · (nz + cond)) and memorise the training garments
+        if c.reduction and c.narrow_decoder:
+            self.from_z = nn.Sequential(nn.Linear(c.nz + cond, self.n_coarse * c.reduction), nn.LeakyReLU(0.2))
+            self.expand = ChebConv(c.reduction, c.filters[-1], 1, Ls[level])
+        else:
+            self.from_z, self.expand = nn.Linear(c.nz + cond, self.n_coarse * c.filters[-1]), None
         self.dec, self.dec_unpool = nn.ModuleList(), nn.ModuleDict()
         cin = c.filters[-1]
         for i in reversed(range(n)):
@@ -253,10 +275,16 @@ class CAPE(nn.Module):
         """(B, nz_cond + nz_cond2) condition features, or None for an unconditional model."""
         return self.cond(rot, clo) if self.cond is not None else None
 
-    def encode(self, disp):
-        """disp (B, N, 3) → (μ, log σ²), each (B, nz) (log σ² None when not variational)."""
+    def encode(self, disp, rot=None, clo=None):
+        """disp (B, N, 3) → (μ, log σ²), each (B, nz) (log σ² None when not variational). The
+        conditions are needed only by an encoder with ``condition_encoder=True``."""
         _check_inputs(disp, None, None, self.num_vertices, False)
         x = self.normalize(disp)
+        if self.config.condition_encoder:
+            if rot is None or clo is None:
+                raise ValueError("this model's encoder is conditioned (condition_encoder=True): pass rot (B, 126) and clo (B, 4)")
+            _check_inputs(disp, rot, clo, self.num_vertices, True)
+            x = torch.cat([x, _tile(self.condition(rot, clo), x.shape[1])], -1)
         for i, block in enumerate(self.enc):
             x = block(x)
             if str(i) in self.enc_pool:
@@ -276,6 +304,8 @@ class CAPE(nn.Module):
         _check_inputs(None, rot, clo, self.num_vertices, c.conditional, batch=len(z))
         h = self.condition(rot, clo)
         x = self.from_z(torch.cat([z, h], -1) if h is not None else z).reshape(len(z), self.n_coarse, -1)
+        if self.expand is not None:
+            x = self.expand(x)
         n = len(c.filters)
         for k, block in enumerate(self.dec):
             i = n - 1 - k
@@ -288,7 +318,7 @@ class CAPE(nn.Module):
         """Auto-encode: returns (reconstruction (B, N, 3), μ, log σ²). z is drawn by the
         re-parameterisation z = μ + σ·ε in training mode (``sample=None``), z = μ in eval mode."""
         _check_inputs(disp, rot, clo, self.num_vertices, self.config.conditional)
-        mu, logvar = self.encode(disp)
+        mu, logvar = self.encode(disp, rot, clo)
         sample = self.training if sample is None else sample
         z = mu + torch.exp(0.5 * logvar) * torch.randn_like(mu) if (sample and logvar is not None) else mu
         return self.decode(z, rot, clo), mu, logvar

@@ -26,8 +26,9 @@ _PRETRAINED = {}
 
 def load_pretrained(path=None, map_location="cpu"):
     """The shipped CAPE generator (the ``course`` configuration trained on the ``course``
-    SynthCAPE, on ``openbody-2k``), in eval mode. Returns (model, info); ``info`` holds the
-    configs, the training history and the dataset hash. Cached per path."""
+    SynthCAPE, on ``openbody-2k``; the CAPE row of the shipped Table 2), in eval mode. Returns
+    (model, info); ``info`` holds the configs, the training history and the dataset hash. Cached
+    per path."""
     from .train import load_checkpoint
     path = Path(path) if path is not None else PRETRAINED_PATH
     if not path.exists():
@@ -86,15 +87,20 @@ def _as_rows(x, width, what, shapes):
 
 
 def dress(body: BodyModel, betas, pose, clothing_type, z=None, n: int = 1, model=None,
-          generator: torch.Generator | None = None) -> Dressed:
+          generator: torch.Generator | None = None, temperature: float = 1.0) -> Dressed:
     """Dress ``body`` with the generator (the shipped one when ``model`` is None).
 
     betas (10,) or (B, 10); pose (72,), (B, 72) or (B, 24, 3); clothing_type a name in
     ``OUTFITS`` (or one per pose). With ``z=None``, ``n`` codes z ~ N(0, I) are drawn for every
     pose (M = B·n, pose-major); a given z (nz,) or (M, nz) is paired with the poses (one pose
     broadcasts to every z, one z to every pose). Head, hands and feet get no displacement (they are
-    outside the clothed region the model was trained on). Returns a :class:`Dressed`.
+    outside the clothed region the model was trained on). ``temperature`` scales the drawn codes,
+    z ~ N(0, temperature² I): 1 is the paper's prior; below 1 the samples stay nearer the training
+    garments and honour the clothing type more often (notebook 05 measures how often). Returns a
+    :class:`Dressed`.
     """
+    if not (isinstance(temperature, (int, float)) and temperature >= 0 and np.isfinite(temperature)):
+        raise ValueError(f"temperature must be a finite number ≥ 0, got {temperature!r}")
     if model is None:
         model = load_pretrained()[0]
     if not isinstance(body, BodyModel):
@@ -110,7 +116,7 @@ def dress(body: BodyModel, betas, pose, clothing_type, z=None, n: int = 1, model
     if z is None:
         if n < 1:
             raise ValueError(f"n (samples per pose) must be ≥ 1, got {n}")
-        z = torch.randn(B * n, nz, generator=generator)
+        z = float(temperature) * torch.randn(B * n, nz, generator=generator)
         pose = pose.repeat_interleave(n, 0)
     else:
         z = _as_rows(z, nz, "z", f"({nz},) or (M, {nz})")

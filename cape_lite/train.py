@@ -127,8 +127,9 @@ TRAIN_CONFIGS = {
     # ×0.99 per epoch, L2 2e-3, batch 16, 60 epochs
     "paper": TrainConfig(epochs=60, batch_size=16, optimizer="sgd", lr=8e-3, momentum=0.9, lr_decay=0.99,
                          weight_decay=2e-3, disc_lr=8e-4),
-    # Adam converges in far fewer epochs than the release's SGD: minutes on a laptop CPU
-    "course": TrainConfig(epochs=10, batch_size=16, optimizer="adam", lr=1e-3, lr_decay=0.9, disc_lr=1e-4),
+    # Adam converges in far fewer epochs than the release's SGD: minutes on a laptop CPU. lr 3e-3:
+    # after 3 epochs 1.85 mm held-out against 2.04 with 1e-3 (notebook 05)
+    "course": TrainConfig(epochs=10, batch_size=16, optimizer="adam", lr=3e-3, lr_decay=0.9, disc_lr=1e-4),
     # seconds
     "ci": TrainConfig(epochs=2, batch_size=8, optimizer="adam", lr=1e-3, disc_lr=1e-4),
 }

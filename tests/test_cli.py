@@ -25,3 +25,13 @@ def test_commands_exit_2_on_bad_input(tmp_path, capsys):
     assert cli.main(["train", "--profile", "ci", "--data", str(SAMPLE_PATH), "--body", "openbody-7k",
                      "--out", str(tmp_path / "r")]) == 2
     assert "error:" in capsys.readouterr().err
+
+
+def test_synth_command_sizes_the_dataset(tmp_path, capsys):
+    from cape_lite.datasets import load, load_body_cached
+    out = tmp_path / "tiny.npz"
+    assert cli.main(["synth", "--profile", "ci", "--sequences", "1", "--frames", "2", "--out", str(out)]) == 0
+    data = load(out, load_body_cached("openbody-2k"))
+    assert len(data) == 4 * 1 * 2 and len(data.sequences()) == 4        # 4 outfits × 1 garment × 2 frames
+    assert cli.main(["synth", "--profile", "ci", "--sequences", "0", "--out", str(tmp_path / "x.npz")]) == 2
+    assert "--sequences must be ≥ 1" in capsys.readouterr().err

@@ -167,6 +167,7 @@ def test_coma_configs_build_and_auto_encode(sample, down):
     cfg = coma_config(base, down)
     assert (cfg.filters, cfg.conditional, cfg.residual, cfg.variational, cfg.discriminator, cfg.reduction) == \
         ((16, 16, 16, 32), False, False, False, False, None)
+    assert not (cfg.encoder_residual or cfg.condition_encoder or cfg.narrow_decoder)
     assert (cfg.body, cfg.K, cfg.nz) == (base.body, base.K, base.nz)
     assert cfg.sampling_factors == ((4.0,) * 4 if down == 4 else ())
     torch.manual_seed(0)
@@ -198,8 +199,10 @@ def test_table2_variants():
     assert full == model_config("ci", nz=12)
     assert v["CAPE w/o discriminator"][0].discriminator is False and full.discriminator is True
     assert v["CAPE w/o res-block"][0].residual is False and full.residual is True
+    assert v["CAPE w/o res-block"][0].encoder_residual is False and full.encoder_residual is True
     assert v["CAPE w/o edge loss"][1]["loss_weights"].edge == 0.0 and "loss_weights" not in v["CAPE"][1]
     assert v["CoMA-4"][0].pool_after == (0, 1, 2, 3) and v["CoMA-1"][0].pool_after == ()
+    assert slug("CAPE, γ_kl 0.01") == "cape-kl-0-01"   # ASCII folder names
     assert len({slug(n) for n in v}) == len(v) and slug("CAPE w/o edge loss") == "cape-wo-edge-loss"
 
 
@@ -240,3 +243,46 @@ def test_run_table2_tiny(sample, mask, tmp_path):
     assert [r["name"] for r in longer] == ["CoMA-4", "CoMA-4"]
     assert load_checkpoint(ckpts["CoMA-4"])[1]["step"] == 3
     assert load_checkpoint(ckpts["CAPE"])[1]["step"] == 2          # the others untouched
+
+
+# --------------------------------------------------------------------------------------
+# do prior samples honour the clothing type?
+# --------------------------------------------------------------------------------------
+
+class _TypeMeans(torch.nn.Module):
+    """A stand-in generator: decodes each clothing type to the mean displacement of that type's
+    frames (``always`` fixes the type it outputs, whatever it is asked for)."""
+
+    def __init__(self, data, idx, always=None):
+        super().__init__()
+        from types import SimpleNamespace
+        means = np.stack([data.disp[idx][data.outfit[idx] == o].mean(0) for o in range(4)])
+        self.means = torch.nn.Parameter(torch.as_tensor(means, dtype=torch.float32), requires_grad=False)
+        self.config, self.always = SimpleNamespace(conditional=True, nz=3), always
+
+    def decode(self, z, rot, clo):
+        c = clo.argmax(1) if self.always is None else torch.full((len(clo),), self.always)
+        return self.means[c] + 0 * z.sum(1)[:, None, None]
+
+
+def test_sample_type_accuracy_counts_what_the_judge_says(sample):
+    from cape_lite.evaluate import ClothingTypeJudge, sample_type_accuracy
+    data, s = sample
+    judge = ClothingTypeJudge(data, s["train"], nz=4)
+    assert judge.accuracy(data, s["test"]) >= 0.9          # it tells the real types apart
+    honest = sample_type_accuracy(_TypeMeans(data, s["train"]), data, judge, s["test"], n_per_type=10)
+    assert honest["mean"] == 1.0 and (np.diag(honest["confusion"]) == 10).all()
+    stuck = sample_type_accuracy(_TypeMeans(data, s["train"], always=3), data, judge, s["test"], n_per_type=10)
+    assert stuck["per_type"] == {"shortlong": 0.0, "shortshort": 0.0, "longshort": 0.0, "longlong": 1.0}
+    assert stuck["mean"] == 0.25 and (stuck["confusion"][:, 3] == 10).all() and stuck["confusion"].sum() == 40
+    # a real (untrained) network: fractions in [0, 1], one row of the confusion per requested type
+    torch.manual_seed(0)
+    net = CAPE(model_config("ci"))
+    r = sample_type_accuracy(net, data, judge, s["test"], n_per_type=5, temperature=0.5)
+    assert 0 <= r["mean"] <= 1 and (r["confusion"].sum(1) == 5).all() and net.training  # mode restored
+    with pytest.raises(ValueError, match="conditional"):
+        sample_type_accuracy(CAPE(coma_config(model_config("ci"), 1)), data, judge, s["test"])
+    with pytest.raises(ValueError, match="temperature"):
+        sample_type_accuracy(net, data, judge, s["test"], temperature=-1.0)
+    with pytest.raises(ValueError, match="two clothing types"):
+        ClothingTypeJudge(data, s["train"][data.outfit[s["train"]] == 0], nz=4)

@@ -19,9 +19,11 @@ def _sampling(cfg):
     return mesh_sampling(body.v_template, body.faces, cfg.sampling_factors)
 
 
-@pytest.fixture(scope="module", params=["ci", "nz64"])
+@pytest.fixture(scope="module", params=["ci", "nz64", "release"])
 def cfg(request):
     base = model_config("ci")
+    if request.param == "release":  # the release's layout: plain encoder, narrow decoder input; and q(z | x, c)
+        return model_config(base, encoder_residual=False, narrow_decoder=True, condition_encoder=True)
     return base if request.param == "ci" else model_config(base, nz=64)
 
 
@@ -57,9 +59,12 @@ def _shapes(module, run):
 
 def test_encoder_shapes_every_layer(nets):
     cfg, s, net, _ = nets
-    disp, _, _ = _inputs(net.num_vertices)
-    seen = dict(_shapes(net, lambda: net.encode(disp)))
+    disp, rot, clo = _inputs(net.num_vertices)
+    seen = dict(_shapes(net, lambda: net.encode(disp, rot, clo)))
     level = 0
+    cond = cfg.nz_cond + cfg.nz_cond2
+    first = net.enc[0].conv1 if cfg.encoder_residual else net.enc[0].conv
+    assert first.in_channels == 3 + (cond if cfg.condition_encoder else 0)
     for i, f in enumerate(cfg.filters):
         assert seen[f"enc.{i}"] == (B, s.sizes[level], f)
         if i in cfg.pool_after:
@@ -68,7 +73,7 @@ def test_encoder_shapes_every_layer(nets):
     assert level == len(cfg.pool_after) and net.n_coarse == s.sizes[level]
     assert seen["reduce"] == (B, net.n_coarse, cfg.reduction)
     assert seen["to_mu"] == seen["to_logvar"] == (B, cfg.nz)
-    mu, logvar = net.encode(disp)
+    mu, logvar = net.encode(disp, rot, clo)
     assert mu.shape == logvar.shape == (B, cfg.nz)
 
 
@@ -80,8 +85,13 @@ def test_decoder_shapes_every_layer(nets):
     d = dict(seen)
     cond = cfg.nz_cond + cfg.nz_cond2
     assert d["cond"] == (B, cond)
-    assert d["from_z"] == (B, net.n_coarse * cfg.filters[-1])
-    assert net.from_z.in_features == cfg.nz + cond
+    if cfg.reduction and cfg.narrow_decoder:  # a narrow linear layer, then a 1 × 1 layer widens it (the release's decoder)
+        assert d["from_z"] == (B, net.n_coarse * cfg.reduction)
+        assert d["expand"] == (B, net.n_coarse, cfg.filters[-1])
+        assert net.from_z[0].in_features == cfg.nz + cond
+    else:
+        assert d["from_z"] == (B, net.n_coarse * cfg.filters[-1])
+        assert net.from_z.in_features == cfg.nz + cond
     level = len(cfg.pool_after)
     for k, i in enumerate(reversed(range(len(cfg.filters)))):
         if i in cfg.pool_after:
@@ -125,6 +135,27 @@ def test_decoder_depends_on_the_conditions(nets):
     assert (d1 - d0).abs().max() > 1e-6
 
 
+def test_conditioned_encoder_sees_the_conditions():
+    cfg = model_config("ci", condition_encoder=True)
+    torch.manual_seed(0)
+    net = CAPE(cfg, _sampling(cfg)).eval()
+    disp, rot, clo = _inputs(net.num_vertices)
+    with torch.no_grad():
+        mu, _ = net.encode(disp, rot, clo)
+        mu_other, _ = net.encode(disp, rot, clo.roll(1, dims=1))
+    assert (mu - mu_other).abs().max() > 1e-6        # q(z | x, c): the clothing type changes μ
+    with pytest.raises(ValueError, match="condition_encoder"):
+        net.encode(disp)
+    with pytest.raises(ValueError, match="clo"):
+        net.encode(disp, rot, clo[:, :3])
+    with pytest.raises(ValueError, match="conditional"):
+        CAPE(model_config("ci", condition_encoder=True, conditional=False))
+    # the default encoder (as the paper) ignores them
+    plain = CAPE(model_config("ci"), _sampling(cfg)).eval()
+    with torch.no_grad():
+        assert torch.equal(plain.encode(disp)[0], plain.encode(disp, rot, clo.roll(1, dims=1))[0])
+
+
 def test_unconditional_model_ignores_conditions():
     cfg = model_config("ci", conditional=False, residual=False, variational=False)
     torch.manual_seed(0)
@@ -151,7 +182,7 @@ def test_eval_mode_gives_z_equal_mu(nets):
     cfg, _, net, _ = nets
     disp, rot, clo = _inputs(net.num_vertices)
     with torch.no_grad():
-        mu, _ = net.encode(disp)
+        mu, _ = net.encode(disp, rot, clo)
         rec1, _, _ = net.eval()(disp, rot, clo)
         rec2, _, _ = net(disp, rot, clo)
         assert torch.equal(rec1, rec2)
@@ -237,13 +268,14 @@ def test_paper_config_builds_on_7k():
     assert cfg.body == "openbody-7k"
     net = CAPE(cfg)
     assert len(net.enc) == 8 and len(net.dec) == 8
-    assert [b.conv1.out_channels for b in net.enc] == [64, 64, 128, 128, 256, 256, 512, 512]
-    assert all(isinstance(b, ResBlock) for b in net.enc)
+    assert [b.conv.out_channels for b in net.enc] == [64, 64, 128, 128, 256, 256, 512, 512]
+    assert all(isinstance(b, ResBlock) for b in net.dec)   # residual decoder, plain encoder (the release's default)
+    assert not any(isinstance(b, ResBlock) for b in net.enc)
     assert sorted(int(k) for k in net.enc_pool) == [1, 3, 5]
     sizes = [net.num_vertices] + [p.n_out for _, p in sorted(net.enc_pool.items())]
     assert net.num_vertices == load_body_cached("openbody-7k").num_vertices
     assert all(abs(a / b - 2) < 0.05 for a, b in zip(sizes, sizes[1:]))   # three ×2 down-samplings
-    assert all(isinstance(m, ChebConv) and m.K == 2 for m in [net.enc[0].conv1, net.out])
+    assert all(isinstance(m, ChebConv) and m.K == 2 for m in [net.enc[0].conv, net.out])
     assert net.to_mu.in_features == net.n_coarse * cfg.reduction and net.to_mu.out_features == 18
 
 

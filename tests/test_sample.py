@@ -49,6 +49,20 @@ def test_one_z_across_poses_and_types(setup):
     np.testing.assert_array_equal(clothing_one_hot(["longshort", 0]).argmax(1).numpy(), [2, 0])
 
 
+def test_temperature_scales_the_drawn_codes(setup):
+    body, model = setup
+    pose = named_pose("a-pose")[0]
+    a = dress(body, torch.zeros(10), pose, "shortlong", n=2, model=model, generator=torch.Generator().manual_seed(5))
+    b = dress(body, torch.zeros(10), pose, "shortlong", n=2, model=model, generator=torch.Generator().manual_seed(5),
+              temperature=0.5)
+    torch.testing.assert_close(b.z, 0.5 * a.z)
+    cold = dress(body, torch.zeros(10), pose, "shortlong", n=2, model=model, temperature=0.0)
+    assert cold.z.abs().max() == 0 and torch.equal(cold.disp[0], cold.disp[1])   # the mean outfit
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(ValueError, match="temperature"):
+            dress(body, torch.zeros(10), pose, "shortlong", model=model, temperature=bad)
+
+
 def test_dress_refuses_bad_input(setup):
     body, model = setup
     with pytest.raises(ValueError, match="unknown clothing type 'skirt'"):
@@ -63,3 +77,20 @@ def test_dress_refuses_bad_input(setup):
         dress(body, torch.zeros(10), torch.zeros(72), "shortlong", z=torch.zeros(5), model=model)
     with pytest.raises(ValueError, match="2 codes z for 3 poses"):
         dress(body, torch.zeros(10), torch.zeros(3, 72), "shortlong", z=torch.zeros(2, model.config.nz), model=model)
+
+
+def test_shipped_generator_loads_and_matches_its_table():
+    from cape_lite.evaluate import load_table2
+    from cape_lite.sample import PRETRAINED_PATH, load_pretrained
+    from cape_lite.train import train_config
+    cape, info = load_pretrained()
+    assert cape.config == model_config("course") and not cape.training
+    assert info["train_config"] == train_config("course") and not info["has_discriminator"]
+    rows = {(r["name"], r["split"]): r for r in load_table2(PRETRAINED_PATH.parent / "table2-course.csv")}
+    assert {("CAPE", "test"), ("PCA", "test"), ("CAPE w/o edge loss", "unseen_pose")} <= set(rows)
+    assert abs(float(rows[("CAPE", "test")]["mean"]) - info["history"][-1]["val_recon_mm"]) < 0.01  # the same run
+    assert PRETRAINED_PATH.stat().st_size < 10e6
+    # dress() samples from it when no model is given
+    d = dress(load_body("openbody-2k"), torch.zeros(10), named_pose("a-pose")[0], "longshort", n=2,
+              generator=torch.Generator().manual_seed(0))
+    assert d.disp.shape == (2, 1998, 3) and d.disp.abs().max() > 1e-3
