@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 
 
 def _cmd_build_body(a) -> int:
@@ -44,13 +45,11 @@ def _cmd_demo(a) -> int:
 def _cmd_synth(a) -> int:
     from .datasets import DatasetError, SynthSpec, make_synthcape
     spec = SynthSpec.from_profile(a.profile, seed=a.seed)
-    import dataclasses
-    for name, v in (("sequences_per_outfit", a.sequences), ("frames", a.frames)):
-        if v is not None:
-            if v < 1:
-                print(f"error: --{'sequences' if name != 'frames' else 'frames'} must be ≥ 1, got {v}", file=sys.stderr)
-                return 2
-            spec = dataclasses.replace(spec, **{name: v})
+    for flag, v in (("--sequences", a.sequences), ("--frames", a.frames)):
+        if v is not None and v < 1:
+            print(f"error: {flag} must be ≥ 1, got {v}", file=sys.stderr)
+            return 2
+    spec = replace(spec, sequences_per_outfit=a.sequences or spec.sequences_per_outfit, frames=a.frames or spec.frames)
     try:
         path, data = make_synthcape(spec, path=a.out, force=a.force, report=a.report)
     except DatasetError as e:

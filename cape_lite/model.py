@@ -9,7 +9,7 @@ Shapes (B = batch, N = body vertices):
   (``poses.pose_condition``); ``clo`` (B, 4) the clothing-type one-hot (``clo_label``);
 * z (B, nz).
 
-The encoder (as in the official release) sees only the displacements; the decoder and the
+The encoder (as in the official release, unless ``condition_encoder``) sees only the displacements; the decoder and the
 discriminator see the conditions, embedded by the small networks C1 (pose) and C2 (clothing) and
 appended both to z and to every vertex's features before each decoder block. The same class with
 ``conditional=False, residual=False`` and CoMA's filters is the CoMA baseline.
@@ -221,10 +221,10 @@ class CAPE(nn.Module):
         flat = self.n_coarse * (c.reduction or cin)
         self.to_mu = nn.Linear(flat, c.nz)
         self.to_logvar = nn.Linear(flat, c.nz) if c.variational else None
-        # decoder: the mirror image; the condition features join z and every block's input. With a
-        # reduction, the linear layer makes only `reduction` channels per coarse vertex and a 1 × 1
-        # layer widens them (as the release): the full-width layer would hold most of the network's
-        # weights (n_coarse · filters[-1] · (nz + cond)) and memorise the training garments
+        # decoder: the mirror image; the condition features join z and every block's input. The
+        # release's narrow input (`reduction` channels per coarse vertex, widened by a 1 × 1 layer)
+        # has a tenth of the full-width layer's weights, but on the course data it under-fits
+        # (notebook 04's exercise 1), so only `paper` uses it
         if c.reduction and c.narrow_decoder:
             self.from_z = nn.Sequential(nn.Linear(c.nz + cond, self.n_coarse * c.reduction), nn.LeakyReLU(0.2))
             self.expand = ChebConv(c.reduction, c.filters[-1], 1, Ls[level])
