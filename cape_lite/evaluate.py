@@ -176,6 +176,7 @@ def sample_type_accuracy(model, data, judge: ClothingTypeJudge, pose_indices, n_
     'mean': float, 'confusion': (4, 4) int array, rows requested, columns judged}."""
     from .datasets import frame_indices
     from .garments import OUTFITS
+    from .sample import clothing_one_hot
     if not model.config.conditional:
         raise ValueError("sample_type_accuracy needs a conditional model (the clothing type is its condition)")
     if n_per_type < 1 or not (temperature >= 0 and math.isfinite(temperature)):
@@ -190,8 +191,7 @@ def sample_type_accuracy(model, data, judge: ClothingTypeJudge, pose_indices, n_
     model.eval()
     try:
         for c in range(len(OUTFITS)):
-            clo = torch.zeros(n_per_type, len(OUTFITS)).to(p)
-            clo[:, c] = 1
+            clo = clothing_one_hot(c, n_per_type).to(p)
             z = (float(temperature) * torch.randn(n_per_type, model.config.nz, generator=g)).to(p)
             with torch.no_grad():
                 judged = judge(model.decode(z, rot, clo))
