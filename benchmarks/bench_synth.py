@@ -36,9 +36,10 @@ def main():
     ap.add_argument("--batches", default="1,8,32")
     a = ap.parse_args()
     import cape_lite
-    from cape_lite.garments import OUTFITS, make_garment, sample_factors
+    from cape_lite.clothing import CLOTHING_TYPES
+    from cape_lite.garments import make_garment, sample_factors
     from cape_lite.poses import MOTIONS, motion_sequence
-    from cape_lite.synth import Draper
+    from cape_lite.drape import Draper
     torch.set_grad_enabled(False)
     body = cape_lite.load_body(a.body)
     draper = Draper(body)
@@ -54,7 +55,7 @@ def main():
     rows, base = [], None
     motions = sorted(MOTIONS)
     for S in [int(x) for x in a.batches.split(",")]:
-        garments = [make_garment(body, np.zeros(10), sample_factors(OUTFITS[i % 4], rng)) for i in range(S)]
+        garments = [make_garment(body, np.zeros(10), sample_factors(CLOTHING_TYPES[i % 4], rng)) for i in range(S)]
         poses = np.stack([motion_sequence(motions[i % len(motions)], T) for i in range(S)])
         draper.drape(garments[:1], np.zeros((1, 10)), poses[:1, :2], progress=False)  # warm-up
         t0 = time.perf_counter()

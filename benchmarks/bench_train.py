@@ -60,10 +60,11 @@ def worker(config: str, impl: str, steps: int) -> dict:
     """One (config, impl): build, warm up, time ``steps`` training steps; print a JSON line."""
     import numpy as np
     import torch
-    from cape_lite.datasets import load_body_cached
+    from cape_lite.body import load_body_cached
     from cape_lite.geometry import mesh_edges
-    from cape_lite.losses import LossWeights, discriminator_gan_loss, generator_loss
-    from cape_lite.model import CAPE, PatchDiscriminator, clothed_region_mask, model_config
+    from cape_lite.config import LossWeights, model_config
+    from cape_lite.losses import discriminator_gan_loss, generator_loss
+    from cape_lite.model import CAPE, PatchDiscriminator, clothed_region_mask
     torch.manual_seed(0)
     cfg = model_config(config)
     body = load_body_cached(cfg.body)
@@ -129,10 +130,11 @@ def time_to_quality():
     """Train the course network on the course SynthCAPE from scratch (as the shipped model was) and
     report the wall time until its held-out error first reaches the shipped checkpoint's."""
     import tempfile
-    from cape_lite.datasets import SynthSpec, make_synthcape, split
-    from cape_lite.model import model_config
+    from cape_lite.config import model_config, train_config
+    from cape_lite.splits import split
+    from cape_lite.synthcape import SynthSpec, make_synthcape
     from cape_lite.sample import load_pretrained
-    from cape_lite.train import Trainer, train_config
+    from cape_lite.train import Trainer
     _, info = load_pretrained()
     target = info["history"][-1]["val_recon_mm"]
     _, data = make_synthcape(SynthSpec.from_profile("course"), progress=False)

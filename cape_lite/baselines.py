@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ._io import atomic_savez
-from .model import ModelConfig, model_config
+from .config import ModelConfig, model_config, train_config
 
 __all__ = ["PCABaseline", "PCAFileError", "coma_config", "TABLE2_MODELS", "table2_variants", "slug"]
 
@@ -214,11 +214,6 @@ def slug(name: str) -> str:
 def _base_loss_weights(profile, train_overrides):
     if "loss_weights" in train_overrides:
         return train_overrides["loss_weights"]
-    try:
-        from .train import train_config
-    except ImportError:  # train.py not there yet: the losses' defaults (the release's weights)
-        from .losses import LossWeights
-        return LossWeights()
     return train_config(profile).loss_weights
 
 

@@ -11,11 +11,8 @@ unpickler that never imports chumpy or anything else unexpected).
 """
 from __future__ import annotations
 
-import copyreg
-import io
 import json
 import pickle
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,7 +20,9 @@ import numpy as np
 import torch
 
 from ._io import atomic_write_bytes, content_hash
+from .config import data_path
 from .geometry import check_finite, rodrigues
+from .smpl_files import SMPL_KEYS, BodyFileError, read_npz, read_pickle
 
 __all__ = [
     "JOINT_NAMES",
@@ -38,6 +37,12 @@ __all__ = [
     "rigid_transforms",
     "BodyFileError",
     "body_content_hash",
+    "body_hash",
+    "load_body_cached",
+    "blend_transforms",
+    "skin",
+    "unskin",
+    "lbs",
 ]
 
 JOINT_NAMES = (
@@ -52,13 +57,6 @@ PARENTS = (-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18,
 CLOTHING_JOINTS = (1, 2, 3, 4, 5, 6, 9, 12, 13, 14, 16, 17, 18, 19)
 #: Body part labels carried per vertex by the open bodies (``part_labels`` indexes this).
 PART_NAMES = ("head", "neck", "torso", "pelvis", "upper_arm", "forearm", "hand", "thigh", "shin", "foot")
-
-SMPL_KEYS = ("v_template", "f", "shapedirs", "posedirs", "J_regressor", "weights", "kintree_table")
-DATA_DIR = Path(__file__).resolve().parent.parent / "data_samples" / "body"
-
-
-class BodyFileError(ValueError):
-    """A body file is missing, truncated, or does not hold an SMPL-format model."""
 
 
 # --------------------------------------------------------------------------------------
@@ -97,6 +95,29 @@ def rigid_transforms(rotmats: torch.Tensor, joints: torch.Tensor, parents) -> tu
     world_R, world_t = G[..., :3], G[..., 3]
     t = world_t - (world_R @ joints[..., None])[..., 0]
     return world_t, torch.cat([world_R, t[..., None]], dim=-1)
+
+
+def blend_transforms(weights: torch.Tensor, joint_transforms: torch.Tensor) -> torch.Tensor:
+    """Linear blend skinning's per-vertex transforms: weights (N, J), joint_transforms
+    (B, J, 3, 4) → (B, N, 3, 4), T_i = Σ_j w_ij A_j (one matrix product over the 12 numbers)."""
+    B, J = joint_transforms.shape[:2]
+    return (weights @ joint_transforms.reshape(B, J, 12)).reshape(B, weights.shape[0], 3, 4)
+
+
+def skin(points: torch.Tensor, vertex_transforms: torch.Tensor) -> torch.Tensor:
+    """Apply per-vertex blended transforms (B, N, 3, 4) to canonical points (B, N, 3)."""
+    return (vertex_transforms[..., :3] @ points[..., None])[..., 0] + vertex_transforms[..., 3]
+
+
+def unskin(points: torch.Tensor, vertex_transforms: torch.Tensor) -> torch.Tensor:
+    """The exact inverse of :func:`skin`: posed points (B, N, 3) back to the canonical pose."""
+    return torch.linalg.solve(vertex_transforms[..., :3], (points - vertex_transforms[..., 3])[..., None])[..., 0]
+
+
+def lbs(points: torch.Tensor, weights: torch.Tensor, joint_transforms: torch.Tensor) -> torch.Tensor:
+    """Linear blend skinning in one call: :func:`skin` of :func:`blend_transforms`. points
+    (B, N, 3) canonical, weights (N, J), joint_transforms (B, J, 3, 4) → (B, N, 3) posed."""
+    return skin(points, blend_transforms(weights, joint_transforms))
 
 
 @dataclass
@@ -271,8 +292,8 @@ class BodyModel(torch.nn.Module):
             canonical = canonical + displacements
         rest_joints = self.rest_joints(betas)
         joints, A = rigid_transforms(rotmats, rest_joints, self.parents)
-        T = (self.weights @ A.reshape(B, -1, 12)).reshape(B, N, 3, 4)
-        vertices = (T[..., :3] @ canonical[..., None])[..., 0] + T[..., 3]
+        T = blend_transforms(self.weights, A)
+        vertices = skin(canonical, T)
         if transl is not None:
             vertices = vertices + transl[:, None]
             joints = joints + transl[:, None]
@@ -289,13 +310,23 @@ class BodyModel(torch.nn.Module):
         posed = self._tensor("posed_vertices", posed_vertices, f"(B, {self.num_vertices}, 3)")
         if posed.shape != (pose.shape[0], self.num_vertices, 3):
             raise ValueError(f"posed_vertices must have shape ({pose.shape[0]}, {self.num_vertices}, 3), got {tuple(posed.shape)}")
-        B = pose.shape[0]
-        rotmats = rodrigues(pose)
-        _, A = rigid_transforms(rotmats, self.rest_joints(betas), self.parents)
-        T = (self.weights @ A.reshape(B, -1, 12)).reshape(B, self.num_vertices, 3, 4)
+        _, A = rigid_transforms(rodrigues(pose), self.rest_joints(betas), self.parents)
         if transl is not None:
             posed = posed - transl[:, None]
-        return torch.linalg.solve(T[..., :3], (posed - T[..., 3])[..., None])[..., 0]
+        return unskin(posed, blend_transforms(self.weights, A))
+
+    def pose_blend_shapes(self, pose) -> torch.Tensor:
+        """SMPL's pose blend shapes B_P(θ): pose (B, 72) or (B, 24, 3), array or tensor →
+        (B, N, 3) float64 on the CPU (what packing a dataset needs, whatever the body's dtype),
+        ``pose_features(rodrigues(θ)) @ posedirs``."""
+        p = torch.as_tensor(np.asarray(pose, dtype=np.float64)).reshape(-1, self.num_joints, 3)
+        feats = pose_features(rodrigues(p))
+        return (feats @ self.posedirs.detach().to("cpu", torch.float64)).reshape(p.shape[0], self.num_vertices, 3)
+
+    @property
+    def content_hash(self) -> str:
+        """The identity of this body that datasets and checkpoints record: see :func:`body_hash`."""
+        return body_hash(self)
 
     # ---- I/O ---------------------------------------------------------------------------
     def smpl_dict(self) -> dict:
@@ -338,6 +369,18 @@ def body_content_hash(data: dict) -> str:
     return content_hash(arrays)
 
 
+def body_hash(body: "BodyModel") -> str:
+    """The identity of a body that a dataset or a checkpoint records: ``body_content_hash`` of
+    the model's arrays rounded to float32.
+
+    Taken from the model's buffers (so any ``BodyModel`` has one, real SMPL and hand-built
+    ones included) and rounded to float32, so that a float32 and a float64 copy of one body
+    agree. (It differs from the ``content_hash`` in an open body file's meta, which hashes
+    the file's arrays before ``BodyModel`` renormalises the skinning weights.)"""
+    d = body.smpl_dict()
+    return body_content_hash({k: (v if k == "f" else np.asarray(v, dtype=np.float32)) for k, v in d.items()})
+
+
 def _check_layout(N, faces, shapedirs, posedirs, J_regressor, weights, J):
     def bad(name, expected, got):
         raise BodyFileError(f"{name} must have shape {expected}, got {tuple(got.shape)}")
@@ -358,111 +401,9 @@ def _check_layout(N, faces, shapedirs, posedirs, J_regressor, weights, J):
             raise BodyFileError(f"{name} contains NaN or infinite values")
 
 
-# --------------------------------------------------------------------------------------
-# loading: shipped names, .npz, SMPL .pkl through a restricted unpickler
-# --------------------------------------------------------------------------------------
-
-class _ChumpyStandIn:
-    """Receives the state of a pickled ``chumpy.Ch`` without importing chumpy."""
-
-    def __setstate__(self, state):
-        self.__dict__.update(state if isinstance(state, dict) else {"state": state})
-
-    def to_numpy(self):
-        for key in ("x", "a", "r"):
-            if key in self.__dict__:
-                return np.asarray(_plain(self.__dict__[key]))
-        raise BodyFileError("a chumpy object in the pickle holds no array ('x')")
-
-
-class _SparseStandIn:
-    """Receives the state of a pickled ``scipy.sparse`` CSC/CSR matrix."""
-
-    fmt = "csc"  # a class attribute: unpickling creates instances without calling __init__
-
-    def __setstate__(self, state):
-        self.__dict__.update(state)
-
-    def to_numpy(self):
-        import scipy.sparse as sp
-        d = self.__dict__
-        shape = d.get("_shape", d.get("shape"))
-        cls = sp.csr_matrix if d.get("format", self.fmt) == "csr" else sp.csc_matrix
-        return cls((d["data"], d["indices"], d["indptr"]), shape=shape).toarray()
-
-
-def _sparse_cls(fmt):
-    return type(f"_{fmt}_standin", (_SparseStandIn,), {"fmt": fmt})
-
-
-class _RestrictedUnpickler(pickle.Unpickler):
-    """Unpickles SMPL model files and nothing else: numpy arrays and dtypes, scipy sparse
-    matrices and chumpy arrays (both replaced by inert stand-ins). Any other global — a
-    function, a module, ``os.system`` — is refused before it is imported."""
-
-    _NUMPY = {
-        ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
-        ("numpy.core.multiarray", "scalar"), ("numpy._core.multiarray", "scalar"),
-        ("numpy", "ndarray"), ("numpy", "dtype"), ("numpy.core.numeric", "_frombuffer"),
-        ("numpy._core.numeric", "_frombuffer"),
-    }
-
-    def find_class(self, module, name):
-        if (module, name) in self._NUMPY:
-            import importlib
-            try:  # pickles written by numpy 1 name numpy.core, numpy 2 names numpy._core
-                mod = importlib.import_module(module.replace("numpy.core", "numpy._core"))
-            except ImportError:
-                mod = importlib.import_module(module.replace("numpy._core", "numpy.core"))
-            return getattr(mod, name)
-        if (module, name) in {("copy_reg", "_reconstructor"), ("copyreg", "_reconstructor")}:
-            return copyreg._reconstructor
-        if module in ("__builtin__", "builtins") and name in ("object", "set", "frozenset", "slice"):
-            return {"object": object, "set": set, "frozenset": frozenset, "slice": slice}[name]
-        if (module, name) == ("_codecs", "encode"):  # protocol-2 pickles of numpy bytes use it
-            import codecs
-            return codecs.encode
-        if module.split(".")[0] == "chumpy":
-            return _ChumpyStandIn
-        if module.startswith("scipy.sparse") and name in ("csc_matrix", "csr_matrix"):
-            return _sparse_cls(name[:3])
-        raise pickle.UnpicklingError(
-            f"refusing to load {module}.{name} from an SMPL pickle: only numpy arrays, scipy sparse "
-            "matrices and chumpy arrays are expected in a body model file")
-
-
-def _plain(x):
-    if isinstance(x, (_ChumpyStandIn, _SparseStandIn)):
-        return x.to_numpy()
-    return x
-
-
-def _read_pickle(path: Path) -> dict:
-    raw = path.read_bytes()
-    try:
-        data = _RestrictedUnpickler(io.BytesIO(raw), encoding="latin1").load()
-    except pickle.UnpicklingError as e:
-        if "refusing" in str(e):
-            raise
-        raise BodyFileError(f"{path} is not a readable SMPL pickle (truncated or corrupt?): {e}") from e
-    except (EOFError, ValueError, TypeError, AttributeError, IndexError, KeyError) as e:
-        raise BodyFileError(f"{path} is not a readable SMPL pickle (truncated or corrupt?): {e!r}") from e
-    if not isinstance(data, dict):
-        raise BodyFileError(f"{path} holds a {type(data).__name__}, expected a dict with SMPL keys {SMPL_KEYS}")
-    return {k: _plain(v) for k, v in data.items()}
-
-
-def _read_npz(path: Path) -> dict:
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as e:
-        raise BodyFileError(f"{path} is not a readable .npz (truncated or corrupt?): {e}") from e
-
-
 def shipped_bodies() -> list[str]:
     """Names of the bodies shipped in ``data_samples/body/``."""
-    return sorted(p.stem for p in DATA_DIR.glob("*.npz"))
+    return sorted(p.stem for p in data_path("body").glob("*.npz"))
 
 
 def load_body(name_or_path="openbody-7k", device=None, dtype=torch.float32) -> BodyModel:
@@ -474,8 +415,8 @@ def load_body(name_or_path="openbody-7k", device=None, dtype=torch.float32) -> B
         dtype = getattr(torch, dtype)
     p = Path(name_or_path)
     looks_like_path = bool(p.suffix) or len(p.parts) > 1
-    if not looks_like_path and (DATA_DIR / f"{name_or_path}.npz").exists():
-        p = DATA_DIR / f"{name_or_path}.npz"
+    if not looks_like_path and (data_path("body") / f"{name_or_path}.npz").exists():
+        p = data_path("body") / f"{name_or_path}.npz"
     if not p.exists():
         if looks_like_path:
             raise FileNotFoundError(f"body file not found: {p.resolve()} (expected an SMPL-format .npz or .pkl file)")
@@ -484,9 +425,9 @@ def load_body(name_or_path="openbody-7k", device=None, dtype=torch.float32) -> B
     if p.is_dir():
         raise BodyFileError(f"{p} is a folder: expected an SMPL-format .npz or .pkl file (e.g. {p}/SMPL_NEUTRAL.pkl)")
     if p.suffix == ".pkl":
-        data = _read_pickle(p)
+        data = read_pickle(p)
     elif p.suffix == ".npz":
-        data = _read_npz(p)
+        data = read_npz(p)
     else:
         raise BodyFileError(f"{p}: expected an SMPL-format .npz or .pkl file")
     missing = [k for k in SMPL_KEYS if k not in data]
@@ -509,3 +450,14 @@ def load_body(name_or_path="openbody-7k", device=None, dtype=torch.float32) -> B
                      data["J_regressor"], data["weights"], parents=tuple(parents.tolist()),
                      part_labels=data.get("part_labels"), meta=meta, name=p.stem, dtype=dtype)
     return body.to(device=device or "cpu")
+
+
+_BODY_CACHE: dict = {}
+
+
+def load_body_cached(name: str) -> BodyModel:
+    """:func:`load_body` once per name (float32, CPU) for the whole process: datasets, networks
+    and checkpoints on the same body share one model. Treat it as read-only."""
+    if name not in _BODY_CACHE:
+        _BODY_CACHE[name] = load_body(name)
+    return _BODY_CACHE[name]

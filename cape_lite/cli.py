@@ -43,7 +43,8 @@ def _cmd_demo(a) -> int:
 
 
 def _cmd_synth(a) -> int:
-    from .datasets import DatasetError, SynthSpec, make_synthcape
+    from .datasets import DatasetError
+    from .synthcape import SynthSpec, make_synthcape
     spec = SynthSpec.from_profile(a.profile, seed=a.seed)
     for flag, v in (("--sequences", a.sequences), ("--frames", a.frames)):
         if v is not None and v < 1:
@@ -64,7 +65,9 @@ def _cmd_synth(a) -> int:
 
 
 def _training_data(profile, data_path, body_name=None):
-    from .datasets import SynthSpec, load, load_body_cached, make_synthcape
+    from .body import load_body_cached
+    from .datasets import load
+    from .synthcape import SynthSpec, make_synthcape
     if data_path:
         from .config import get_profile
         return load(data_path, load_body_cached(body_name or get_profile(profile).model_body))
@@ -73,11 +76,14 @@ def _training_data(profile, data_path, body_name=None):
 
 def _guarded(run) -> int:
     """Run a command's work; bad data or checkpoints exit 2, a diverged training 3, with the message."""
+    from .checkpoint import CheckpointError
+    from .clothing import ClothingTypeError
     from .datasets import DatasetError
-    from .train import CheckpointError, TrainingDiverged
+    from .smpl_files import BodyFileError
+    from .train import TrainingDiverged
     try:
         return run()
-    except (DatasetError, CheckpointError, FileNotFoundError) as e:
+    except (DatasetError, CheckpointError, ClothingTypeError, BodyFileError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except TrainingDiverged as e:
@@ -88,9 +94,9 @@ def _guarded(run) -> int:
 def _cmd_train(a) -> int:
     from pathlib import Path
     from .config import cache_dir, get_profile
-    from .datasets import split
-    from .model import model_config
-    from .train import Trainer, train_config
+    from .splits import split
+    from .config import model_config, train_config
+    from .train import Trainer
     prof = get_profile(a.profile)
     overrides = {k: v for k, v in (("epochs", a.epochs), ("seed", a.seed)) if v is not None}
     mc = model_config(prof.name, nz=a.nz, body=a.body or prof.model_body)
@@ -116,7 +122,7 @@ def _report_training(trainer, export) -> int:
           f"held-out sequences: {last.get('val_recon_mm', float('nan')):.2f} mm mean per-vertex error")
     print(f"checkpoint: {trainer.checkpoint_path}\nlog: {trainer.log_path}")
     if export:
-        from .train import export_generator
+        from .checkpoint import export_generator
         print(f"generator: {export_generator(trainer.checkpoint_path, export)}")
     return 0
 

@@ -1,51 +1,279 @@
-"""Profiles: ``ci`` (seconds per notebook), ``course`` (default: minutes on a 2-core laptop
-CPU) and ``paper`` (the official configuration, for a GPU), chosen by ``CAPE_LITE_PROFILE``.
+"""Every configuration in one place: a profile — ``ci`` (seconds per notebook), ``course``
+(default: minutes on a 2-core laptop CPU) or ``paper`` (the official configuration, for a GPU),
+chosen by ``CAPE_LITE_PROFILE`` — carries the sizes of every chapter, the network
+(:class:`ModelConfig`) and how it is trained (:class:`TrainConfig`, with Eq. 9's
+:class:`LossWeights`).
 
-Notebooks and commands read every size from here, never from a second hard-coded copy.
-Later chapters add their own fields (dataset sizes, epochs, …) to :class:`Profile`.
+Notebooks and commands read every size from here, never from a second hard-coded copy::
+
+    prof = get_profile("course")
+    prof.model.nz, prof.train.lr, prof.synth_sequences
+    model_config("course", nz=64)          # a profile's network with overrides
+
+Also here: where the shipped data lives (:func:`data_path`: package data, or
+``$CAPE_LITE_DATA``), the cache folder and the default device. This module imports nothing
+else of the library (everything imports it).
 """
 from __future__ import annotations
 
+import math
 import os
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import torch
 
-__all__ = ["Profile", "PROFILES", "get_profile", "device", "cache_dir"]
+__all__ = ["Profile", "PROFILES", "get_profile", "ModelConfig", "TrainConfig", "LossWeights", "model_config",
+           "train_config", "device", "cache_dir", "data_dir", "data_path", "DataNotFoundError"]
+
+
+# --------------------------------------------------------------------------------------
+# the network, its losses and its training
+# --------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class LossWeights:
+    """Eq. 9's weights, as in the official release."""
+
+    edge: float = 1.0     # γ_edge
+    kl: float = 8e-4      # γ_kl
+    gan: float = 0.1      # γ_gan
 
 
 @dataclass(frozen=True)
+class ModelConfig:
+    """Everything that defines a network (stored in checkpoints; a checkpoint of another config
+    is refused). ``filters[i]`` are the output channels of encoder layer i; the mesh is
+    down-sampled by ``ds_factor`` after each layer listed in ``pool_after`` (0-based), and the
+    decoder mirrors it. ``reduction``: channels of the 1 × 1 layer before the encoder's linear
+    layers (the release's ``reduce_dim``; None: none, as CoMA); with ``narrow_decoder`` the
+    decoder's first linear layer makes that many channels too and a 1 × 1 layer widens them to
+    ``filters[-1]`` (as the release). ``residual``: the decoder's residual blocks (the paper's
+    ablation); ``encoder_residual``: residual blocks in the encoder too (the release's
+    ``use_res_block``, off there). ``condition_encoder``: the encoder sees the condition features
+    too, q(z | x, c) (the release's ``cond_encoder``, off there).
+
+    The ``paper`` configuration is the release's network; ``course`` departs from it where a
+    measurement on SynthCAPE said so (notebook 05): a residual encoder and a full-width decoder
+    input converge faster in a CPU budget."""
+
+    body: str = "openbody-2k"
+    nz: int = 18
+    nz_cond: int = 24
+    nz_cond2: int = 8
+    filters: tuple = (64, 64, 128, 128, 256, 256, 512, 512)
+    pool_after: tuple = (1, 3, 5)
+    ds_factor: float = 2.0
+    K: int = 2
+    reduction: int | None = 16
+    residual: bool = True          # decoder ResBlocks ('bottleneck'); False: plain graph convs
+    encoder_residual: bool = True  # encoder ResBlocks ('full'); False: plain graph convs (the release's default)
+    condition_encoder: bool = False  # q(z | x, c): condition features appended to the encoder's input
+    narrow_decoder: bool = False   # True: the decoder's linear layer makes `reduction` channels, then a 1 × 1 layer widens them (the release)
+    conditional: bool = True       # False: an unconditional auto-encoder (CoMA)
+    variational: bool = True       # False: z = μ (a plain auto-encoder, as CoMA)
+    discriminator: bool = True     # trained with the patchwise discriminator (the GAN part)
+    disc_filters: tuple = (32, 64, 64)  # three conv + down-sampling blocks, then a conv to one logit
+    name: str = "cape"
+
+    def to_dict(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
+
+    @staticmethod
+    def from_dict(d: dict) -> "ModelConfig":
+        known = {f for f in ModelConfig.__dataclass_fields__}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown model-config fields {sorted(unknown)}: expected a subset of {sorted(known)}")
+        return ModelConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
+
+    @property
+    def sampling_factors(self) -> tuple:
+        n_pool = max(len(self.pool_after), len(self.disc_filters) if self.discriminator else 0)
+        return (float(self.ds_factor),) * n_pool
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """How a network is trained (stored in checkpoints; resuming under another one is refused,
+    except for ``epochs``, ``max_steps`` and ``checkpoint_every``).
+
+    ``optimizer``: 'adam' or 'sgd' (SGD with ``momentum``, as the official release), for the
+    generator with ``lr`` and for the discriminator with ``disc_lr``; both decay by ``lr_decay``
+    after every epoch (ExponentialLR). ``weight_decay``: L2 on all parameters of both networks
+    (the release's 2e-3 acts on its fully-connected layers). ``max_steps``: stop after this many
+    optimiser steps in all, even mid-epoch (tests, ci); a resumed run continues where it stopped."""
+
+    epochs: int
+    batch_size: int = 16
+    optimizer: str = "adam"
+    lr: float = 1e-3
+    momentum: float = 0.9
+    lr_decay: float = 0.99
+    weight_decay: float = 0.0
+    disc_lr: float = 1e-4
+    loss_weights: LossWeights = field(default_factory=LossWeights)
+    seed: int = 0
+    max_steps: int | None = None
+    checkpoint_every: int = 1
+
+    def __post_init__(self):
+        if not isinstance(self.epochs, int) or self.epochs < 1:
+            raise ValueError(f"epochs must be a positive integer, got {self.epochs!r}")
+        if not isinstance(self.batch_size, int) or self.batch_size < 1:
+            raise ValueError(f"batch_size must be a positive integer, got {self.batch_size!r}")
+        if self.optimizer not in ("adam", "sgd"):
+            raise ValueError(f"optimizer must be 'adam' or 'sgd', got {self.optimizer!r}")
+        for name in ("lr", "disc_lr", "lr_decay"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and v > 0 and math.isfinite(v)):
+                raise ValueError(f"{name} must be a positive finite number, got {v!r}")
+        if self.weight_decay < 0 or not 0 <= self.momentum < 1:
+            raise ValueError(f"weight_decay must be ≥ 0 and momentum in [0, 1), got {self.weight_decay}, {self.momentum}")
+        if self.max_steps is not None and (not isinstance(self.max_steps, int) or self.max_steps < 1):
+            raise ValueError(f"max_steps must be None or a positive integer, got {self.max_steps!r}")
+        if not isinstance(self.checkpoint_every, int) or self.checkpoint_every < 1:
+            raise ValueError(f"checkpoint_every must be a positive integer (epochs), got {self.checkpoint_every!r}")
+        if isinstance(self.loss_weights, dict):  # tolerate a dict, as from_dict / JSON hands it
+            object.__setattr__(self, "loss_weights", LossWeights(**self.loss_weights))
+        if not isinstance(self.loss_weights, LossWeights):
+            raise TypeError(f"loss_weights must be a losses.LossWeights, got {type(self.loss_weights).__name__}")
+
+    def to_dict(self) -> dict:
+        """Plain types only (ints, floats, str, None, a nested dict for the loss weights)."""
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict) -> "TrainConfig":
+        known = set(TrainConfig.__dataclass_fields__)
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown train-config fields {sorted(unknown)}: expected a subset of {sorted(known)}")
+        d = dict(d)
+        if isinstance(d.get("loss_weights"), dict):
+            d["loss_weights"] = LossWeights(**d["loss_weights"])
+        return TrainConfig(**d)
+
+
+# --------------------------------------------------------------------------------------
+# profiles
+# --------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
 class Profile:
+    """The sizes of one profile, for every chapter. ``model`` / ``train``: the network and its
+    training; ``model_body``: the body SynthCAPE is stored on and the network is built on."""
+
     name: str
     body: str              # the body the chapters use by default
     render_size: tuple     # pyvista window (width, height) for static figures
     n_check_samples: int   # random shapes/poses for the from-scratch vs library checks
     bench_repeats: int     # timing repeats in benchmarks
+    model: ModelConfig
+    train: TrainConfig
     synth_sequences: int = 2    # SynthCAPE sequences per outfit type
     synth_frames: int = 8       # frames per sequence
     synth_batch: int = 8        # sequences draped at once
-    model_body: str = "openbody-2k"  # the body SynthCAPE is stored on and the network is built on
+    model_body: str = "openbody-2k"
+
+    def __post_init__(self):
+        if self.model.body != self.model_body:
+            raise ValueError(f"profile {self.name!r}: the network's body {self.model.body!r} must be the "
+                             f"data's body {self.model_body!r}")
 
 
 PROFILES = {
-    "ci": Profile("ci", body="openbody-2k", render_size=(480, 360), n_check_samples=4, bench_repeats=3,
-                  synth_sequences=2, synth_frames=6, synth_batch=8),
+    "ci": Profile(
+        "ci", body="openbody-2k", render_size=(480, 360), n_check_samples=4, bench_repeats=3,
+        synth_sequences=2, synth_frames=6, synth_batch=8,
+        # tiny: seconds
+        model=ModelConfig(body="openbody-2k", filters=(4, 4, 8, 8), pool_after=(1, 3), reduction=4, nz_cond=8,
+                          nz_cond2=4, disc_filters=(4, 8, 8)),
+        train=TrainConfig(epochs=2, batch_size=8, optimizer="adam", lr=1e-3, disc_lr=1e-4)),
     # many short sequences rather than few long ones: each sequence is one garment, and the
     # networks learn garments (notebook 05: 128 × 10 beats 32 × 40 frames at the same cost)
-    "course": Profile("course", body="openbody-7k", render_size=(900, 600), n_check_samples=16, bench_repeats=10,
-                      synth_sequences=128, synth_frames=10, synth_batch=32),
-    "paper": Profile("paper", body="openbody-7k", render_size=(1200, 800), n_check_samples=64, bench_repeats=20,
-                     synth_sequences=150, synth_frames=50, synth_batch=32, model_body="openbody-7k"),
+    "course": Profile(
+        "course", body="openbody-7k", render_size=(900, 600), n_check_samples=16, bench_repeats=10,
+        synth_sequences=128, synth_frames=10, synth_batch=32,
+        # a smaller network on the 2k body that trains in minutes on a CPU
+        model=ModelConfig(body="openbody-2k", filters=(16, 16, 32, 32, 64, 64, 96, 96), reduction=8,
+                          disc_filters=(16, 32, 32)),
+        # Adam converges in far fewer epochs than the release's SGD: minutes on a laptop CPU. lr 3e-3:
+        # after 3 epochs 1.85 mm held-out against 2.04 with 1e-3 (notebook 05)
+        train=TrainConfig(epochs=10, batch_size=16, optimizer="adam", lr=3e-3, lr_decay=0.9, disc_lr=1e-4)),
+    "paper": Profile(
+        "paper", body="openbody-7k", render_size=(1200, 800), n_check_samples=64, bench_repeats=20,
+        synth_sequences=150, synth_frames=50, synth_batch=32, model_body="openbody-7k",
+        # the official release's network (8 conv layers, filters 64…512, ×2 down-sampling three times, K = 2)
+        model=ModelConfig(body="openbody-7k", encoder_residual=False, narrow_decoder=True),
+        # the official release: SGD with momentum 0.9, lr 8e-3 (the discriminator's a tenth of it),
+        # ×0.99 per epoch, L2 2e-3, batch 16, 60 epochs
+        train=TrainConfig(epochs=60, batch_size=16, optimizer="sgd", lr=8e-3, momentum=0.9, lr_decay=0.99,
+                          weight_decay=2e-3, disc_lr=8e-4)),
 }
 
 
-def get_profile(name: str | None = None) -> Profile:
-    """The profile named by ``name`` or ``$CAPE_LITE_PROFILE`` (default ``course``)."""
+def get_profile(name=None) -> Profile:
+    """The profile named by ``name`` or ``$CAPE_LITE_PROFILE`` (default ``course``); a
+    :class:`Profile` is returned as it is."""
+    if isinstance(name, Profile):
+        return name
     name = name or os.environ.get("CAPE_LITE_PROFILE", "course")
     if name not in PROFILES:
         raise ValueError(f"unknown profile {name!r}: expected one of {sorted(PROFILES)} (set CAPE_LITE_PROFILE)")
     return PROFILES[name]
+
+
+def model_config(profile=None, **overrides) -> ModelConfig:
+    """The network of a profile (a name, a :class:`Profile` or a :class:`ModelConfig`; default
+    ``$CAPE_LITE_PROFILE``) with field overrides, e.g. ``model_config('course', nz=64)``."""
+    base = profile if isinstance(profile, ModelConfig) else get_profile(profile).model
+    return replace(base, **overrides)
+
+
+def train_config(profile=None, **overrides) -> TrainConfig:
+    """The training of a profile (a name, a :class:`Profile` or a :class:`TrainConfig`) with
+    field overrides, e.g. ``train_config('ci', epochs=5)``."""
+    base = profile if isinstance(profile, TrainConfig) else get_profile(profile).train
+    return replace(base, **overrides)
+
+
+# --------------------------------------------------------------------------------------
+# where things are
+# --------------------------------------------------------------------------------------
+
+class DataNotFoundError(FileNotFoundError):
+    """The shipped data (bodies, SynthCAPE sample, pretrained model) cannot be found."""
+
+
+def data_dir() -> Path:
+    """The folder of the shipped data: ``$CAPE_LITE_DATA`` when set, else the package data
+    installed with ``cape_lite`` (``cape_lite/data_samples`` in a wheel), else the repository's
+    ``data_samples/`` (an editable install or a plain clone)."""
+    env = os.environ.get("CAPE_LITE_DATA")
+    if env:
+        p = Path(env)
+        if not p.is_dir():
+            raise DataNotFoundError(f"CAPE_LITE_DATA={env!r} is not a folder: point it at a copy of the "
+                                    "repository's data_samples/ (body/, synthcape/, checkpoints/)")
+        return p
+    here = Path(__file__).resolve().parent
+    for p in (here / "data_samples", here.parent / "data_samples"):
+        if (p / "body").is_dir():
+            return p
+    raise DataNotFoundError(f"the shipped data was not found next to {here} (expected cape_lite/data_samples/ in an "
+                            "installed wheel or data_samples/ in the repository): reinstall cape_lite, or set "
+                            "CAPE_LITE_DATA to a copy of the repository's data_samples/")
+
+
+def data_path(*parts) -> Path:
+    """A path inside :func:`data_dir` (not checked for existence), e.g. ``data_path('body')``."""
+    try:
+        return data_dir().joinpath(*parts)
+    except DataNotFoundError:
+        if os.environ.get("CAPE_LITE_DATA"):
+            raise
+        return Path(__file__).resolve().parent.parent.joinpath("data_samples", *parts)
 
 
 def device() -> torch.device:

@@ -1,11 +1,13 @@
-"""Clothing as displacements, packed: the SynthCAPE / CAPE dataset format, whole-sequence
-splits, a torch ``Dataset``, and the reader of the real CAPE data's raw layout.
+"""Clothing as displacements, packed: the dataset format shared by SynthCAPE and the real CAPE
+data (``ClothingData``, :func:`pack`, :func:`load`) and a torch ``Dataset`` over it.
+Whole-sequence splits are in :mod:`cape_lite.splits`, the real CAPE reader in
+:mod:`cape_lite.cape_raw`, SynthCAPE's generator and cache in :mod:`cape_lite.synthcape`.
 
 Taught in ``notebooks/02_clothing_as_displacements.ipynb``. A dataset is M frames of
 clothing displacements D (M, N, 3) on a body's own topology (CAPE's S_clo: offsets in the
 canonical pose, added after the pose blend shapes and before skinning), with what CAPE's
 networks are conditioned on: the pose θ (M, 72), its 14-joint rotation condition
-``rot`` (M, 126) and the clothing type ``clo_label`` (M, 4), one-hot in :data:`OUTFITS`.
+``rot`` (M, 126) and the clothing type ``clo_label`` (M, 4), one-hot in :data:`~cape_lite.clothing.CLOTHING_TYPES`.
 
 One dataset is ONE ``.npz`` file (written atomically: an interrupted write leaves the old
 file or none). Field names follow CAPE's own packed data where it has them::
@@ -13,7 +15,7 @@ file or none). Field names follow CAPE's own packed data where it has them::
     disp       (M, N, 3) float32  clothing displacements in the canonical pose, metres
     pose       (M, 72)   float32  SMPL axis-angle pose (joint 0: global orientation)
     rot        (M, 126)  float32  poses.pose_condition(pose): rotation matrices of CLOTHING_JOINTS
-    clo_label  (M, 4)    float32  one-hot clothing type, in the order of OUTFITS
+    clo_label  (M, 4)    float32  one-hot clothing type, in the order of CLOTHING_TYPES
     betas      (M, B)    float32  body shape (B = 10 usually; zeros for CAPE, see pack_cape_raw)
     seq_id     (M,)      int64    sequence id (one body shape + one garment + one motion)
     motion     (M,)      str      motion type of the frame's sequence
@@ -47,38 +49,23 @@ import numpy as np
 import torch
 
 from ._io import atomic_write, content_hash
-from .body import BodyModel, body_content_hash, pose_features
-from .garments import OUTFITS
-from .geometry import rodrigues
-from .poses import MOTIONS, pose_condition
+from .body import BodyModel, body_hash
+from .clothing import CLOTHING_TYPES, clothing_indices, clothing_label
+from .poses import pose_condition
 
 __all__ = [
-    "OUTFITS",
     "FORMAT",
     "FORMAT_VERSION",
-    "DEFAULT_HELDOUT_MOTIONS",
     "DatasetError",
     "ClothingData",
     "ClothingDataset",
-    "clo_label",
-    "outfit_indices",
-    "body_hash",
+    "frame_indices",
     "pack",
     "load",
-    "split",
-    "pack_cape_raw",
-    "pose_blend",
 ]
 
-#: CAPE's four clothing types; ``clo_label`` is the one-hot in this order.
 FORMAT = "cape_lite.clothing_data"
 FORMAT_VERSION = 1
-#: Motion types held out for the unseen-pose test by default (from ``poses.MOTIONS``): punches
-#: (arms forward, elbows bent) and lunges (one leg forward, one back) combine joint angles the
-#: other motions reach only separately.
-DEFAULT_HELDOUT_MOTIONS = ("punch", "lunge")
-assert all(m in MOTIONS for m in DEFAULT_HELDOUT_MOTIONS)
-
 _REQUIRED = ("disp", "pose", "rot", "clo_label", "betas", "seq_id", "motion", "frame", "meta")
 _FACTOR = "factor_"
 _NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
@@ -87,63 +74,6 @@ _NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 class DatasetError(ValueError):
     """A dataset file is missing, truncated, edited or made for another body, or the arrays
     given to :func:`pack` / found in a CAPE folder do not have the expected layout."""
-
-
-# --------------------------------------------------------------------------------------
-# clothing labels and body identity
-# --------------------------------------------------------------------------------------
-
-def outfit_indices(outfit) -> np.ndarray:
-    """Clothing types as names (``'shortlong'``, …) or indices 0…3 → indices (M,) int64."""
-    a = np.asarray(outfit)
-    if a.ndim != 1:
-        raise DatasetError(f"outfit must be a 1-D sequence (M,) of names or indices, got shape {a.shape}")
-    if a.dtype.kind in "USO":
-        idx = np.empty(len(a), dtype=np.int64)
-        for i, name in enumerate(a.tolist()):
-            if name not in OUTFITS:
-                raise DatasetError(f"unknown outfit type {name!r} (at {i}): expected one of {list(OUTFITS)}")
-            idx[i] = OUTFITS.index(name)
-        return idx
-    if a.dtype.kind in "iu":
-        bad = (a < 0) | (a >= len(OUTFITS))
-        if bad.any():
-            i = int(np.where(bad)[0][0])
-            raise DatasetError(f"unknown outfit index {a[i]} (at {i}): expected 0…{len(OUTFITS) - 1} "
-                               f"for {list(OUTFITS)}")
-        return a.astype(np.int64)
-    if a.size == 0:
-        return np.zeros(0, dtype=np.int64)
-    raise DatasetError(f"outfit must hold names {list(OUTFITS)} or integer indices, got dtype {a.dtype}")
-
-
-def clo_label(outfit_names) -> np.ndarray:
-    """CAPE's clothing condition: one-hot (M, 4) float32 in the order of :data:`OUTFITS`.
-
-    ``outfit_names`` (M,): names (``'longshort'``, …) or indices 0…3; an unknown type raises
-    :class:`DatasetError` naming the allowed ones. Taught in notebook 02."""
-    idx = outfit_indices(outfit_names)
-    return np.eye(len(OUTFITS), dtype=np.float32)[idx]
-
-
-def body_hash(body: BodyModel) -> str:
-    """The identity of a body that a dataset records: ``body_content_hash`` of the model's
-    arrays rounded to float32.
-
-    Taken from the model's buffers (so any ``BodyModel`` has one, real SMPL and hand-built
-    ones included) and rounded to float32, so that a float32 and a float64 copy of one body
-    agree. (It differs from the ``content_hash`` in an open body file's meta, which hashes
-    the file's arrays before ``BodyModel`` renormalises the skinning weights.)"""
-    d = body.smpl_dict()
-    return body_content_hash({k: (v if k == "f" else np.asarray(v, dtype=np.float32)) for k, v in d.items()})
-
-
-def pose_blend(body: BodyModel, pose) -> torch.Tensor:
-    """SMPL's pose blend shapes B_P(θ) of ``body``: pose (M, 72) or (M, 24, 3) → (M, N, 3),
-    float64, ``pose_features(rodrigues(θ)) @ posedirs``."""
-    p = torch.as_tensor(np.asarray(pose, dtype=np.float64)).reshape(-1, body.num_joints, 3)
-    feats = pose_features(rodrigues(p))
-    return (feats @ body.posedirs.detach().to("cpu", torch.float64)).reshape(p.shape[0], body.num_vertices, 3)
 
 
 # --------------------------------------------------------------------------------------
@@ -183,13 +113,13 @@ class ClothingData:
 
     @property
     def outfit(self) -> np.ndarray:
-        """(M,) int64 index into :data:`OUTFITS`."""
+        """(M,) int64 index into :data:`CLOTHING_TYPES`."""
         return self.clo_label.argmax(1).astype(np.int64)
 
     @property
     def outfit_names(self) -> np.ndarray:
         """(M,) the clothing type of each frame by name."""
-        return np.asarray(OUTFITS)[self.outfit]
+        return np.asarray(CLOTHING_TYPES)[self.outfit]
 
     def sequences(self) -> dict:
         """{seq_id: frame indices (into this dataset) of that sequence, ordered by frame}."""
@@ -225,7 +155,7 @@ class ClothingData:
                     meta=self.meta.get("generator", {}))
 
     def __repr__(self) -> str:
-        counts = {OUTFITS[i]: int(c) for i, c in enumerate(np.bincount(self.outfit, minlength=4)) if c}
+        counts = {CLOTHING_TYPES[i]: int(c) for i, c in enumerate(np.bincount(self.outfit, minlength=4)) if c}
         body = self.meta.get("body", {}).get("name", "?")
         return (f"ClothingData({len(self)} frames, {len(np.unique(self.seq_id))} sequences, "
                 f"{self.num_vertices} vertices, body={body!r}, outfits={counts})")
@@ -309,7 +239,7 @@ def pack(path, *, disp, pose, betas, outfit, seq_id, motion, frame, body: BodyMo
 
     disp (M, N, 3) clothing displacements in the canonical pose on ``body``'s topology
     (N = body.num_vertices), metres; pose (M, 72) or (M, 24, 3) axis-angle; betas (M, B),
-    B ≤ body.num_betas; outfit (M,) names from :data:`OUTFITS` or indices; seq_id (M,) int;
+    B ≤ body.num_betas; outfit (M,) names from :data:`CLOTHING_TYPES` or indices; seq_id (M,) int;
     motion (M,) str; frame (M,) int; garment_factors {name: (M,) float}; covered (M, N)
     bool/uint8 (1 where a garment covers the vertex); subject (M,) int indexing templates
     (S, N, 3) (per-subject minimal bodies, see :func:`pack_cape_raw`); body: the
@@ -348,7 +278,7 @@ def pack(path, *, disp, pose, betas, outfit, seq_id, motion, frame, body: BodyMo
         raise DatasetError(f"betas must have shape ({M}, B) with 1 ≤ B ≤ {body.num_betas} (usually ({M}, 10)), "
                            f"got {betas_shape}")
     betas = _float_array("betas", betas, betas_shape, f"({M}, {betas_shape[1]})")
-    oidx = outfit_indices(outfit)
+    oidx = clothing_indices(outfit)
     if oidx.shape != (M,):
         raise DatasetError(f"outfit must have shape ({M},), got {oidx.shape}")
     seq_id = _int_array("seq_id", seq_id, M)
@@ -369,7 +299,7 @@ def pack(path, *, disp, pose, betas, outfit, seq_id, motion, frame, body: BodyMo
         if bad.any():
             sid = int(s[1:][bad][0])
             vals = sorted(set(arr[s == sid].tolist()))
-            vals = [OUTFITS[v] for v in vals] if what == "outfit" else vals
+            vals = [CLOTHING_TYPES[v] for v in vals] if what == "outfit" else vals
             raise DatasetError(f"sequence {sid} mixes {what}s {vals}: a sequence is one body shape + garment + motion")
     dup = same & (fr[1:] == fr[:-1])
     if dup.any():
@@ -378,7 +308,7 @@ def pack(path, *, disp, pose, betas, outfit, seq_id, motion, frame, body: BodyMo
     arrays = {
         "disp": disp, "pose": pose,
         "rot": pose_condition(torch.as_tensor(pose, dtype=torch.float64)).numpy().astype(np.float32),
-        "clo_label": clo_label(oidx), "betas": betas, "seq_id": seq_id, "motion": motion, "frame": frame,
+        "clo_label": clothing_label(oidx), "betas": betas, "seq_id": seq_id, "motion": motion, "frame": frame,
     }
     factors = dict(garment_factors or {})
     for name, v in factors.items():
@@ -415,7 +345,7 @@ def pack(path, *, disp, pose, betas, outfit, seq_id, motion, frame, body: BodyMo
                  "file_content_hash": body.meta.get("content_hash")},
         "N": N,
         "M": M,
-        "outfits": list(OUTFITS),
+        "outfits": list(CLOTHING_TYPES),
         "garment_factors": sorted(factors),
         "generator": generator,
     }
@@ -477,64 +407,6 @@ def load(path, body: BodyModel | None = None) -> ClothingData:
 
 
 # --------------------------------------------------------------------------------------
-# splits by whole sequence
-# --------------------------------------------------------------------------------------
-
-def split(data: ClothingData, test_fraction: float = 0.2, heldout_motions=None, seed: int = 0) -> dict:
-    """Train / test / unseen-pose split by whole sequence. Taught in notebook 02.
-
-    Returns {'train', 'test', 'unseen_pose'}: sorted int64 index arrays into ``data``.
-    'unseen_pose' holds every frame of the ``heldout_motions`` (motion types never seen in
-    training: CAPE's held-out-pose test). None (the default) means those of
-    ``DEFAULT_HELDOUT_MOTIONS`` that occur in the data (a small dataset may lack some); motions
-    named explicitly must occur, and ``()`` holds none out. Of the other sequences, ``round(test_fraction · n)``
-    of the n sequences of each outfit type go to 'test' (at least one, and at least one left
-    for training, when an outfit has two or more sequences and test_fraction > 0), the rest to
-    'train'. Deterministic given ``seed`` (each outfit type draws from its own generator, so
-    adding an outfit does not reshuffle the others).
-
-    Why whole sequences: adjacent frames of a captured or simulated motion differ by about
-    0.25 mm, far below the model's error, so a test frame whose neighbours are in the
-    training set measures memorisation, not generalisation.
-    """
-    if not 0 <= test_fraction < 1:
-        raise DatasetError(f"test_fraction must be in [0, 1), got {test_fraction}")
-    if isinstance(heldout_motions, str):
-        heldout_motions = (heldout_motions,)
-    present = sorted(set(data.motion.tolist()))
-    if heldout_motions is None:
-        heldout_motions = [m for m in DEFAULT_HELDOUT_MOTIONS if m in present]
-    heldout = tuple(heldout_motions)
-    absent = [m for m in heldout if m not in present]
-    if absent:
-        raise DatasetError(f"held-out motions {absent} do not occur in the data; it has {present} "
-                           "(pass heldout_motions=... with some of those, or () for no unseen-pose split)")
-    unseen_mask = np.isin(data.motion, heldout) if heldout else np.zeros(len(data), dtype=bool)
-    outfit = data.outfit
-    seqs = data.sequences()
-    test_mask = np.zeros(len(data), dtype=bool)
-    by_outfit = {o: [] for o in range(len(OUTFITS))}
-    for sid, idx in seqs.items():
-        if len(set(data.motion[idx].tolist())) > 1 or len(set(outfit[idx].tolist())) > 1:
-            raise DatasetError(f"sequence {sid} mixes motions or outfits: cannot split by whole sequence")
-        if not unseen_mask[idx[0]]:
-            by_outfit[int(outfit[idx[0]])].append(sid)
-    for o, ids in by_outfit.items():
-        n = len(ids)
-        if n == 0:
-            continue
-        n_test = int(round(test_fraction * n))
-        if test_fraction > 0 and n >= 2:
-            n_test = min(max(n_test, 1), n - 1)
-        rng = np.random.default_rng([int(seed), o])
-        for sid in np.asarray(sorted(ids))[rng.permutation(n)[:n_test]]:
-            test_mask[seqs[int(sid)]] = True
-    train_mask = ~unseen_mask & ~test_mask
-    return {k: np.where(m)[0].astype(np.int64) for k, m in
-            (("train", train_mask), ("test", test_mask), ("unseen_pose", unseen_mask))}
-
-
-# --------------------------------------------------------------------------------------
 # torch Dataset
 # --------------------------------------------------------------------------------------
 
@@ -579,325 +451,3 @@ class ClothingDataset(torch.utils.data.Dataset):
         return item
 
 
-# --------------------------------------------------------------------------------------
-# the real CAPE data
-# --------------------------------------------------------------------------------------
-
-_CAPE_LAYOUT = ("<root>/sequences/<subject>/<cloth>_<seq>/*.npz (keys pose (72,), v_cano (N, 3), v_posed, transl) "
-                "and <root>/minimal_body_shape/<subject>/<subject>_minimal.npy (N, 3)")
-
-
-def _frame_number(p: Path):
-    m = re.search(r"(\d+)$", p.stem)
-    return int(m.group(1)) if m else None
-
-
-def _read_frame(p: Path, N: int, body_name: str):
-    try:
-        with np.load(p, allow_pickle=False) as z:
-            missing = [k for k in ("pose", "v_cano") if k not in z.files]
-            if missing:
-                raise DatasetError(f"{p} lacks the keys {missing} (a CAPE frame has pose (72,), v_cano (N, 3), "
-                                   f"v_posed, transl; found {z.files})")
-            pose, v = np.asarray(z["pose"], dtype=np.float64), np.asarray(z["v_cano"], dtype=np.float64)
-    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError) as e:
-        raise DatasetError(f"{p} is not a readable CAPE frame .npz (truncated or corrupt?): {e}") from e
-    if pose.size != 72:
-        raise DatasetError(f"{p}: pose must have 72 numbers (24 axis-angle joints), got shape {pose.shape}")
-    if v.ndim != 2 or v.shape[1] != 3:
-        raise DatasetError(f"{p}: v_cano must have shape (N, 3), got {v.shape}")
-    _check_vertex_count(v.shape[0], N, body_name, p)
-    return pose.reshape(72), v
-
-
-def _check_vertex_count(n, N, body_name, where):
-    if n != N:
-        raise DatasetError(f"{where}: CAPE data has {n} vertices per mesh but body '{body_name}' has {N}: "
-                           "CAPE lives on SMPL's topology (6890 vertices): load your SMPL model "
-                           "(cape_lite.load_body('…/SMPL_NEUTRAL.pkl')) to pack it")
-
-
-def pack_cape_raw(root, out_path, body: BodyModel, subjects=None, outfits=None, every_nth: int = 1,
-                  meta: dict | None = None, progress: bool = True) -> Path:
-    """Pack the real CAPE data (licence-restricted; never shipped) into one dataset file.
-    Taught in notebook 02.
-
-    Reads CAPE's raw layout ``root/sequences/<subject>/<cloth>_<seq>/*.npz`` (per frame:
-    ``pose`` (72,), ``v_cano`` (N, 3) the clothed registration in the canonical pose,
-    ``v_posed``, ``transl``; only the first two are used) and
-    ``root/minimal_body_shape/<subject>/<subject>_minimal.npy`` (N, 3), the subject's
-    minimally clothed body in the zero pose. ``<cloth>`` (``shortlong_hips`` → 'shortlong',
-    motion 'hips') must be one of :data:`OUTFITS`. ``subjects`` / ``outfits`` restrict what is
-    read; ``every_nth`` keeps every n-th frame of each sequence. N must equal
-    ``body.num_vertices`` (6890 for CAPE: load your SMPL model); nothing else about the
-    topology is assumed.
-
-    The displacement is CAPE's S_clo (Eq. 3: T_clo = T̄ + B_S(β) + B_P(θ) + S_clo), with the
-    subject's own minimal template in place of T̄ + B_S(β)::
-
-        D = v_cano − minimal − pose_blend(pose),  pose_blend(θ) = pose_features(R(θ)) @ posedirs
-
-    ``v_cano`` was unposed by inverting the skinning only, so it still holds the body's
-    pose-dependent correctives; subtracting the body model's B_P(θ) leaves the clothing.
-    The minimal template is used rather than fitted betas because CAPE provides no betas and
-    a 10-D fit would leave millimetres of body-shape residual inside D.
-
-    So betas are stored as zeros (M, min(10, body.num_betas)), and the templates travel with
-    the data: ``templates`` (S, N, 3) once per subject and ``subject`` (M,) per frame (not a
-    per-frame copy, which would double the file); the clothed canonical mesh is
-    ``templates[subject] + pose_blend(body, pose) + disp``. Sequence names
-    ('<subject>/<folder>') and subject names are in ``meta['generator']``.
-    Returns the path written.
-    """
-    root = Path(root)
-    seq_root, min_root = root / "sequences", root / "minimal_body_shape"
-    if not seq_root.is_dir() or not min_root.is_dir():
-        raise DatasetError(f"{root} is not a CAPE folder: expected {_CAPE_LAYOUT}")
-    if not isinstance(every_nth, int) or every_nth < 1:
-        raise DatasetError(f"every_nth must be an integer ≥ 1, got {every_nth!r}")
-    available = sorted(p.name for p in seq_root.iterdir() if p.is_dir())
-    if subjects is None:
-        subjects = available
-    else:
-        subjects = [str(s) for s in ([subjects] if isinstance(subjects, (str, int)) else subjects)]
-        unknown = [s for s in subjects if s not in available]
-        if unknown:
-            raise DatasetError(f"subjects {unknown} are not in {seq_root}: it has {available}")
-    keep = set(OUTFITS) if outfits is None else {OUTFITS[i] for i in outfit_indices(
-        [outfits] if isinstance(outfits, str) else list(outfits))}
-    if not subjects:
-        raise DatasetError(f"{seq_root} holds no subject folders: expected {_CAPE_LAYOUT}")
-    N = body.num_vertices
-
-    # the sequence folders, checked before anything is read
-    jobs = []
-    for si, subj in enumerate(subjects):
-        for folder in sorted(p for p in (seq_root / subj).iterdir() if p.is_dir()):
-            cloth, _, motion = folder.name.partition("_")
-            if cloth not in OUTFITS or not motion:
-                raise DatasetError(f"{folder}: a CAPE sequence folder is named <cloth>_<seq> with <cloth> one of "
-                                   f"{list(OUTFITS)} (e.g. shortlong_hips), got {folder.name!r}")
-            if cloth in keep:
-                jobs.append((si, subj, folder, cloth, motion))
-    if not jobs:
-        raise DatasetError(f"no sequences of outfits {sorted(keep)} for subjects {subjects} under {seq_root}")
-
-    templates = []
-    for subj in subjects:
-        p = min_root / subj / f"{subj}_minimal.npy"
-        if not p.exists():
-            raise DatasetError(f"missing the minimal body of subject {subj}: expected {p}")
-        try:
-            t = np.load(p, allow_pickle=False)
-        except (ValueError, OSError, EOFError) as e:
-            raise DatasetError(f"{p} is not a readable .npy (truncated or corrupt?): {e}") from e
-        if t.ndim != 2 or t.shape[1] != 3:
-            raise DatasetError(f"{p} must hold the minimal body's vertices (N, 3), got {t.shape}")
-        _check_vertex_count(t.shape[0], N, body.name, p)
-        templates.append(t.astype(np.float64))
-
-    try:
-        from tqdm.auto import tqdm
-    except ImportError:  # pragma: no cover
-        tqdm = None
-    it = tqdm(jobs, desc="CAPE sequences", disable=not progress) if tqdm else jobs
-    parts = {k: [] for k in ("disp", "pose", "outfit", "seq_id", "motion", "frame", "subject")}
-    seq_names = []
-    for sid, (si, subj, folder, cloth, motion) in enumerate(it):
-        files = sorted(folder.glob("*.npz"))
-        if not files:
-            raise DatasetError(f"{folder} holds no frame files (*.npz): expected {_CAPE_LAYOUT}")
-        nums = [_frame_number(f) for f in files]
-        if None in nums or len(set(nums)) != len(nums):
-            nums = list(range(len(files)))
-        order = np.argsort(nums, kind="stable")[::every_nth]
-        poses, verts = zip(*(_read_frame(files[i], N, body.name) for i in order))
-        poses, verts = np.stack(poses), np.stack(verts)
-        if not (np.isfinite(poses).all() and np.isfinite(verts).all()):
-            raise DatasetError(f"{folder}: pose or v_cano contain NaN or infinite values")
-        D = verts - templates[si][None] - pose_blend(body, poses).numpy()
-        T = len(order)
-        parts["disp"].append(D.astype(np.float32))
-        parts["pose"].append(poses)
-        parts["outfit"] += [OUTFITS.index(cloth)] * T
-        parts["seq_id"] += [sid] * T
-        parts["motion"] += [motion] * T
-        parts["frame"] += [nums[i] for i in order]
-        parts["subject"] += [si] * T
-        seq_names.append(f"{subj}/{folder.name}")
-    M = len(parts["seq_id"])
-    generator = {"source": "CAPE raw data", "root": str(root), "subjects": list(subjects),
-                 "sequences": seq_names, "every_nth": every_nth,
-                 "disp": "v_cano - minimal - pose_blend(pose)", "betas": "zeros: the subject templates replace T + B_S"}
-    generator.update(meta or {})
-    return pack(out_path, disp=np.concatenate(parts["disp"]), pose=np.concatenate(parts["pose"]),
-                betas=np.zeros((M, min(10, body.num_betas)), dtype=np.float32), outfit=np.asarray(parts["outfit"]),
-                seq_id=np.asarray(parts["seq_id"]), motion=np.asarray(parts["motion"]),
-                frame=np.asarray(parts["frame"]), subject=np.asarray(parts["subject"]),
-                templates=np.stack(templates), body=body, meta=generator)
-
-
-# --------------------------------------------------------------------------------------
-# SynthCAPE: generate, measure, pack, cache
-# --------------------------------------------------------------------------------------
-
-SYNTH_VERSION = 2  # bump whenever synth/garments/poses change what a spec generates
-
-
-@dataclass(frozen=True)
-class SynthSpec:
-    """What a SynthCAPE dataset is made of. Simulated on ``sim_body`` and stored on
-    ``out_body`` (D transferred barycentrically in the canonical pose)."""
-
-    sequences_per_outfit: int = 32
-    frames: int = 40
-    batch: int = 32
-    fps: float = 15.0
-    seed: int = 0
-    sim_body: str = "openbody-7k"
-    out_body: str = "openbody-2k"
-
-    @staticmethod
-    def from_profile(profile=None, seed: int = 0) -> "SynthSpec":
-        from .config import get_profile
-        p = get_profile(profile) if not hasattr(profile, "synth_frames") else profile
-        return SynthSpec(sequences_per_outfit=p.synth_sequences, frames=p.synth_frames, batch=p.synth_batch, seed=seed,
-                         out_body=p.model_body)
-
-
-def _transfer_weights(src: BodyModel, dst: BodyModel):
-    """Barycentric weights of each dst template vertex's closest point on the src template."""
-    from .geometry import barycentric_closest_points
-    return barycentric_closest_points(src.v_template.double().cpu().numpy(), src.faces.cpu().numpy(),
-                                      dst.v_template.double().cpu().numpy())
-
-
-def _sequence_plan(spec: SynthSpec):
-    """Every sequence's outfit, shape, garment factors and motion, drawn from one seeded RNG."""
-    from .garments import sample_factors
-    rng = np.random.default_rng(spec.seed)
-    motions = sorted(MOTIONS)
-    plan = []
-    for o in OUTFITS:
-        for _ in range(spec.sequences_per_outfit):
-            betas = np.zeros(10)
-            betas[:4] = rng.normal(0, [1.0, 1.0, 0.8, 0.5])
-            m = motions[len(plan) % len(motions)] if spec.sequences_per_outfit * 4 >= len(motions) else motions[rng.integers(len(motions))]
-            plan.append(dict(outfit=o, betas=np.clip(betas, -2.5, 2.5), factors=sample_factors(o, rng), motion=m,
-                             amplitude=float(rng.uniform(0.6, 1.0)), speed=float(rng.uniform(0.3, 0.7)),
-                             side=str(rng.choice(["left", "right", "both"])) if MOTIONS[m].sided else "both",
-                             phase0=float(rng.uniform(0, 1))))
-    return plan
-
-
-def synthesize(spec: SynthSpec, progress: bool = True) -> dict:
-    """Simulate SynthCAPE: returns the arrays for :func:`pack` (on ``spec.out_body``) and a
-    quality report. Deterministic on CPU for a given spec."""
-    from tqdm.auto import tqdm
-    from .garments import make_garment
-    from .poses import motion_sequence
-    from .synth import Draper
-    torch.manual_seed(spec.seed)
-    sim = load_body_cached(spec.sim_body)
-    out = load_body_cached(spec.out_body) if spec.out_body != spec.sim_body else sim
-    tidx, tw = _transfer_weights(sim, out) if out is not sim else (None, None)
-    plan = _sequence_plan(spec)
-    draper = Draper(sim)
-    T = spec.frames
-    chunks = {k: [] for k in ("disp", "covered", "pose", "betas")}
-    spikes = []
-    bar = tqdm(total=len(plan) * T, desc="SynthCAPE frames", disable=not progress)
-    for s0 in range(0, len(plan), spec.batch):
-        part = plan[s0:s0 + spec.batch]
-        garments = [make_garment(sim, q["betas"], q["factors"]) for q in part]
-        poses = np.stack([motion_sequence(q["motion"], T, fps=spec.fps, cycles_per_second=q["speed"],
-                                          amplitude=q["amplitude"], side=q["side"], phase0=q["phase0"]) for q in part])
-        betas = np.stack([q["betas"] for q in part])
-        r = draper.drape(garments, betas, poses, progress=False)
-        D, cov = r.disp.double().cpu().numpy(), r.covered.cpu().numpy()
-        if tidx is not None:
-            D = np.einsum("nk,stnkc->stnc", tw, D[:, :, tidx])
-            cov = np.einsum("nk,stnk->stn", tw, cov[:, :, tidx].astype(np.float64)) >= 0.5
-        chunks["disp"].append(D.astype(np.float32))
-        chunks["covered"].append(cov)
-        chunks["pose"].append(poses)
-        chunks["betas"].append(np.repeat(betas[:, None], T, 1))
-        spikes.append(r.spikes.cpu().numpy())
-        bar.update(len(part) * T)
-    bar.close()
-    S = len(plan)
-    arrays = dict(
-        disp=np.concatenate(chunks["disp"]).reshape(S * T, out.num_vertices, 3),
-        covered=np.concatenate(chunks["covered"]).reshape(S * T, out.num_vertices),
-        pose=np.concatenate(chunks["pose"]).reshape(S * T, 72),
-        betas=np.concatenate(chunks["betas"]).reshape(S * T, 10),
-        outfit=np.repeat([q["outfit"] for q in plan], T),
-        seq_id=np.repeat(np.arange(S), T),
-        motion=np.repeat([q["motion"] for q in plan], T),
-        frame=np.tile(np.arange(T), S),
-        garment_factors={k: np.repeat([q["factors"].as_dict()[k] for q in plan], T) for k in plan[0]["factors"].as_dict()},
-    )
-    spikes = np.concatenate(spikes)
-    step = np.linalg.norm(np.diff(arrays["disp"].reshape(S, T, -1, 3), axis=1), axis=-1)
-    report = {"frames": S * T, "sequences": S, "clipped_spikes": int(spikes.sum()),
-              "frames_with_spikes": int((spikes > 0).sum()),
-              "frame_to_frame_change_mm": {"mean": round(float(step.mean() * 1000), 3),
-                                           "p99": round(float(np.percentile(step, 99) * 1000), 2)} if T > 1 else None}
-    return {"arrays": arrays, "report": report, "plan": plan, "body": out}
-
-
-_BODY_CACHE: dict = {}
-
-
-def load_body_cached(name: str) -> BodyModel:
-    from .body import load_body
-    if name not in _BODY_CACHE:
-        _BODY_CACHE[name] = load_body(name)
-    return _BODY_CACHE[name]
-
-
-def synthcape_path(spec: SynthSpec) -> Path:
-    """Where the dataset of a spec is cached: ``cache_dir()/synthcape/<key>.npz``."""
-    from .config import cache_dir
-    from dataclasses import asdict
-    from .synth import DrapeParams
-    key = json.dumps({**spec.__dict__, "version": SYNTH_VERSION, "drape": asdict(DrapeParams()),
-                      "sim": body_hash(load_body_cached(spec.sim_body))[:16],
-                      "out": body_hash(load_body_cached(spec.out_body))[:16]}, sort_keys=True)
-    import hashlib
-    return cache_dir() / "synthcape" / f"synthcape-{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz"
-
-
-def make_synthcape(spec: SynthSpec, path=None, force: bool = False, report: bool = False, progress: bool = True):
-    """Generate (or reuse from the cache) a SynthCAPE dataset; returns (path, ClothingData).
-    A second call with the same spec reuses the file; an interrupted run leaves the old file
-    or none (atomic write)."""
-    path = Path(path) if path is not None else synthcape_path(spec)
-    if path.exists() and not force:
-        try:
-            return path, load(path, load_body_cached(spec.out_body))
-        except DatasetError:
-            pass  # a damaged cache entry is rebuilt
-    from dataclasses import asdict
-    from .synth import DrapeParams
-    res = synthesize(spec, progress=progress)
-    if report:
-        from .synth import quality_report
-        res["report"].update(quality_report(spec, progress=progress))
-    a = res["arrays"]
-    pack(path, disp=a["disp"], pose=a["pose"], betas=a["betas"], outfit=a["outfit"], seq_id=a["seq_id"],
-         motion=a["motion"], frame=a["frame"], body=res["body"], garment_factors=a["garment_factors"],
-         covered=a["covered"], meta={"generator": "cape_lite SynthCAPE", "version": SYNTH_VERSION,
-                                     "spec": spec.__dict__, "drape": asdict(DrapeParams()), "seed": spec.seed,
-                                     "quality": res["report"]})
-    return path, load(path, res["body"])
-
-
-SAMPLE_PATH = Path(__file__).resolve().parent.parent / "data_samples" / "synthcape" / "synthcape-sample.npz"
-
-
-def load_sample() -> ClothingData:
-    """The small SynthCAPE sample shipped in ``data_samples/synthcape/`` (the ``ci`` spec:
-    8 sequences × 6 frames on openbody-2k, simulated on openbody-7k), with its quality report
-    in ``meta['generator']['quality']``: notebooks can start without simulating."""
-    return load(SAMPLE_PATH, load_body_cached("openbody-2k"))

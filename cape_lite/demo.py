@@ -58,7 +58,7 @@ def run_dressing(out, seed=0, model=None, temperature: float = DRESS_TEMPERATURE
     """Dress the model's body (the shipped generator's is ``openbody-2k``) with DRESS_SAMPLES
     draws of z ~ N(0, temperature² I) for every clothing type, in each of DRESS_POSES: one picture
     per clothing type (rows of the same z across poses: the same outfit moving), one OBJ per mesh."""
-    from .garments import OUTFITS
+    from .clothing import CLOTHING_TYPES
     from .sample import dress, load_pretrained
     from .viz import clothing_rgb, render_meshes
     out = Path(out)
@@ -69,7 +69,7 @@ def run_dressing(out, seed=0, model=None, temperature: float = DRESS_TEMPERATURE
     g = torch.Generator().manual_seed(seed)
     poses = torch.cat([named_pose(p) for p in DRESS_POSES])
     written = []
-    for clothing in OUTFITS:
+    for clothing in CLOTHING_TYPES:
         z = temperature * torch.randn(DRESS_SAMPLES, model.config.nz, generator=g)
         meshes, rgb, titles = [], [], []
         for k in range(DRESS_SAMPLES):

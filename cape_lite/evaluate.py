@@ -144,7 +144,7 @@ def evaluate_models(models: dict, data, splits: dict, mask=None, split_names=SPL
 class ClothingTypeJudge:
     """Which clothing type does a displacement field look like? A logistic regression on the
     ``nz`` PCA codes of real training displacements (scikit-learn), fitted once per dataset.
-    ``judge(disp)`` (M, N, 3) → (M,) int indices into ``OUTFITS``; ``judge.accuracy(data, idx)``
+    ``judge(disp)`` (M, N, 3) → (M,) int indices into ``CLOTHING_TYPES``; ``judge.accuracy(data, idx)``
     its accuracy on real frames (the reference for :func:`sample_type_accuracy`)."""
 
     def __init__(self, data, train_idx, nz: int = 18, seed: int = 0):
@@ -175,8 +175,7 @@ def sample_type_accuracy(model, data, judge: ClothingTypeJudge, pose_indices, n_
     and let ``judge`` say which type each looks like. Returns {'per_type': {name: fraction},
     'mean': float, 'confusion': (4, 4) int array, rows requested, columns judged}."""
     from .datasets import frame_indices
-    from .garments import OUTFITS
-    from .sample import clothing_one_hot
+    from .clothing import CLOTHING_TYPES, clothing_one_hot
     if not model.config.conditional:
         raise ValueError("sample_type_accuracy needs a conditional model (the clothing type is its condition)")
     if n_per_type < 1 or not (temperature >= 0 and math.isfinite(temperature)):
@@ -186,19 +185,19 @@ def sample_type_accuracy(model, data, judge: ClothingTypeJudge, pose_indices, n_
     g = torch.Generator().manual_seed(seed)
     p = next(model.parameters())
     rot = torch.from_numpy(np.ascontiguousarray(data.rot[rng.choice(idx, n_per_type)])).to(p)
-    conf = np.zeros((len(OUTFITS), len(OUTFITS)), dtype=np.int64)
+    conf = np.zeros((len(CLOTHING_TYPES), len(CLOTHING_TYPES)), dtype=np.int64)
     was = model.training
     model.eval()
     try:
-        for c in range(len(OUTFITS)):
+        for c in range(len(CLOTHING_TYPES)):
             clo = clothing_one_hot(c, n_per_type).to(p)
             z = (float(temperature) * torch.randn(n_per_type, model.config.nz, generator=g)).to(p)
             with torch.no_grad():
                 judged = judge(model.decode(z, rot, clo))
-            conf[c] = np.bincount(judged, minlength=len(OUTFITS))
+            conf[c] = np.bincount(judged, minlength=len(CLOTHING_TYPES))
     finally:
         model.train(was)
-    per_type = {OUTFITS[c]: float(conf[c, c] / n_per_type) for c in range(len(OUTFITS))}
+    per_type = {CLOTHING_TYPES[c]: float(conf[c, c] / n_per_type) for c in range(len(CLOTHING_TYPES))}
     return {"per_type": per_type, "mean": float(np.mean(list(per_type.values()))), "confusion": conf}
 
 
@@ -274,7 +273,7 @@ def _plain(x):
 
 def _run_key(cfg, train_cfg, data, train_idx) -> dict:
     """What a finished run must share with this one to be reused (or an unfinished one to be resumed)."""
-    from .train import RESUMABLE_FIELDS, dataset_hash, index_hash  # the checkpoint's own identity of a run
+    from .checkpoint import RESUMABLE_FIELDS, dataset_hash, index_hash  # the checkpoint's own identity of a run
     tc = {k: v for k, v in _plain(train_cfg).items() if k not in RESUMABLE_FIELDS}
     return {"model_config": None if cfg is None else _plain(cfg), "train_config": tc,
             "data": dataset_hash(data), "train_idx": index_hash(np.asarray(train_idx, dtype=np.int64))}
@@ -316,7 +315,9 @@ def _fit_pca(folder: Path, nz, data, train_idx, retrain):
 def _train_model(folder: Path, cfg, train_overrides, profile, data, train_idx, retrain, device, progress, val_idx=None):
     """A finished run with the same key and target (epochs, max_steps) is loaded; one with the
     same key but unfinished or shorter is resumed; anything else is trained afresh."""
-    from .train import Trainer, load_checkpoint, train_config
+    from .checkpoint import load_checkpoint
+    from .config import train_config
+    from .train import Trainer
     tcfg = train_config(profile, **train_overrides)
     key, target = _run_key(cfg, tcfg, data, train_idx), _target(tcfg)
     ckpt = folder / "checkpoint.pt"
@@ -361,7 +362,9 @@ def run_table2(profile=None, out_dir=None, nz: int = 18, data=None, retrain: boo
     The networks are built on the data's body."""
     from .baselines import TABLE2_MODELS, slug, table2_variants
     from .config import cache_dir, get_profile
-    from .datasets import SynthSpec, load_body_cached, make_synthcape, split
+    from .body import load_body_cached
+    from .splits import split
+    from .synthcape import SynthSpec, make_synthcape
     from .model import clothed_region_mask
     pname = get_profile(profile).name
     if data is None:

@@ -4,9 +4,7 @@ garment's rest shape in the canonical pose (body + looseness along the normal).
 
 Taught in ``notebooks/02_clothing_as_displacements.ipynb``.
 
-Outfit names follow CAPE: ``<top><bottom>`` with ``short``/``long`` sleeves, then
-``short``/``long`` legs: shortlong = T-shirt + trousers, shortshort = T-shirt + shorts,
-longshort = long sleeves + shorts, longlong = long sleeves + trousers.
+Outfits are CAPE's clothing types (``cape_lite.clothing.CLOTHING_TYPES``).
 """
 from __future__ import annotations
 
@@ -16,24 +14,17 @@ import numpy as np
 import torch
 
 from .body import JOINT_NAMES, PART_NAMES, BodyModel
+from .clothing import clothing_index
 from .geometry import vertex_normals
 
-__all__ = ["OUTFITS", "GarmentError", "GarmentFactors", "Garment", "sample_factors", "make_garment", "outfit_index"]
+__all__ = ["GarmentError", "GarmentFactors", "Garment", "sample_factors", "make_garment"]
 
-OUTFITS = ("shortlong", "shortshort", "longshort", "longlong")
 _P = PART_NAMES.index
 _J = JOINT_NAMES.index
 
 
 class GarmentError(ValueError):
-    """An unknown outfit type or garment factors out of their range."""
-
-
-def outfit_index(outfit: str) -> int:
-    """Position of an outfit in ``OUTFITS`` (the one-hot clothing label's order)."""
-    if outfit not in OUTFITS:
-        raise GarmentError(f"unknown outfit type {outfit!r}: expected one of {list(OUTFITS)}")
-    return OUTFITS.index(outfit)
+    """Garment factors out of their range, or a body without part labels."""
 
 
 #: name → (low, high) of every garment factor; lengths are fractions of the limb, heights and
@@ -74,8 +65,8 @@ class GarmentFactors:
         return {k: v for k, v in self.__dict__.items() if k != "outfit"}
 
     def validate(self):
-        """Raise :class:`GarmentError` for an unknown outfit or a factor outside its range."""
-        outfit_index(self.outfit)
+        """Raise :class:`ClothingTypeError` for an unknown outfit, :class:`GarmentError` for a factor outside its range."""
+        clothing_index(self.outfit)
         kinds = {"sleeve_length": "short" if self.outfit.startswith("short") else "long",
                  "leg_length": "short" if self.outfit.endswith("short") else "long"}
         for name, value in self.as_dict().items():
@@ -88,7 +79,7 @@ class GarmentFactors:
 
 def sample_factors(outfit: str, rng: np.random.Generator) -> GarmentFactors:
     """Random garment factors for an outfit type, uniform within ``FACTOR_RANGES``."""
-    outfit_index(outfit)
+    clothing_index(outfit)
     u = lambda k: float(rng.uniform(*FACTOR_RANGES[k]))
     sleeve = "short" if outfit.startswith("short") else "long"
     legs = "short" if outfit.endswith("short") else "long"

@@ -5,22 +5,13 @@ clothed region (``model.clothed_region_mask``: head, hands and feet out, as in t
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 import torch.nn.functional as F
 
+from .config import LossWeights
+
 __all__ = ["LossWeights", "reconstruction_l1", "edge_loss", "kl_divergence", "generator_gan_loss",
            "discriminator_gan_loss", "generator_loss"]
-
-
-@dataclass(frozen=True)
-class LossWeights:
-    """Eq. 9's weights, as in the official release."""
-
-    edge: float = 1.0     # γ_edge
-    kl: float = 8e-4      # γ_kl
-    gan: float = 0.1      # γ_gan
 
 
 def _mask_tensor(mask, n, device):

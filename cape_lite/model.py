@@ -16,15 +16,14 @@ appended both to z and to every vertex's features before each decoder block. The
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, replace
-
 import numpy as np
 import torch
 from torch import nn
 
+from .config import ModelConfig, model_config
 from .graph import ChebConv, MeshSampling, Pool, ResBlock, Unpool, mesh_sampling
 
-__all__ = ["ModelConfig", "MODEL_CONFIGS", "model_config", "CAPE", "PatchDiscriminator", "ConditionNets",
+__all__ = ["ModelConfig", "model_config", "CAPE", "PatchDiscriminator", "ConditionNets",
            "clothed_region_mask", "POSE_DIM", "N_CLOTHING"]
 
 POSE_DIM = 126     # 14 clothing joints × 3 × 3
@@ -32,80 +31,6 @@ N_CLOTHING = 4     # shortlong, shortshort, longshort, longlong
 #: The decoder's last convolution starts at this fraction of its Xavier initialisation, so that an
 #: untrained generator outputs displacements of millimetres (the data's scale) instead of ~1 m.
 OUTPUT_INIT_SCALE = 1e-2
-
-
-@dataclass(frozen=True)
-class ModelConfig:
-    """Everything that defines a network (stored in checkpoints; a checkpoint of another config
-    is refused). ``filters[i]`` are the output channels of encoder layer i; the mesh is
-    down-sampled by ``ds_factor`` after each layer listed in ``pool_after`` (0-based), and the
-    decoder mirrors it. ``reduction``: channels of the 1 × 1 layer before the encoder's linear
-    layers (the release's ``reduce_dim``; None: none, as CoMA); with ``narrow_decoder`` the
-    decoder's first linear layer makes that many channels too and a 1 × 1 layer widens them to
-    ``filters[-1]`` (as the release). ``residual``: the decoder's residual blocks (the paper's
-    ablation); ``encoder_residual``: residual blocks in the encoder too (the release's
-    ``use_res_block``, off there). ``condition_encoder``: the encoder sees the condition features
-    too, q(z | x, c) (the release's ``cond_encoder``, off there).
-
-    The ``paper`` configuration is the release's network; ``course`` departs from it where a
-    measurement on SynthCAPE said so (notebook 05): a residual encoder and a full-width decoder
-    input converge faster in a CPU budget."""
-
-    body: str = "openbody-2k"
-    nz: int = 18
-    nz_cond: int = 24
-    nz_cond2: int = 8
-    filters: tuple = (64, 64, 128, 128, 256, 256, 512, 512)
-    pool_after: tuple = (1, 3, 5)
-    ds_factor: float = 2.0
-    K: int = 2
-    reduction: int | None = 16
-    residual: bool = True          # decoder ResBlocks ('bottleneck'); False: plain graph convs
-    encoder_residual: bool = True  # encoder ResBlocks ('full'); False: plain graph convs (the release's default)
-    condition_encoder: bool = False  # q(z | x, c): condition features appended to the encoder's input
-    narrow_decoder: bool = False   # True: the decoder's linear layer makes `reduction` channels, then a 1 × 1 layer widens them (the release)
-    conditional: bool = True       # False: an unconditional auto-encoder (CoMA)
-    variational: bool = True       # False: z = μ (a plain auto-encoder, as CoMA)
-    discriminator: bool = True     # trained with the patchwise discriminator (the GAN part)
-    disc_filters: tuple = (32, 64, 64)  # three conv + down-sampling blocks, then a conv to one logit
-    name: str = "cape"
-
-    def to_dict(self) -> dict:
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
-
-    @staticmethod
-    def from_dict(d: dict) -> "ModelConfig":
-        known = {f for f in ModelConfig.__dataclass_fields__}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown model-config fields {sorted(unknown)}: expected a subset of {sorted(known)}")
-        return ModelConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
-
-    @property
-    def sampling_factors(self) -> tuple:
-        n_pool = max(len(self.pool_after), len(self.disc_filters) if self.discriminator else 0)
-        return (float(self.ds_factor),) * n_pool
-
-
-MODEL_CONFIGS = {
-    # the official release's network (8 conv layers, filters 64…512, ×2 down-sampling three times, K = 2)
-    "paper": ModelConfig(body="openbody-7k", encoder_residual=False, narrow_decoder=True),
-    # a smaller network on the 2k body that trains in minutes on a CPU
-    "course": ModelConfig(body="openbody-2k", filters=(16, 16, 32, 32, 64, 64, 96, 96), reduction=8,
-                          disc_filters=(16, 32, 32)),
-    # tiny: seconds
-    "ci": ModelConfig(body="openbody-2k", filters=(4, 4, 8, 8), pool_after=(1, 3), reduction=4, nz_cond=8,
-                      nz_cond2=4, disc_filters=(4, 8, 8)),
-}
-
-
-def model_config(profile=None, **overrides) -> ModelConfig:
-    """The network of a profile (``ci``/``course``/``paper``, default ``$CAPE_LITE_PROFILE``), with
-    field overrides, e.g. ``model_config('course', nz=64)`` (the release's better-detail variant)."""
-    from .config import get_profile
-    name = get_profile(profile).name if not isinstance(profile, ModelConfig) else None
-    base = profile if isinstance(profile, ModelConfig) else MODEL_CONFIGS[name]
-    return replace(base, **overrides)
 
 
 def clothed_region_mask(body) -> np.ndarray:
@@ -192,7 +117,7 @@ class CAPE(nn.Module):
         super().__init__()
         self.config = c = config
         if sampling is None:
-            from .datasets import load_body_cached
+            from .body import load_body_cached
             body = load_body_cached(c.body)
             sampling = mesh_sampling(body.v_template, body.faces, c.sampling_factors)
         if len(sampling.down) < len(c.pool_after):
@@ -350,7 +275,7 @@ class PatchDiscriminator(nn.Module):
         super().__init__()
         c = config
         if sampling is None:
-            from .datasets import load_body_cached
+            from .body import load_body_cached
             body = load_body_cached(c.body)
             sampling = mesh_sampling(body.v_template, body.faces, c.sampling_factors)
         n_blocks = len(c.disc_filters)

@@ -14,13 +14,14 @@ import numpy as np
 import torch
 
 from .body import BodyModel
-from .garments import OUTFITS
+from .clothing import CLOTHING_TYPES, clothing_one_hot
+from .config import data_path
 from .model import clothed_region_mask
 from .poses import pose_condition
 
 __all__ = ["PRETRAINED_PATH", "load_pretrained", "dress", "Dressed", "clothing_one_hot"]
 
-PRETRAINED_PATH = Path(__file__).resolve().parent.parent / "data_samples" / "checkpoints" / "cape-course.pt"
+PRETRAINED_PATH = data_path("checkpoints", "cape-course.pt")
 _PRETRAINED = {}
 
 
@@ -29,7 +30,7 @@ def load_pretrained(path=None, map_location="cpu"):
     SynthCAPE, on ``openbody-2k``; the CAPE row of the shipped Table 2), in eval mode. Returns
     (model, info); ``info`` holds the configs, the training history and the dataset hash. Cached
     per path."""
-    from .train import load_checkpoint
+    from .checkpoint import load_checkpoint
     path = Path(path) if path is not None else PRETRAINED_PATH
     if not path.exists():
         raise FileNotFoundError(f"no pretrained model at {path}: train one with `python -m cape_lite train --profile course` "
@@ -39,23 +40,6 @@ def load_pretrained(path=None, map_location="cpu"):
         _PRETRAINED.clear()
         _PRETRAINED[key] = load_checkpoint(path, map_location=map_location)
     return _PRETRAINED[key]
-
-
-def clothing_one_hot(clothing_type, n: int | None = None) -> torch.Tensor:
-    """'shortlong' (or a list of names, or indices) → (M, 4) one-hot in ``OUTFITS`` order."""
-    names = [clothing_type] if isinstance(clothing_type, (str, int, np.integer)) else list(clothing_type)
-    idx = []
-    for c in names:
-        if isinstance(c, (int, np.integer)) and 0 <= int(c) < len(OUTFITS):
-            idx.append(int(c))
-        elif isinstance(c, str) and c in OUTFITS:
-            idx.append(OUTFITS.index(c))
-        else:
-            raise ValueError(f"unknown clothing type {c!r}: expected one of {list(OUTFITS)} (or an index 0–3)")
-    out = torch.eye(len(OUTFITS))[idx]
-    if n is not None and len(out) == 1:
-        out = out.expand(n, -1)
-    return out
 
 
 @dataclass
@@ -91,7 +75,7 @@ def dress(body: BodyModel, betas, pose, clothing_type, z=None, n: int = 1, model
     """Dress ``body`` with the generator (the shipped one when ``model`` is None).
 
     betas (10,) or (B, 10); pose (72,), (B, 72) or (B, 24, 3); clothing_type a name in
-    ``OUTFITS`` (or one per pose). With ``z=None``, ``n`` codes z ~ N(0, I) are drawn for every
+    ``CLOTHING_TYPES`` (or one per pose). With ``z=None``, ``n`` codes z ~ N(0, I) are drawn for every
     pose (M = B·n, pose-major); a given z (nz,) or (M, nz) is paired with the poses (one pose
     broadcasts to every z, one z to every pose). Head, hands and feet get no displacement (they are
     outside the clothed region the model was trained on). ``temperature`` scales the drawn codes,
@@ -150,5 +134,5 @@ def dress(body: BodyModel, betas, pose, clothing_type, z=None, n: int = 1, model
         disp = disp * torch.as_tensor(clothed_region_mask(body), device=disp.device)[:, None]
         out = body(betas.to(body.dtype), pose.to(body.dtype), displacements=disp)
         bare = body(betas.to(body.dtype), pose.to(body.dtype)).vertices
-    names = [OUTFITS[int(i)] for i in clo.argmax(1)]
+    names = [CLOTHING_TYPES[int(i)] for i in clo.argmax(1)]
     return Dressed(out.vertices, bare, disp, z, pose, names, body.faces)

@@ -22,149 +22,37 @@ A minimal run::
 from __future__ import annotations
 
 import csv
-import hashlib
 import io
 import math
-import warnings
-import random
 import time
-from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from ._io import atomic_write, atomic_write_bytes
-from .losses import LossWeights, discriminator_gan_loss, generator_loss
-from .model import CAPE, ModelConfig, PatchDiscriminator, clothed_region_mask
+from .body import body_hash, load_body_cached
+from .checkpoint import (CHECKPOINT_FORMAT, CHECKPOINT_NAME, CHECKPOINT_VERSION, CheckpointError, body_record,
+                         check_resumable, dataset_hash, index_hash, read_checkpoint, rng_state, seed_all,
+                         set_rng_state)
+from .config import ModelConfig, TrainConfig, train_config
+from .datasets import frame_indices
+from .geometry import mesh_edges
+from .losses import discriminator_gan_loss, generator_loss
+from .model import CAPE, PatchDiscriminator, clothed_region_mask
 
-__all__ = ["TrainConfig", "TRAIN_CONFIGS", "train_config", "Trainer", "TrainingDiverged", "CheckpointError",
-           "load_checkpoint", "export_generator", "CHECKPOINT_FORMAT", "CHECKPOINT_VERSION"]
+__all__ = ["Trainer", "TrainingDiverged", "LOG_NAME"]
 
-CHECKPOINT_FORMAT = "cape_lite.checkpoint"
-CHECKPOINT_VERSION = 1
-CHECKPOINT_NAME = "checkpoint.pt"
 LOG_NAME = "log.csv"
-
-# fields that may change between a run and its resumption: they change how long it trains or how
-# often it saves, not what any step computes
-RESUMABLE_FIELDS = ("epochs", "max_steps", "checkpoint_every")
 
 
 class TrainingDiverged(RuntimeError):
     """A loss became NaN or infinite (the message names the epoch, the step and the term)."""
 
 
-class CheckpointError(ValueError):
-    """A checkpoint that cannot be used: truncated or corrupt, not a cape_lite checkpoint, or
-    made for another network, training configuration, dataset or body."""
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """How a network is trained (stored in checkpoints; resuming under another one is refused,
-    except for ``epochs``, ``max_steps`` and ``checkpoint_every``).
-
-    ``optimizer``: 'adam' or 'sgd' (SGD with ``momentum``, as the official release), for the
-    generator with ``lr`` and for the discriminator with ``disc_lr``; both decay by ``lr_decay``
-    after every epoch (ExponentialLR). ``weight_decay``: L2 on all parameters of both networks
-    (the release's 2e-3 acts on its fully-connected layers). ``max_steps``: stop after this many
-    optimiser steps in all, even mid-epoch (tests, ci); a resumed run continues where it stopped."""
-
-    epochs: int
-    batch_size: int = 16
-    optimizer: str = "adam"
-    lr: float = 1e-3
-    momentum: float = 0.9
-    lr_decay: float = 0.99
-    weight_decay: float = 0.0
-    disc_lr: float = 1e-4
-    loss_weights: LossWeights = field(default_factory=LossWeights)
-    seed: int = 0
-    max_steps: int | None = None
-    checkpoint_every: int = 1
-
-    def __post_init__(self):
-        if not isinstance(self.epochs, int) or self.epochs < 1:
-            raise ValueError(f"epochs must be a positive integer, got {self.epochs!r}")
-        if not isinstance(self.batch_size, int) or self.batch_size < 1:
-            raise ValueError(f"batch_size must be a positive integer, got {self.batch_size!r}")
-        if self.optimizer not in ("adam", "sgd"):
-            raise ValueError(f"optimizer must be 'adam' or 'sgd', got {self.optimizer!r}")
-        for name in ("lr", "disc_lr", "lr_decay"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and v > 0 and math.isfinite(v)):
-                raise ValueError(f"{name} must be a positive finite number, got {v!r}")
-        if self.weight_decay < 0 or not 0 <= self.momentum < 1:
-            raise ValueError(f"weight_decay must be ≥ 0 and momentum in [0, 1), got {self.weight_decay}, {self.momentum}")
-        if self.max_steps is not None and (not isinstance(self.max_steps, int) or self.max_steps < 1):
-            raise ValueError(f"max_steps must be None or a positive integer, got {self.max_steps!r}")
-        if not isinstance(self.checkpoint_every, int) or self.checkpoint_every < 1:
-            raise ValueError(f"checkpoint_every must be a positive integer (epochs), got {self.checkpoint_every!r}")
-        if isinstance(self.loss_weights, dict):  # tolerate a dict, as from_dict / JSON hands it
-            object.__setattr__(self, "loss_weights", LossWeights(**self.loss_weights))
-        if not isinstance(self.loss_weights, LossWeights):
-            raise TypeError(f"loss_weights must be a losses.LossWeights, got {type(self.loss_weights).__name__}")
-
-    def to_dict(self) -> dict:
-        """Plain types only (ints, floats, str, None, a nested dict for the loss weights)."""
-        return asdict(self)
-
-    @staticmethod
-    def from_dict(d: dict) -> "TrainConfig":
-        known = set(TrainConfig.__dataclass_fields__)
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown train-config fields {sorted(unknown)}: expected a subset of {sorted(known)}")
-        d = dict(d)
-        if isinstance(d.get("loss_weights"), dict):
-            d["loss_weights"] = LossWeights(**d["loss_weights"])
-        return TrainConfig(**d)
-
-
-TRAIN_CONFIGS = {
-    # the official release: SGD with momentum 0.9, lr 8e-3 (the discriminator's a tenth of it),
-    # ×0.99 per epoch, L2 2e-3, batch 16, 60 epochs
-    "paper": TrainConfig(epochs=60, batch_size=16, optimizer="sgd", lr=8e-3, momentum=0.9, lr_decay=0.99,
-                         weight_decay=2e-3, disc_lr=8e-4),
-    # Adam converges in far fewer epochs than the release's SGD: minutes on a laptop CPU. lr 3e-3:
-    # after 3 epochs 1.85 mm held-out against 2.04 with 1e-3 (notebook 05)
-    "course": TrainConfig(epochs=10, batch_size=16, optimizer="adam", lr=3e-3, lr_decay=0.9, disc_lr=1e-4),
-    # seconds
-    "ci": TrainConfig(epochs=2, batch_size=8, optimizer="adam", lr=1e-3, disc_lr=1e-4),
-}
-
-
-def train_config(profile=None, **overrides) -> TrainConfig:
-    """The training configuration of a profile (``ci``/``course``/``paper``, default
-    ``$CAPE_LITE_PROFILE``) with field overrides, e.g. ``train_config('ci', epochs=5)``."""
-    from .config import get_profile
-    base = profile if isinstance(profile, TrainConfig) else TRAIN_CONFIGS[get_profile(profile).name]
-    return replace(base, **overrides)
-
-
 # --------------------------------------------------------------------------------------
 # helpers
 # --------------------------------------------------------------------------------------
-
-def dataset_hash(data) -> str:
-    """The dataset's recorded sha256 (``meta['sha256']``); for an in-memory dataset without one,
-    a hash of the arrays the training reads."""
-    h = (data.meta or {}).get("sha256")
-    if h:
-        return str(h)
-    from ._io import content_hash
-    return content_hash({"disp": data.disp, "rot": data.rot, "clo_label": data.clo_label})
-
-
-def index_hash(idx: np.ndarray) -> str:
-    return hashlib.sha256(np.ascontiguousarray(idx, dtype=np.int64).tobytes()).hexdigest()
-
-
-def _body_record(body) -> dict:
-    from .datasets import body_hash
-    return {"name": str(body.name), "content_hash": body_hash(body), "num_vertices": int(body.num_vertices)}
-
 
 def _check_data_body(data, body, what="the data"):
     """Refuse data made for another body than the network's: a clear ValueError."""
@@ -176,87 +64,9 @@ def _check_data_body(data, body, what="the data"):
     if rec.get("name") not in (None, body.name):
         raise ValueError(f"{what} was made for body {rec['name']!r} but the model config's body is {body.name!r}")
     if rec.get("content_hash"):
-        from .datasets import body_hash
         if rec["content_hash"] != body_hash(body):
             raise ValueError(f"{what} was made for another version of body {body.name!r} (its body hash "
                              f"{rec['content_hash'][:12]}… differs from the installed body's {body_hash(body)[:12]}…)")
-
-
-def _rng_state() -> dict:
-    """Every global RNG, as tensors / lists / ints / floats / str (loadable with weights_only)."""
-    np_name, np_keys, np_pos, np_has_gauss, np_gauss = np.random.get_state()
-    py_version, py_state, py_gauss = random.getstate()
-    state = {"torch": torch.get_rng_state(),
-             "numpy": {"name": str(np_name), "keys": torch.from_numpy(np_keys.astype(np.int64)), "pos": int(np_pos),
-                       "has_gauss": int(np_has_gauss), "cached_gaussian": float(np_gauss)},
-             "python": {"version": int(py_version), "state": [int(x) for x in py_state],
-                        "gauss_next": None if py_gauss is None else float(py_gauss)}}
-    if torch.cuda.is_available() and torch.cuda.is_initialized():
-        state["cuda"] = list(torch.cuda.get_rng_state_all())
-    return state
-
-
-def _set_rng_state(state: dict):
-    torch.set_rng_state(state["torch"])
-    n = state["numpy"]
-    np.random.set_state((n["name"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached_gaussian"]))
-    p = state["python"]
-    random.setstate((p["version"], tuple(p["state"]), p["gauss_next"]))
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def _seed_all(seed: int):
-    torch.manual_seed(seed)
-    np.random.seed(seed % 2**32)
-    random.seed(seed)
-
-
-def _diff_dicts(a: dict, b: dict, prefix="") -> list:
-    """'key: a → b' for every differing (nested) field."""
-    out = []
-    for k in sorted(set(a) | set(b), key=str):
-        va, vb = a.get(k, "<absent>"), b.get(k, "<absent>")
-        if isinstance(va, dict) and isinstance(vb, dict):
-            out += _diff_dicts(va, vb, f"{prefix}{k}.")
-        elif va != vb:
-            out.append(f"{prefix}{k}: {va!r} (checkpoint) vs {vb!r} (now)")
-    return out
-
-
-def _read_checkpoint(path) -> dict:
-    """torch.load(weights_only=True) and the format tag; CheckpointError for anything else."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no checkpoint at {path}")
-    try:
-        with warnings.catch_warnings():  # the sampling matrices are sparse CSR buffers: torch calls them beta
-            warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
-            ck = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # truncated zip, not a torch file, or pickled objects weights_only refuses
-        raise CheckpointError(f"{path} is not a readable cape_lite checkpoint (truncated, corrupt or not a "
-                              f"torch.save file): {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}") from e
-    if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"{path} is not a cape_lite checkpoint (expected a dict with format "
-                              f"{CHECKPOINT_FORMAT!r}; write one with train.Trainer)")
-    if ck.get("format_version") != CHECKPOINT_VERSION:
-        raise CheckpointError(f"{path} has checkpoint format version {ck.get('format_version')!r}; this cape_lite "
-                              f"reads version {CHECKPOINT_VERSION}")
-    missing = [k for k in ("model", "model_config", "train_config", "body", "epoch", "step", "history") if k not in ck]
-    if missing:
-        raise CheckpointError(f"{path} lacks the checkpoint fields {missing}")
-    return ck
-
-
-def _check_body(ck: dict, body, path):
-    from .datasets import body_hash
-    rec = ck["body"]
-    if body.num_vertices != rec["num_vertices"]:
-        raise CheckpointError(f"{path} was trained on body {rec['name']!r} ({rec['num_vertices']} vertices), "
-                              f"not on {body.name!r} ({body.num_vertices} vertices)")
-    if body_hash(body) != rec["content_hash"]:
-        raise CheckpointError(f"{path} was trained on body {rec['name']!r} with hash {rec['content_hash'][:12]}…, "
-                              f"but body {body.name!r} has hash {body_hash(body)[:12]}… (another body or version)")
 
 
 def _write_csv(path: Path, rows: list):
@@ -305,8 +115,6 @@ class Trainer:
 
     def __init__(self, model_config: ModelConfig, train_config: TrainConfig, data, train_idx, out_dir, *,
                  val_idx=None, device=None, progress: bool = True, callbacks=()):
-        from .datasets import load_body_cached
-        from .geometry import mesh_edges
         if not isinstance(model_config, ModelConfig):
             raise TypeError(f"model_config must be a model.ModelConfig, got {type(model_config).__name__}")
         if not isinstance(train_config, TrainConfig):
@@ -324,7 +132,7 @@ class Trainer:
         self.val_idx = None if val_idx is None else self._indices(val_idx, "val_idx")
 
         # the networks' initial weights depend on the seed only
-        _seed_all(train_config.seed)
+        seed_all(train_config.seed)
         self.model = CAPE(model_config)
         self.model.set_normalization(data.disp[self.train_idx])  # the training frames' statistics only
         self.model = self.model.to(self.device)
@@ -357,7 +165,6 @@ class Trainer:
 
     # ---- set-up ----
     def _indices(self, idx, name) -> np.ndarray:
-        from .datasets import frame_indices
         return frame_indices(self.data, idx, name)
 
     def _make_optimizer(self, params, lr):
@@ -478,38 +285,15 @@ class Trainer:
                 "cape_lite_version": cape_lite.__version__,
                 "model_config": self.model_config.to_dict(), "train_config": self.train_config.to_dict(),
                 "dataset_sha256": dataset_hash(self.data), "train_idx_sha256": index_hash(self.train_idx),
-                "body": _body_record(self.body),
+                "body": body_record(self.body),
                 "epoch": self.epoch, "batch": self._batch, "step": self.step,
                 "history": [dict(r) for r in self.history], "partial": self._partial,
-                **self._nets_state(), "rng": _rng_state()}
+                **self._nets_state(), "rng": rng_state()}
 
     def save_checkpoint(self) -> Path:
         """Write ``out_dir/checkpoint.pt`` atomically (the previous one survives an interruption)."""
         state = self._state()
         return atomic_write(self.checkpoint_path, lambda f: torch.save(state, f))
-
-    def _check_resumable(self, ck: dict):
-        path = self.checkpoint_path
-        if ck.get("exported"):
-            raise CheckpointError(f"cannot resume from {path}: it is an exported generator (export_generator), "
-                                  "without the discriminator, optimiser and RNG states a resumption needs")
-        diffs = _diff_dicts(ck["model_config"], self.model_config.to_dict())
-        if diffs:
-            raise CheckpointError(f"cannot resume from {path}: the model config differs: " + "; ".join(diffs))
-        keep = lambda d: {k: v for k, v in d.items() if k not in RESUMABLE_FIELDS}  # noqa: E731
-        diffs = _diff_dicts(keep(ck["train_config"]), keep(self.train_config.to_dict()))
-        if diffs:
-            raise CheckpointError(f"cannot resume from {path}: the train config differs (only "
-                                  f"{', '.join(RESUMABLE_FIELDS)} may change): " + "; ".join(diffs))
-        if ck.get("dataset_sha256") != dataset_hash(self.data):
-            raise CheckpointError(f"cannot resume from {path}: it was trained on another dataset (sha256 "
-                                  f"{str(ck.get('dataset_sha256'))[:12]}… vs {dataset_hash(self.data)[:12]}…)")
-        if ck.get("train_idx_sha256") != index_hash(self.train_idx):
-            raise CheckpointError(f"cannot resume from {path}: it was trained on other frames (train_idx differs)")
-        try:
-            _check_body(ck, self.body, path)
-        except CheckpointError as e:
-            raise CheckpointError(f"cannot resume: {e}") from None
 
     def _restore(self, ck: dict):
         try:
@@ -519,7 +303,7 @@ class Trainer:
         self.epoch, self.step, self._batch = int(ck["epoch"]), int(ck["step"]), int(ck.get("batch", 0))
         self.history = [dict(r) for r in ck["history"]]
         self._partial = ck.get("partial")
-        _set_rng_state(ck["rng"])
+        set_rng_state(ck["rng"])
 
     # ---- the loop ----
     def fit(self, resume: bool = False) -> list:
@@ -532,14 +316,15 @@ class Trainer:
         from tqdm.auto import tqdm
         tc = self.train_config
         if resume and self.checkpoint_path.exists():
-            ck = _read_checkpoint(self.checkpoint_path)
-            self._check_resumable(ck)
+            ck = read_checkpoint(self.checkpoint_path)
+            check_resumable(ck, self.checkpoint_path, self.model_config, self.train_config, self.data,
+                            self.train_idx, self.body)
             self._restore(ck)
         else:
             # the training's random draws (z = μ + σ·ε) start from the seed, whatever ran since __init__
             self._initial.seek(0)
             self._load_nets_state(torch.load(self._initial, map_location=self.device, weights_only=True))
-            _seed_all(tc.seed)
+            seed_all(tc.seed)
             self.epoch, self.step, self.history, self._batch, self._partial = 0, 0, [], 0, None
         self.out_dir.mkdir(parents=True, exist_ok=True)
         writer = self._tensorboard()
@@ -627,67 +412,3 @@ class Trainer:
             return None
 
 
-# --------------------------------------------------------------------------------------
-# loading
-# --------------------------------------------------------------------------------------
-
-def load_checkpoint(path, body=None, model_config: ModelConfig | None = None, data=None, map_location="cpu"):
-    """The trained generator of a checkpoint, in eval mode on ``map_location``, and an info dict:
-    ``model_config`` (ModelConfig), ``train_config`` (TrainConfig), ``epoch``, ``step``,
-    ``history``, ``dataset_sha256``, ``body_name``, ``body_hash``, ``cape_lite_version`` and
-    ``same_dataset`` (whether ``data`` is the training dataset; None without ``data``). Taught in
-    ``notebooks/05_training_and_evaluation.ipynb``.
-
-    Loaded with ``torch.load(weights_only=True)`` only. Raises CheckpointError for a truncated or
-    corrupt file, a file that is not a cape_lite checkpoint, a checkpoint of another body (its
-    hash or vertex count differs from ``body``'s, or from the installed body of its config when
-    ``body`` is None), of another network than ``model_config``, or one that ``data`` (M, N, 3)
-    does not fit (another body)."""
-    from .datasets import load_body_cached
-    ck = _read_checkpoint(path)
-    try:
-        mc = ModelConfig.from_dict(ck["model_config"])
-        tc = TrainConfig.from_dict(ck["train_config"])
-    except (TypeError, ValueError) as e:
-        raise CheckpointError(f"{path} holds an unreadable config: {e}") from e
-    if model_config is not None:
-        diffs = _diff_dicts(ck["model_config"], model_config.to_dict())
-        if diffs:
-            raise CheckpointError(f"{path} holds another network than the model config given: " + "; ".join(diffs))
-    _check_body(ck, body if body is not None else load_body_cached(mc.body), path)
-    same = None
-    if data is not None:
-        rec = ck["body"]
-        if data.num_vertices != rec["num_vertices"]:
-            raise CheckpointError(f"the data has {data.num_vertices} vertices per frame but {path} was trained on "
-                                  f"body {rec['name']!r} with {rec['num_vertices']}")
-        drec = (data.meta or {}).get("body") or {}
-        if drec.get("content_hash") not in (None, rec["content_hash"]):
-            raise CheckpointError(f"the data was made for body {drec.get('name')!r} (hash {drec['content_hash'][:12]}…) "
-                                  f"but {path} was trained on {rec['name']!r} (hash {rec['content_hash'][:12]}…)")
-        same = dataset_hash(data) == ck.get("dataset_sha256")
-    model = CAPE(mc)
-    try:
-        model.load_state_dict(ck["model"])
-    except RuntimeError as e:
-        raise CheckpointError(f"{path}: the weights do not fit the network of its config: {e}") from e
-    model = model.to(map_location).eval()
-    info = {"model_config": mc, "train_config": tc, "epoch": int(ck["epoch"]), "step": int(ck["step"]),
-            "history": [dict(r) for r in ck["history"]], "dataset_sha256": ck.get("dataset_sha256"),
-            "body_name": ck["body"]["name"], "body_hash": ck["body"]["content_hash"],
-            "cape_lite_version": ck.get("cape_lite_version"), "same_dataset": same,
-            "has_discriminator": ck.get("discriminator") is not None}
-    return model, info
-
-
-def export_generator(checkpoint, out_path) -> Path:
-    """A generator-only copy of a training checkpoint, for sharing and sampling: the weights,
-    configs, history and dataset/body records, without the discriminator, optimiser and RNG
-    states (a fraction of the size). Read it with :func:`load_checkpoint`; training cannot
-    resume from it. Written atomically; returns ``out_path``."""
-    ck = _read_checkpoint(checkpoint)
-    keep = ("format", "format_version", "cape_lite_version", "model_config", "train_config", "dataset_sha256",
-            "train_idx_sha256", "body", "epoch", "step", "history", "model")
-    slim = {k: ck[k] for k in keep if k in ck}
-    slim.update(discriminator=None, exported=True)
-    return atomic_write(Path(out_path), lambda f: torch.save(slim, f))

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from cape_lite import load_body
+from cape_lite import config, load_body
 from cape_lite.body import BodyFileError, shipped_bodies, body_content_hash
 from conftest import random_betas, random_pose
 
@@ -162,7 +162,7 @@ def test_npz_without_smpl_keys(tmp_path):
 
 
 def test_truncated_npz(tmp_path):
-    src = (load_body.__globals__["DATA_DIR"] / "openbody-2k.npz").read_bytes()
+    src = (config.data_path("body") / "openbody-2k.npz").read_bytes()
     p = tmp_path / "cut.npz"
     p.write_bytes(src[: len(src) // 2])
     with pytest.raises(BodyFileError, match="truncated or corrupt"):
@@ -179,7 +179,7 @@ def test_truncated_pickle(tmp_path, body64):
 
 
 def test_changed_arrays_fail_the_content_hash(tmp_path):
-    z = dict(np.load(load_body.__globals__["DATA_DIR"] / "openbody-2k.npz"))
+    z = dict(np.load(config.data_path("body") / "openbody-2k.npz"))
     z["v_template"] = z["v_template"] + np.float32(0.001)
     p = tmp_path / "edited.npz"
     np.savez(p, **z)
@@ -250,7 +250,7 @@ def test_shipped_files_carry_metadata_and_licence():
     for name in ("openbody-7k", "openbody-2k"):
         b = load_body(name)
         m = b.meta
-        raw = dict(np.load(load_body.__globals__["DATA_DIR"] / f"{name}.npz"))
+        raw = dict(np.load(config.data_path("body") / f"{name}.npz"))
         assert len(m["content_hash"]) == 64 and m["content_hash"] == body_content_hash(raw)
         assert "CC0" in m["licence"] and "anny" in m["sources"]
         st = m["stats"]

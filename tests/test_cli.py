@@ -1,6 +1,9 @@
 """The train and evaluate commands: a tiny run on the shipped sample, resumable, and clear exits."""
 from cape_lite import cli, train
-from cape_lite.datasets import SAMPLE_PATH
+from cape_lite.synthcape import SAMPLE_PATH
+from cape_lite import cape_raw, checkpoint, config, splits, synthcape  # noqa: F401
+from cape_lite.body import body_hash, load_body_cached  # noqa: F401
+from cape_lite.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401
 
 
 def test_train_command_runs_resumes_and_exports(tmp_path, capsys):
@@ -8,10 +11,10 @@ def test_train_command_runs_resumes_and_exports(tmp_path, capsys):
     args = ["train", "--profile", "ci", "--data", str(SAMPLE_PATH), "--out", str(out), "--epochs", "1"]
     assert cli.main(args) == 0
     assert "held-out sequences" in capsys.readouterr().out
-    assert train.load_checkpoint(out / "checkpoint.pt")[1]["epoch"] == 1
+    assert checkpoint.load_checkpoint(out / "checkpoint.pt")[1]["epoch"] == 1
     gen = tmp_path / "gen.pt"
     assert cli.main(args[:-1] + ["2", "--resume", "--export", str(gen)]) == 0
-    _, info = train.load_checkpoint(gen)
+    _, info = checkpoint.load_checkpoint(gen)
     assert info["epoch"] == 2 and not info["has_discriminator"]
 
 
@@ -28,7 +31,7 @@ def test_commands_exit_2_on_bad_input(tmp_path, capsys):
 
 
 def test_synth_command_sizes_the_dataset(tmp_path, capsys):
-    from cape_lite.datasets import load, load_body_cached
+    from cape_lite.datasets import load
     out = tmp_path / "tiny.npz"
     assert cli.main(["synth", "--profile", "ci", "--sequences", "1", "--frames", "2", "--out", str(out)]) == 0
     data = load(out, load_body_cached("openbody-2k"))

@@ -9,8 +9,11 @@ from scipy.spatial.transform import Rotation
 
 from cape_lite import datasets as ds
 from cape_lite.body import PARENTS, BodyModel
-from cape_lite.datasets import OUTFITS, DatasetError
+from cape_lite.datasets import DatasetError
 from cape_lite.poses import pose_condition
+from cape_lite import cape_raw, checkpoint, config, splits, synthcape  # noqa: F401
+from cape_lite.body import body_hash, load_body_cached  # noqa: F401
+from cape_lite.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401
 
 
 # --------------------------------------------------------------------------------------
@@ -55,7 +58,7 @@ def fake_arrays(N, n_seq=6, T=4, seed=0, motions=("walk", "squat", "punch"), wit
         disp=rng.normal(0, 0.01, (M, N, 3)),
         pose=rng.normal(0, 0.3, (M, 72)),
         betas=np.repeat(rng.normal(0, 1, (n_seq, 10)), T, 0),
-        outfit=np.repeat(np.asarray(OUTFITS)[np.arange(n_seq) % 4], T),
+        outfit=np.repeat(np.asarray(CLOTHING_TYPES)[np.arange(n_seq) % 4], T),
         seq_id=seq,
         motion=np.repeat(np.asarray(motions)[np.arange(n_seq) % len(motions)], T),
         frame=np.tile(np.arange(T), n_seq),
@@ -78,14 +81,14 @@ def packed(tmp_path, body):
 # --------------------------------------------------------------------------------------
 
 def test_clo_label_is_one_hot_in_outfits_order():
-    lab = ds.clo_label(["shortlong", "longlong", "shortshort", "longshort"])
+    lab = clothing_label(["shortlong", "longlong", "shortshort", "longshort"])
     assert lab.dtype == np.float32 and lab.shape == (4, 4)
     np.testing.assert_array_equal(lab, np.eye(4)[[0, 3, 1, 2]])
-    np.testing.assert_array_equal(ds.clo_label(np.array([2, 0])), np.eye(4)[[2, 0]])
-    with pytest.raises(DatasetError, match=r"unknown outfit type 'tshirt'.*shortlong.*longlong"):
-        ds.clo_label(["shortlong", "tshirt"])
-    with pytest.raises(DatasetError, match="unknown outfit index 4"):
-        ds.clo_label([4])
+    np.testing.assert_array_equal(clothing_label(np.array([2, 0])), np.eye(4)[[2, 0]])
+    with pytest.raises(ClothingTypeError, match=r"unknown clothing type 'tshirt'.*shortlong.*longlong"):
+        clothing_label(["shortlong", "tshirt"])
+    with pytest.raises(ClothingTypeError, match="unknown clothing type 4"):
+        clothing_label([4])
 
 
 # --------------------------------------------------------------------------------------
@@ -104,7 +107,7 @@ def test_pack_load_round_trip(packed, body):
     np.testing.assert_array_equal(d.frame, a["frame"])
     np.testing.assert_array_equal(d.motion, a["motion"])
     np.testing.assert_array_equal(d.outfit_names, a["outfit"])
-    np.testing.assert_array_equal(d.clo_label, ds.clo_label(a["outfit"]))
+    np.testing.assert_array_equal(d.clo_label, clothing_label(a["outfit"]))
     np.testing.assert_array_equal(d.covered, a["covered"])
     assert d.covered.dtype == bool
     assert set(d.factors) == {"looseness", "sleeve"}
@@ -113,7 +116,7 @@ def test_pack_load_round_trip(packed, body):
     np.testing.assert_allclose(d.rot, pose_condition(torch.as_tensor(d.pose, dtype=torch.float64)).numpy(), atol=1e-6)
     m = d.meta
     assert m["format"] == ds.FORMAT and m["format_version"] == ds.FORMAT_VERSION
-    assert m["body"]["name"] == "fakebody" and m["body"]["content_hash"] == ds.body_hash(body)
+    assert m["body"]["name"] == "fakebody" and m["body"]["content_hash"] == body_hash(body)
     assert m["N"] == body.num_vertices and m["generator"] == {"seed": 7, "generator": "test", "np": 0.5}
     assert len(m["sha256"]) == 64
     assert "fakebody" in repr(d) and "6 sequences" in repr(d)
@@ -229,7 +232,7 @@ def test_bad_inputs_get_clear_errors(tmp_path, body):
     pose[1, 0] = np.inf
     with pytest.raises(DatasetError, match="pose contains"):
         pack_with(pose=pose)
-    with pytest.raises(DatasetError, match="unknown outfit type 'poncho'"):
+    with pytest.raises(ClothingTypeError, match="unknown clothing type 'poncho'"):
         pack_with(outfit=np.array(["poncho"] * M))
     mixed = fake_arrays(N)["outfit"].copy()
     mixed[0] = "longlong" if mixed[0] != "longlong" else "shortlong"
@@ -276,13 +279,13 @@ def split_data(N, n_per_outfit=20, T=3):
     motion = np.repeat(np.asarray(motions)[(np.arange(n_seq) // 4) % 5], T)
     z = np.zeros
     return ds.ClothingData(disp=z((M, N, 3), np.float32), pose=z((M, 72), np.float32), rot=z((M, 126), np.float32),
-                           clo_label=ds.clo_label(outfit), betas=z((M, 10), np.float32),
+                           clo_label=clothing_label(outfit), betas=z((M, 10), np.float32),
                            seq_id=np.repeat(np.arange(n_seq) + 100, T), motion=motion, frame=np.tile(np.arange(T), n_seq))
 
 
 def test_split_by_whole_sequence():
     d = split_data(5)
-    s = ds.split(d, test_fraction=0.2, heldout_motions=("punch", "lunge"), seed=0)
+    s = splits.split(d, test_fraction=0.2, heldout_motions=("punch", "lunge"), seed=0)
     assert set(s) == {"train", "test", "unseen_pose"}
     allidx = np.concatenate(list(s.values()))
     assert len(allidx) == len(d) and len(np.unique(allidx)) == len(d)  # a partition
@@ -298,31 +301,31 @@ def test_split_by_whole_sequence():
         share = len(seqs_o & seq_sets["test"]) / len(seqs_o)
         assert abs(share - 0.2) < 0.05, (o, share)
     # deterministic given the seed; another seed picks other sequences
-    s2 = ds.split(d, test_fraction=0.2, heldout_motions=("punch", "lunge"), seed=0)
+    s2 = splits.split(d, test_fraction=0.2, heldout_motions=("punch", "lunge"), seed=0)
     for k in s:
         np.testing.assert_array_equal(s[k], s2[k])
-    s3 = ds.split(d, test_fraction=0.2, heldout_motions=("punch", "lunge"), seed=1)
+    s3 = splits.split(d, test_fraction=0.2, heldout_motions=("punch", "lunge"), seed=1)
     assert not np.array_equal(s3["test"], s["test"])
     # the default holds out those of DEFAULT_HELDOUT_MOTIONS that occur
-    s5 = ds.split(d, seed=0)
+    s5 = splits.split(d, seed=0)
     np.testing.assert_array_equal(s5["unseen_pose"], s["unseen_pose"])
     no_lunge = d.select(d.motion != "lunge")
-    s6 = ds.split(no_lunge)
+    s6 = splits.split(no_lunge)
     assert set(no_lunge.motion[s6["unseen_pose"]].tolist()) == {"punch"}
     assert not np.isin(no_lunge.motion[np.concatenate([s6["train"], s6["test"]])], ["punch"]).any()
     # no held-out motions: nothing unseen
-    s4 = ds.split(d, heldout_motions=())
+    s4 = splits.split(d, heldout_motions=())
     assert len(s4["unseen_pose"]) == 0 and len(s4["train"]) + len(s4["test"]) == len(d)
 
 
 def test_split_errors_and_small_outfits():
     d = split_data(5, n_per_outfit=10)
     with pytest.raises(DatasetError, match=r"held-out motions \['jumping_jacks'\] do not occur"):
-        ds.split(d, heldout_motions=("jumping_jacks",))
+        splits.split(d, heldout_motions=("jumping_jacks",))
     with pytest.raises(DatasetError, match="test_fraction"):
-        ds.split(d, test_fraction=1.0)
+        splits.split(d, test_fraction=1.0)
     tiny = split_data(5, n_per_outfit=2)  # 2 sequences per outfit: 1 test, 1 train each
-    s = ds.split(tiny, heldout_motions=())
+    s = splits.split(tiny, heldout_motions=())
     for o in range(4):
         assert len(set(tiny.seq_id[s["test"]][tiny.outfit[s["test"]] == o])) == 1
         assert len(set(tiny.seq_id[s["train"]][tiny.outfit[s["train"]] == o])) == 1
@@ -334,7 +337,7 @@ def test_split_errors_and_small_outfits():
 
 def test_dataset_items(packed, body):
     d = ds.load(packed[0])
-    s = ds.split(d, heldout_motions=("punch",))
+    s = splits.split(d, heldout_motions=("punch",))
     dset = ds.ClothingDataset(d, s["train"])
     assert len(dset) == len(s["train"])
     it = dset[0]
@@ -394,7 +397,7 @@ def make_cape_root(root, arrays, subjects=("00032", "00096"), clothes=("shortlon
 def test_pack_cape_raw(tmp_path, body):
     arrays = fake_body_arrays(0)
     truth = make_cape_root(tmp_path / "cape", arrays)
-    out = ds.pack_cape_raw(tmp_path / "cape", tmp_path / "cape.npz", body, progress=False)
+    out = cape_raw.pack_cape_raw(tmp_path / "cape", tmp_path / "cape.npz", body, progress=False)
     d = ds.load(out, body=body)
     assert len(d) == 2 * 2 * 2 * 3 and len(d.sequences()) == 8
     names = d.meta["generator"]["sequences"]
@@ -410,43 +413,43 @@ def test_pack_cape_raw(tmp_path, body):
     np.testing.assert_allclose(d.templates[1], minimal, atol=1e-6)
     # the clothed canonical mesh comes back from template + B_P + D
     i = 7
-    recon = d.templates[d.subject[i]] + ds.pose_blend(body, d.pose[i:i + 1]).numpy()[0] + d.disp[i]
+    recon = d.templates[d.subject[i]] + body.pose_blend_shapes(d.pose[i:i + 1]).numpy()[0] + d.disp[i]
     subj, folder = names[d.seq_id[i]].split("/")
     f = tmp_path / "cape" / "sequences" / subj / folder / f"{folder}.{d.frame[i]:06d}.npz"
     np.testing.assert_allclose(recon, np.load(f)["v_cano"], atol=1e-5)
     # subsets
-    sub = ds.load(ds.pack_cape_raw(tmp_path / "cape", tmp_path / "sub.npz", body, subjects=["00096"],
+    sub = ds.load(cape_raw.pack_cape_raw(tmp_path / "cape", tmp_path / "sub.npz", body, subjects=["00096"],
                                    outfits=["longshort"], every_nth=2, progress=False))
     assert len(sub) == 2 * 2 and set(sub.outfit_names) == {"longshort"}
     assert sorted(set(sub.frame.tolist())) == [10, 20]
-    assert ds.split(sub, heldout_motions=("hips",))["unseen_pose"].size == 2
+    assert splits.split(sub, heldout_motions=("hips",))["unseen_pose"].size == 2
 
 
 def test_cape_raw_errors(tmp_path, body):
     with pytest.raises(DatasetError, match="is not a CAPE folder"):
-        ds.pack_cape_raw(tmp_path, tmp_path / "x.npz", body)
+        cape_raw.pack_cape_raw(tmp_path, tmp_path / "x.npz", body)
     arrays = fake_body_arrays(0)
     root = tmp_path / "cape"
     make_cape_root(root, arrays, subjects=("00032",), clothes=("shortlong",), seqs=("hips",), T=2)
     with pytest.raises(DatasetError, match=r"subjects \['00145'\] are not in"):
-        ds.pack_cape_raw(root, tmp_path / "x.npz", body, subjects=["00145"])
-    with pytest.raises(DatasetError, match="unknown outfit type 'poncho'"):
-        ds.pack_cape_raw(root, tmp_path / "x.npz", body, outfits=["poncho"])
+        cape_raw.pack_cape_raw(root, tmp_path / "x.npz", body, subjects=["00145"])
+    with pytest.raises(ClothingTypeError, match="unknown clothing type 'poncho'"):
+        cape_raw.pack_cape_raw(root, tmp_path / "x.npz", body, outfits=["poncho"])
     # a body of another size: CAPE needs the SMPL model
     small = make_body(subdivisions=2, name="small")
     with pytest.raises(DatasetError, match=rf"CAPE data has {body.num_vertices} vertices.*'small' has "
                                            rf"{small.num_vertices}.*load your SMPL model"):
-        ds.pack_cape_raw(root, tmp_path / "x.npz", small)
+        cape_raw.pack_cape_raw(root, tmp_path / "x.npz", small)
     # a sequence folder whose prefix is not a clothing type
     (root / "sequences" / "00032" / "tshirt_hips").mkdir()
     with pytest.raises(DatasetError, match=r"tshirt_hips.*<cloth>_<seq>.*shortlong"):
-        ds.pack_cape_raw(root, tmp_path / "x.npz", body)
+        cape_raw.pack_cape_raw(root, tmp_path / "x.npz", body)
     (root / "sequences" / "00032" / "tshirt_hips").rmdir()
     # a frame without v_cano
     f = next((root / "sequences" / "00032" / "shortlong_hips").glob("*.npz"))
     np.savez(f, pose=np.zeros(72))
     with pytest.raises(DatasetError, match=r"lacks the keys \['v_cano'\]"):
-        ds.pack_cape_raw(root, tmp_path / "x.npz", body, progress=False)
+        cape_raw.pack_cape_raw(root, tmp_path / "x.npz", body, progress=False)
     assert not (tmp_path / "x.npz").exists()
 
 
@@ -460,11 +463,11 @@ def test_same_arrays_give_the_same_bytes(tmp_path, body):
 
 
 def test_shipped_sample_loads_and_meets_the_quality_targets():
-    data = ds.load_sample()
+    data = synthcape.load_sample()
     assert len(data) == 48 and data.num_vertices == 1998
     q = data.meta["generator"]["quality"]
     assert q["front_hem_rise_cm_mean"] >= 1.5          # a shirt rises with raised arms
     assert q["inside_body_fraction"] < 0.01            # < 1 % of garment vertices inside the body
     assert q["flipped_triangle_fraction"] < 0.03       # < 3 % flipped garment triangles
-    splits = ds.split(data, heldout_motions=())
-    assert sum(len(v) for v in splits.values()) == len(data)
+    parts = splits.split(data, heldout_motions=())
+    assert sum(len(v) for v in parts.values()) == len(data)

@@ -4,8 +4,10 @@ import torch
 import trimesh
 
 from cape_lite.demo import DRESS_POSES, DRESS_SAMPLES, run_dressing
-from cape_lite.garments import OUTFITS
 from cape_lite.model import CAPE, model_config
+from cape_lite import cape_raw, checkpoint, config, splits, synthcape  # noqa: F401
+from cape_lite.body import body_hash, load_body_cached  # noqa: F401
+from cape_lite.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401
 
 
 def test_dressing_writes_pictures_and_meshes(tmp_path):
@@ -14,8 +16,8 @@ def test_dressing_writes_pictures_and_meshes(tmp_path):
     written = run_dressing(tmp_path, model=m)
     pngs = sorted(p.name for p in written if p.suffix == ".png")
     objs = [p for p in written if p.suffix == ".obj"]
-    assert pngs == sorted(f"{o}.png" for o in OUTFITS)
-    assert len(objs) == len(OUTFITS) * DRESS_SAMPLES * len(DRESS_POSES)
+    assert pngs == sorted(f"{o}.png" for o in CLOTHING_TYPES)
+    assert len(objs) == len(CLOTHING_TYPES) * DRESS_SAMPLES * len(DRESS_POSES)
     mesh = trimesh.load(objs[0], process=False)
     assert mesh.vertices.shape == (m.num_vertices, 3) and np.isfinite(mesh.vertices).all()
     from PIL import Image

@@ -7,10 +7,14 @@ import pytest
 import torch
 
 from cape_lite.baselines import TABLE2_MODELS, PCABaseline, PCAFileError, coma_config, slug, table2_variants
-from cape_lite.datasets import load_body_cached, load_sample, split
+from cape_lite.synthcape import load_sample
+from cape_lite.splits import split
 from cape_lite.evaluate import (evaluate_models, load_table2, model_reconstructor, pca_reconstructor,
                                 per_vertex_errors, save_table2, summarize, table2_markdown)
 from cape_lite.model import CAPE, clothed_region_mask, model_config
+from cape_lite import cape_raw, checkpoint, config, splits, synthcape  # noqa: F401
+from cape_lite.body import body_hash, load_body_cached  # noqa: F401
+from cape_lite.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401
 
 
 @pytest.fixture(scope="module")
@@ -236,7 +240,7 @@ def test_run_table2_tiny(sample, mask, tmp_path):
     assert [r["mean"] for r in again] == pytest.approx([r["mean"] for r in rows], rel=1e-6)
     assert {n: p.stat().st_mtime_ns for n, p in ckpts.items()} == stamps
     # a longer run of the same configuration continues that run instead of reusing the short one
-    from cape_lite.train import load_checkpoint
+    from cape_lite.checkpoint import load_checkpoint
     assert load_checkpoint(ckpts["CoMA-4"])[1]["step"] == 2
     longer = run_table2("ci", out, nz=8, data=data, progress=False, train_overrides={**over, "max_steps": 3},
                         methods=["CoMA-4"])

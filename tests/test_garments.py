@@ -2,7 +2,10 @@ import numpy as np
 import pytest
 
 from cape_lite import load_body
-from cape_lite.garments import FACTOR_RANGES, OUTFITS, GarmentError, make_garment, outfit_index, sample_factors
+from cape_lite.garments import FACTOR_RANGES, GarmentError, make_garment, sample_factors
+from cape_lite import cape_raw, checkpoint, config, splits, synthcape  # noqa: F401
+from cape_lite.body import body_hash, load_body_cached  # noqa: F401
+from cape_lite.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_index, clothing_indices, clothing_label  # noqa: F401
 
 
 @pytest.fixture(scope="module")
@@ -16,7 +19,7 @@ def test_four_outfits_cover_what_their_names_say(body):
     arm_end = np.isin(parts, [5])   # forearm
     shin = np.isin(parts, [8])
     torso = parts == 2
-    g = {o: make_garment(body, np.zeros(10), sample_factors(o, rng)) for o in OUTFITS}
+    g = {o: make_garment(body, np.zeros(10), sample_factors(o, rng)) for o in CLOTHING_TYPES}
     for o, gar in g.items():
         assert gar.covered[torso].mean() > 0.95 and not gar.covered[parts == 0].any()  # shirt yes, head no
         long_sleeve, long_legs = o.startswith("long"), o.endswith("long")
@@ -40,7 +43,7 @@ def test_masks_do_not_depend_on_the_pose_and_boundaries_are_smooth(body):
 
 def test_factor_sampling_and_validation():
     rng = np.random.default_rng(2)
-    for o in OUTFITS:
+    for o in CLOTHING_TYPES:
         f = sample_factors(o, rng).validate()
         lo, hi = FACTOR_RANGES["sleeve_length_short" if o.startswith("short") else "sleeve_length_long"]
         assert lo <= f.sleeve_length <= hi
@@ -48,7 +51,7 @@ def test_factor_sampling_and_validation():
     f.top_looseness = 0.5
     with pytest.raises(GarmentError, match="top_looseness = 0.5 is outside"):
         f.validate()
-    with pytest.raises(GarmentError, match="unknown outfit type 'skirt'"):
+    with pytest.raises(ClothingTypeError, match="unknown clothing type 'skirt'"):
         sample_factors("skirt", rng)
-    with pytest.raises(GarmentError, match="unknown outfit type"):
-        outfit_index("tshirt")
+    with pytest.raises(ClothingTypeError, match="unknown clothing type"):
+        clothing_index("tshirt")

@@ -7,9 +7,11 @@ import torch
 
 import cape_lite
 from cape_lite import losses
-from cape_lite.datasets import load_body_cached
 from cape_lite.geometry import mesh_edges
 from cape_lite.model import clothed_region_mask
+from cape_lite import cape_raw, checkpoint, config, splits, synthcape  # noqa: F401
+from cape_lite.body import body_hash, load_body_cached  # noqa: F401
+from cape_lite.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401
 
 f64 = torch.float64
 # a tiny "mesh": 4 vertices, edges of two triangles (0 1 2) and (0 2 3)

@@ -7,9 +7,11 @@ import pytest
 import torch
 
 from cape_lite import model
-from cape_lite.datasets import load_body_cached
 from cape_lite.graph import ChebConv, ResBlock, mesh_sampling
 from cape_lite.model import CAPE, N_CLOTHING, POSE_DIM, ModelConfig, PatchDiscriminator, model_config
+from cape_lite import cape_raw, checkpoint, config, splits, synthcape  # noqa: F401
+from cape_lite.body import body_hash, load_body_cached  # noqa: F401
+from cape_lite.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401
 
 B = 3
 
@@ -233,13 +235,13 @@ def test_bad_input_is_refused_with_the_expected_shape(nets):
 
 
 def test_config_round_trip_and_unknown_fields():
-    for c in list(model.MODEL_CONFIGS.values()) + [model_config("ci", nz=64, reduction=None)]:
+    for c in [p.model for p in config.PROFILES.values()] + [model_config("ci", nz=64, reduction=None)]:
         d = c.to_dict()
         assert all(not isinstance(v, tuple) for v in d.values())  # JSON-friendly
         assert ModelConfig.from_dict(d) == c
     with pytest.raises(ValueError, match="unknown model-config fields.*'nz_bogus'"):
         ModelConfig.from_dict({**model_config("ci").to_dict(), "nz_bogus": 3})
-    assert model_config("course", nz=64).nz == 64 and model_config("course", nz=64).filters == model.MODEL_CONFIGS["course"].filters
+    assert model_config("course", nz=64).nz == 64 and model_config("course", nz=64).filters == config.PROFILES["course"].model.filters
 
 
 def test_discriminator_receptive_field_is_local():

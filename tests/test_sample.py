@@ -7,7 +7,11 @@ import torch
 from cape_lite import load_body
 from cape_lite.model import CAPE, model_config
 from cape_lite.poses import named_pose
-from cape_lite.sample import clothing_one_hot, dress
+from cape_lite.clothing import clothing_one_hot
+from cape_lite.sample import dress
+from cape_lite import cape_raw, checkpoint, config, splits, synthcape  # noqa: F401
+from cape_lite.body import body_hash, load_body_cached  # noqa: F401
+from cape_lite.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401
 
 
 @pytest.fixture(scope="module")
@@ -82,7 +86,7 @@ def test_dress_refuses_bad_input(setup):
 def test_shipped_generator_loads_and_matches_its_table():
     from cape_lite.evaluate import load_table2
     from cape_lite.sample import PRETRAINED_PATH, load_pretrained
-    from cape_lite.train import train_config
+    from cape_lite.config import train_config
     cape, info = load_pretrained()
     assert cape.config == model_config("course") and not cape.training
     assert info["train_config"] == train_config("course") and not info["has_discriminator"]

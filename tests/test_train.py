@@ -10,7 +10,11 @@ import pytest
 import torch
 
 from cape_lite import datasets, model, train
-from cape_lite.train import CheckpointError, Trainer, TrainingDiverged
+from cape_lite.checkpoint import CheckpointError
+from cape_lite.train import Trainer, TrainingDiverged
+from cape_lite import cape_raw, checkpoint, config, splits, synthcape  # noqa: F401
+from cape_lite.body import body_hash, load_body_cached  # noqa: F401
+from cape_lite.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401
 
 FRAMES = np.array([0, 5, 10, 15, 20, 25, 30, 35])   # 8 frames over all four outfits
 VAL = np.array([2, 13, 40])
@@ -18,11 +22,11 @@ VAL = np.array([2, 13, 40])
 
 @pytest.fixture(scope="module")
 def data():
-    return datasets.load_sample()
+    return synthcape.load_sample()
 
 
 def _tc(**kw):
-    return train.train_config("ci", **{"epochs": 3, "batch_size": 4, "lr": 3e-3, "seed": 1, **kw})
+    return config.train_config("ci", **{"epochs": 3, "batch_size": 4, "lr": 3e-3, "seed": 1, **kw})
 
 
 def _dense(sd):
@@ -48,7 +52,7 @@ def _assert_same_weights(a, b):
 def reference(data, tmp_path_factory):
     """An uninterrupted 3-epoch run of the tiny conditional VAE-GAN (2 steps per epoch)."""
     out = tmp_path_factory.mktemp("reference")
-    tr = Trainer(model.model_config("ci"), _tc(), data, FRAMES, out, val_idx=VAL, progress=False)
+    tr = Trainer(config.model_config("ci"), _tc(), data, FRAMES, out, val_idx=VAL, progress=False)
     history = tr.fit()
     return tr, history, out
 
@@ -61,15 +65,15 @@ def _losses(history):
 
 def test_overfits_a_few_meshes(data, tmp_path):
     idx = np.array([0, 21])
-    mc = model.model_config("ci", discriminator=False, variational=False)
-    tc = train.train_config("ci", epochs=800, batch_size=2, lr=1e-2, lr_decay=0.997, checkpoint_every=1000)
+    mc = config.model_config("ci", discriminator=False, variational=False)
+    tc = config.train_config("ci", epochs=800, batch_size=2, lr=1e-2, lr_decay=0.997, checkpoint_every=1000)
     tr = Trainer(mc, tc, data, idx, tmp_path, progress=False)
     h = tr.fit()
     first, last = h[0], h[-1]
     assert last["recon"] * 10 <= first["recon"], (first["recon"], last["recon"])
     assert last["total"] * 10 <= first["total"], (first["total"], last["total"])
     # and far better than predicting no displacement at all (the loss is in units of the data's std)
-    mask = model.clothed_region_mask(datasets.load_body_cached("openbody-2k"))
+    mask = model.clothed_region_mask(load_body_cached("openbody-2k"))
     zero_l1 = float(np.abs(data.disp[idx][:, mask]).mean())
     recon_m = last["recon"] * float(tr.model.disp_scale)
     assert recon_m < 0.3 * zero_l1, (recon_m, zero_l1)
@@ -84,15 +88,15 @@ def test_interrupted_and_resumed_run_matches_uninterrupted(data, tmp_path, refer
         if row["epoch"] == 1:
             raise KeyboardInterrupt
 
-    tr = Trainer(model.model_config("ci"), _tc(), data, FRAMES, tmp_path, val_idx=VAL, progress=False,
+    tr = Trainer(config.model_config("ci"), _tc(), data, FRAMES, tmp_path, val_idx=VAL, progress=False,
                  callbacks=[kill_after_epoch_1])
     with pytest.raises(KeyboardInterrupt):
         tr.fit()
-    assert train.load_checkpoint(tmp_path / "checkpoint.pt")[1]["epoch"] == 1
+    assert checkpoint.load_checkpoint(tmp_path / "checkpoint.pt")[1]["epoch"] == 1
     # whatever ran in between must not matter: the RNG state comes from the checkpoint
     torch.manual_seed(12345)
     torch.randn(100)
-    resumed = Trainer(model.model_config("ci"), _tc(), data, FRAMES, tmp_path, val_idx=VAL, progress=False)
+    resumed = Trainer(config.model_config("ci"), _tc(), data, FRAMES, tmp_path, val_idx=VAL, progress=False)
     history = resumed.fit(resume=True)
     _assert_same_weights(resumed, ref)
     assert _losses(history) == _losses(ref_history)
@@ -102,13 +106,13 @@ def test_interrupted_and_resumed_run_matches_uninterrupted(data, tmp_path, refer
 def test_resume_mid_epoch_after_max_steps(data, tmp_path, reference):
     ref, ref_history, _ = reference
     # 3 steps: stops in the middle of epoch 2
-    part = Trainer(model.model_config("ci"), _tc(max_steps=3), data, FRAMES, tmp_path, val_idx=VAL, progress=False)
+    part = Trainer(config.model_config("ci"), _tc(max_steps=3), data, FRAMES, tmp_path, val_idx=VAL, progress=False)
     h = part.fit()
     assert part.step == 3 and h[-1]["complete"] == 0 and h[-1]["epoch"] == 2
     # resuming with the same max_steps has nothing left to do
-    same = Trainer(model.model_config("ci"), _tc(max_steps=3), data, FRAMES, tmp_path, val_idx=VAL, progress=False)
+    same = Trainer(config.model_config("ci"), _tc(max_steps=3), data, FRAMES, tmp_path, val_idx=VAL, progress=False)
     assert _losses(same.fit(resume=True)) == _losses(h) and same.step == 3
-    rest = Trainer(model.model_config("ci"), _tc(), data, FRAMES, tmp_path, val_idx=VAL, progress=False)
+    rest = Trainer(config.model_config("ci"), _tc(), data, FRAMES, tmp_path, val_idx=VAL, progress=False)
     history = rest.fit(resume=True)
     _assert_same_weights(rest, ref)
     assert _losses(history) == _losses(ref_history)
@@ -116,7 +120,7 @@ def test_resume_mid_epoch_after_max_steps(data, tmp_path, reference):
 
 def test_fresh_runs_with_the_same_seed_agree_and_other_seeds_differ(data, tmp_path, reference):
     ref, _, _ = reference
-    mc = model.model_config("ci")
+    mc = config.model_config("ci")
     again = Trainer(mc, _tc(), data, FRAMES, tmp_path / "a", val_idx=VAL, progress=False)
     again.fit()
     _assert_same_weights(again, ref)
@@ -131,11 +135,11 @@ def test_fresh_runs_with_the_same_seed_agree_and_other_seeds_differ(data, tmp_pa
 
 def test_load_checkpoint_roundtrip(reference, data):
     ref, history, out = reference
-    cape, info = train.load_checkpoint(out / "checkpoint.pt", body=datasets.load_body_cached("openbody-2k"),
-                                       model_config=model.model_config("ci"), data=data)
+    cape, info = checkpoint.load_checkpoint(out / "checkpoint.pt", body=load_body_cached("openbody-2k"),
+                                       model_config=config.model_config("ci"), data=data)
     assert not cape.training
     assert info["epoch"] == 3 and info["step"] == 6 and info["same_dataset"] is True
-    assert info["train_config"] == _tc() and info["model_config"] == model.model_config("ci")
+    assert info["train_config"] == _tc() and info["model_config"] == config.model_config("ci")
     assert info["dataset_sha256"] == data.meta["sha256"] and info["body_name"] == "openbody-2k"
     mine, theirs = _dense(cape.state_dict()), _dense(ref.model.state_dict())
     assert mine.keys() == theirs.keys() and all(torch.equal(mine[k], theirs[k]) for k in mine)
@@ -143,13 +147,13 @@ def test_load_checkpoint_roundtrip(reference, data):
 
 def test_exported_generator_loads_but_does_not_resume(reference, data, tmp_path):
     ref, _, out = reference
-    path = train.export_generator(out / "checkpoint.pt", tmp_path / "checkpoint.pt")
+    path = checkpoint.export_generator(out / "checkpoint.pt", tmp_path / "checkpoint.pt")
     assert path.stat().st_size < (out / "checkpoint.pt").stat().st_size
-    cape, info = train.load_checkpoint(path, model_config=model.model_config("ci"))
+    cape, info = checkpoint.load_checkpoint(path, model_config=config.model_config("ci"))
     assert info["step"] == 6 and not info["has_discriminator"]
     assert torch.equal(cape.out.weight, ref.model.out.weight)
     with pytest.raises(CheckpointError, match="exported generator"):
-        Trainer(model.model_config("ci"), _tc(), data, FRAMES, tmp_path, progress=False).fit(resume=True)
+        Trainer(config.model_config("ci"), _tc(), data, FRAMES, tmp_path, progress=False).fit(resume=True)
 
 
 def test_corrupt_and_foreign_files_are_refused(reference, tmp_path):
@@ -158,32 +162,32 @@ def test_corrupt_and_foreign_files_are_refused(reference, tmp_path):
     bad = tmp_path / "truncated.pt"
     bad.write_bytes(raw[: len(raw) // 2])
     with pytest.raises(CheckpointError, match="not a readable cape_lite checkpoint"):
-        train.load_checkpoint(bad)
+        checkpoint.load_checkpoint(bad)
     bad.write_bytes(np.random.default_rng(0).bytes(4096))
     with pytest.raises(CheckpointError, match="not a readable cape_lite checkpoint"):
-        train.load_checkpoint(bad)
+        checkpoint.load_checkpoint(bad)
     torch.save({"weights": torch.zeros(3)}, bad)
     with pytest.raises(CheckpointError, match="not a cape_lite checkpoint"):
-        train.load_checkpoint(bad)
+        checkpoint.load_checkpoint(bad)
     torch.save({"x": fractions.Fraction(1, 3)}, bad)   # an object weights_only must not unpickle
     with pytest.raises(CheckpointError, match="not a readable"):
-        train.load_checkpoint(bad)
+        checkpoint.load_checkpoint(bad)
 
 
 def test_checkpoint_of_another_config_or_body_is_refused(reference, tmp_path):
     _, _, out = reference
     path = out / "checkpoint.pt"
     with pytest.raises(CheckpointError, match=r"another network.*nz: 18 \(checkpoint\) vs 7"):
-        train.load_checkpoint(path, model_config=model.model_config("ci", nz=7))
+        checkpoint.load_checkpoint(path, model_config=config.model_config("ci", nz=7))
     with pytest.raises(CheckpointError, match=r"trained on body 'openbody-2k' \(1998 vertices\), not on 'openbody-7k'"):
-        train.load_checkpoint(path, body=datasets.load_body_cached("openbody-7k"))
+        checkpoint.load_checkpoint(path, body=load_body_cached("openbody-7k"))
     # same vertex count, another body version: the content hash tells
     ck = torch.load(path, weights_only=True)
     ck["body"]["content_hash"] = "0" * 64
     other = tmp_path / "other_body.pt"
     torch.save(ck, other)
     with pytest.raises(CheckpointError, match="another body or version"):
-        train.load_checkpoint(other)
+        checkpoint.load_checkpoint(other)
 
 
 def test_resume_refuses_other_configs(data, reference, tmp_path):
@@ -192,13 +196,13 @@ def test_resume_refuses_other_configs(data, reference, tmp_path):
     target.mkdir()
     (target / "checkpoint.pt").write_bytes((out / "checkpoint.pt").read_bytes())
     with pytest.raises(CheckpointError, match=r"train config differs.*lr: 0.003 \(checkpoint\) vs 0.01"):
-        Trainer(model.model_config("ci"), _tc(lr=1e-2), data, FRAMES, target, progress=False).fit(resume=True)
+        Trainer(config.model_config("ci"), _tc(lr=1e-2), data, FRAMES, target, progress=False).fit(resume=True)
     with pytest.raises(CheckpointError, match=r"model config differs.*nz"):
-        Trainer(model.model_config("ci", nz=7), _tc(), data, FRAMES, target, progress=False).fit(resume=True)
+        Trainer(config.model_config("ci", nz=7), _tc(), data, FRAMES, target, progress=False).fit(resume=True)
     with pytest.raises(CheckpointError, match="other frames"):
-        Trainer(model.model_config("ci"), _tc(), data, FRAMES[:-1], target, progress=False).fit(resume=True)
+        Trainer(config.model_config("ci"), _tc(), data, FRAMES[:-1], target, progress=False).fit(resume=True)
     # epochs may grow: a longer run continues from the checkpoint
-    longer = Trainer(model.model_config("ci"), _tc(epochs=4), data, FRAMES, target, progress=False)
+    longer = Trainer(config.model_config("ci"), _tc(epochs=4), data, FRAMES, target, progress=False)
     h = longer.fit(resume=True)
     assert len(h) == 4 and longer.step == 8
 
@@ -207,10 +211,10 @@ def test_data_of_another_body_is_refused(data, tmp_path):
     sub = data.select(FRAMES)
     wrong = dataclasses.replace(sub, disp=np.ascontiguousarray(sub.disp[:, :1000]))
     with pytest.raises(ValueError, match="1000 vertices per frame but the model config's body 'openbody-2k' has 1998"):
-        Trainer(model.model_config("ci"), _tc(), wrong, np.arange(len(FRAMES)), tmp_path, progress=False)
+        Trainer(config.model_config("ci"), _tc(), wrong, np.arange(len(FRAMES)), tmp_path, progress=False)
     renamed = dataclasses.replace(sub, meta={**sub.meta, "body": {**sub.meta["body"], "name": "smpl"}})
     with pytest.raises(ValueError, match="made for body 'smpl'"):
-        Trainer(model.model_config("ci"), _tc(), renamed, np.arange(len(FRAMES)), tmp_path, progress=False)
+        Trainer(config.model_config("ci"), _tc(), renamed, np.arange(len(FRAMES)), tmp_path, progress=False)
 
 
 # ---- 4. the NaN guard ------------------------------------------------------------------
@@ -228,12 +232,12 @@ def test_nan_guard(data, tmp_path, discriminator, term):
         seen["digest"] = _digest(tmp_path / "checkpoint.pt")
         trainer.data.disp[:, 100, 1] = np.nan
 
-    tr = Trainer(model.model_config("ci", discriminator=discriminator), _tc(), sub, np.arange(len(FRAMES)),
+    tr = Trainer(config.model_config("ci", discriminator=discriminator), _tc(), sub, np.arange(len(FRAMES)),
                  tmp_path, progress=False, callbacks=[poison])
     with pytest.raises(TrainingDiverged, match=rf"epoch 2, step 3: the loss term '{term}' is nan"):
         tr.fit()
     assert _digest(tmp_path / "checkpoint.pt") == seen["digest"]
-    cape, info = train.load_checkpoint(tmp_path / "checkpoint.pt")
+    cape, info = checkpoint.load_checkpoint(tmp_path / "checkpoint.pt")
     assert info["epoch"] == 1 and info["step"] == 2
     assert all(torch.isfinite(p).all() for p in cape.parameters())
 
@@ -241,7 +245,7 @@ def test_nan_guard(data, tmp_path, discriminator, term):
 def test_huge_learning_rate_diverges(data, tmp_path):
     tc = _tc(optimizer="sgd", lr=1e6, momentum=0.0, epochs=5)
     with pytest.raises(TrainingDiverged, match=r"training diverged at epoch \d+, step \d+: the loss term"):
-        Trainer(model.model_config("ci", discriminator=False), tc, data, FRAMES, tmp_path, progress=False).fit()
+        Trainer(config.model_config("ci", discriminator=False), tc, data, FRAMES, tmp_path, progress=False).fit()
 
 
 # ---- 5. the log -------------------------------------------------------------------------
@@ -262,12 +266,12 @@ def test_csv_log_has_a_row_per_epoch(reference):
 
 
 def test_train_config_roundtrip_and_profiles():
-    tc = train.train_config("paper")
+    tc = config.train_config("paper")
     assert (tc.optimizer, tc.lr, tc.weight_decay, tc.batch_size, tc.epochs) == ("sgd", 8e-3, 2e-3, 16, 60)
-    assert train.TrainConfig.from_dict(tc.to_dict()) == tc
-    assert train.train_config("course").optimizer == "adam"
-    assert train.train_config("ci", epochs=5).epochs == 5
+    assert config.TrainConfig.from_dict(tc.to_dict()) == tc
+    assert config.train_config("course").optimizer == "adam"
+    assert config.train_config("ci", epochs=5).epochs == 5
     with pytest.raises(ValueError, match="optimizer must be 'adam' or 'sgd'"):
-        train.train_config("ci", optimizer="rmsprop")
+        config.train_config("ci", optimizer="rmsprop")
     with pytest.raises(ValueError, match="unknown train-config fields"):
-        train.TrainConfig.from_dict({"epochs": 1, "learning_rate": 1})
+        config.TrainConfig.from_dict({"epochs": 1, "learning_rate": 1})

@@ -317,17 +317,18 @@ def quality_report(spec, n_frames: int = 18, progress: bool = False) -> dict:
     (< 3 %), and the clipped spikes. ``spec`` needs ``sim_body`` and ``seed``."""
     import trimesh
     from .body import load_body
-    from .garments import OUTFITS, make_garment, sample_factors
+    from .clothing import CLOTHING_TYPES
+    from .garments import make_garment, sample_factors
     from .poses import motion_sequence
     body = load_body(spec.sim_body)
     rng = np.random.default_rng(spec.seed + 12345)
-    garments = [make_garment(body, np.zeros(10), sample_factors(o, rng)) for o in OUTFITS]
+    garments = [make_garment(body, np.zeros(10), sample_factors(o, rng)) for o in CLOTHING_TYPES]
     # arms down and held, raised, then held up: each hold lets the drape settle
     k = n_frames // 3
     up = motion_sequence("arm_raise", k + 1, fps=2 * k, cycles_per_second=1.0)
     pose = np.concatenate([np.repeat(up[:1], k, 0), up[1:], np.repeat(up[-1:], n_frames - 2 * k, 0)])
-    poses = np.repeat(pose[None], len(OUTFITS), 0)
-    r = Draper(body).drape(garments, np.zeros((len(OUTFITS), 10)), poses, keep_posed=True, keep_canonical=True,
+    poses = np.repeat(pose[None], len(CLOTHING_TYPES), 0)
+    r = Draper(body).drape(garments, np.zeros((len(CLOTHING_TYPES), 10)), poses, keep_posed=True, keep_canonical=True,
                            progress=progress)
     faces = body.faces.numpy()
     rest = body(torch.zeros(1, 10), torch.zeros(1, 72)).vertices[0].numpy()
@@ -353,7 +354,7 @@ def quality_report(spec, n_frames: int = 18, progress: bool = False) -> dict:
             flipped += int(((cm.face_normals[fcov] * bm.face_normals[fcov]).sum(1) < 0).sum())
             n_faces += int(fcov.sum())
     return {
-        "front_hem_rise_cm": {o: round(100 * x, 2) for o, x in zip(OUTFITS, rises)},
+        "front_hem_rise_cm": {o: round(100 * x, 2) for o, x in zip(CLOTHING_TYPES, rises)},
         "front_hem_rise_cm_mean": round(100 * float(np.mean(rises)), 2) if rises else None,
         "inside_body_fraction": round(inside / max(n_cov, 1), 5),
         "flipped_triangle_fraction": round(flipped / max(n_faces, 1), 5),

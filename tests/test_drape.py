@@ -6,7 +6,10 @@ import torch
 from cape_lite import load_body
 from cape_lite.garments import make_garment, sample_factors
 from cape_lite.poses import motion_sequence
-from cape_lite.synth import Draper, DrapeParams
+from cape_lite.drape import Draper, DrapeParams
+from cape_lite import cape_raw, checkpoint, config, splits, synthcape  # noqa: F401
+from cape_lite.body import body_hash, load_body_cached  # noqa: F401
+from cape_lite.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +53,7 @@ def test_drape_refuses_mismatched_poses(setup):
 
 
 def test_same_seed_same_dataset_bytes(tmp_path):
-    from cape_lite.datasets import SynthSpec, make_synthcape
+    from cape_lite.synthcape import SynthSpec, make_synthcape
     spec = SynthSpec(sequences_per_outfit=1, frames=3, batch=4, seed=7, sim_body="openbody-2k", out_body="openbody-2k")
     pa, a = make_synthcape(spec, path=tmp_path / "a.npz", progress=False)
     pb, b = make_synthcape(spec, path=tmp_path / "b.npz", progress=False)
@@ -66,7 +69,8 @@ def test_same_seed_same_dataset_bytes(tmp_path):
 
 
 def test_a_dataset_for_another_body_is_refused(tmp_path):
-    from cape_lite.datasets import DatasetError, SynthSpec, load, make_synthcape
+    from cape_lite.datasets import DatasetError, load
+    from cape_lite.synthcape import SynthSpec, make_synthcape
     spec = SynthSpec(sequences_per_outfit=1, frames=2, batch=4, sim_body="openbody-2k", out_body="openbody-2k")
     p, _ = make_synthcape(spec, path=tmp_path / "d.npz", progress=False)
     with pytest.raises(DatasetError, match="another body"):
