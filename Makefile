@@ -7,6 +7,8 @@ BIN         := $(VENV)/bin
 TORCH_SPEC  ?= torch==2.13.0
 EXTRAS      ?= course,test,compat
 PROFILE     ?= course
+# what `make test` runs the notebooks under (ci: seconds per notebook; CI runs exactly this)
+TEST_PROFILE ?= ci
 export VTK_DEFAULT_OPENGL_WINDOW ?= vtkOSOpenGLRenderWindow
 
 .PHONY: sysdeps setup course demo test notebooks bench build-body clean
@@ -33,14 +35,18 @@ course: setup
 demo: setup
 	$(BIN)/python -m cape_lite demo --out demo_out
 
-# the README's test command: unit tests + every notebook under nbval (CAPE_LITE_PROFILE=ci in CI)
+# the README's test command: the unit tests, then every notebook under nbval with the ci profile
+# (≤ 10 minutes on a fresh machine; what CI runs). `make test TEST_PROFILE=course` checks the
+# notebooks at course sizes instead (tens of minutes).
 test: setup
-	$(BIN)/python -m pytest tests -q
-	$(BIN)/python -m pytest --nbval-lax --nbval-current-env notebooks -q -p no:cacheprovider
+	CAPE_LITE_PROFILE=$(TEST_PROFILE) $(BIN)/python -m pytest tests -q
+	CAPE_LITE_PROFILE=$(TEST_PROFILE) $(BIN)/python -m pytest --nbval-lax --nbval-current-env notebooks -q -p no:cacheprovider
 
-# execute every notebook under the course profile and save its outputs (what is committed)
+# execute every notebook under the course profile and save its outputs (what is committed);
+# `make notebooks NB=06_sampling_and_latent_space.ipynb` runs one
+NB ?= [0-9][0-9]_*.ipynb
 notebooks: setup
-	cd notebooks && for nb in [0-9][0-9]_*.ipynb; do \
+	cd notebooks && for nb in $(NB); do \
 		echo "== $$nb"; CAPE_LITE_PROFILE=$(PROFILE) ../$(BIN)/jupyter nbconvert --to notebook --execute --inplace \
 		--ExecutePreprocessor.timeout=1800 "$$nb" || exit 1; done
 

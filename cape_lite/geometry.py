@@ -101,13 +101,10 @@ def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
 
 
 def mesh_edges(faces) -> np.ndarray:
-    """Unique undirected edges (E, 2), sorted with i < j, of a triangle array (F, 3)."""
-    f = np.asarray(faces.cpu() if isinstance(faces, torch.Tensor) else faces, dtype=np.int64)
-    if f.ndim != 2 or f.shape[1] != 3:
-        raise ValueError(f"faces must have shape (F, 3), got {f.shape}")
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    e.sort(axis=1)
-    return np.unique(e, axis=0)
+    """Unique undirected edges (E, 2), sorted with i < j, of a triangle array (F, 3): the
+    cached :func:`cape_lite.topology.topology`'s edges (read-only)."""
+    from .topology import topology
+    return topology(faces).edges.copy()
 
 
 def barycentric_closest_points(vertices, faces, points):

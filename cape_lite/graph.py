@@ -23,6 +23,7 @@ import torch
 from torch import nn
 
 from ._io import atomic_savez
+from .topology import topology
 
 __all__ = [
     "MeshGraphError",
@@ -74,8 +75,7 @@ def check_mesh(vertices, faces, allow_boundary: bool = True) -> None:
         dup = np.where(counts[inverse.ravel()] > 1)[0]
         raise MeshGraphError(f"{len(dup)} duplicate vertices share a position (first: {dup[:4].tolist()}); "
                              "merge them first (e.g. trimesh's merge_vertices)")
-    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    _, ecount = np.unique(e, axis=0, return_counts=True)
+    ecount = topology(f, n).edge_face_counts
     if (ecount > 2).any():
         raise MeshGraphError(f"non-manifold mesh: {(ecount > 2).sum()} edges are shared by more than two faces")
     if not allow_boundary and (ecount == 1).any():
@@ -83,14 +83,9 @@ def check_mesh(vertices, faces, allow_boundary: bool = True) -> None:
 
 
 def adjacency(faces, num_vertices: int | None = None) -> sp.csr_matrix:
-    """Symmetric 0/1 adjacency W (N, N) of the mesh's edges, as scipy CSR."""
-    f = np.asarray(faces, dtype=np.int64)
-    n = int(num_vertices if num_vertices is not None else f.max() + 1)
-    i = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
-    j = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
-    W = sp.coo_matrix((np.ones(len(i)), (i, j)), shape=(n, n)).tocsr()
-    W = ((W + W.T) > 0).astype(np.float64)
-    return W.tocsr()
+    """Symmetric 0/1 adjacency W (N, N) of the mesh's edges, as scipy CSR (a copy of the cached
+    :func:`cape_lite.topology.topology`'s)."""
+    return topology(faces, num_vertices).adjacency.copy()
 
 
 def laplacian(faces, num_vertices: int | None = None) -> sp.csr_matrix:
@@ -233,6 +228,58 @@ class MeshSampling:
         """L̃ of every level."""
         return [scaled_laplacian(f, len(v)) for v, f in zip(self.vertices, self.faces)]
 
+    def to_arrays(self) -> dict:
+        """Everything that defines the chain as plain numpy arrays (the coarse faces included), so
+        that a checkpoint or a cache file rebuilds it without re-running the decimation."""
+        arrays = {"key": np.array(self.key), "factors": np.asarray(self.factors, dtype=np.float64)}
+        for l in range(len(self.vertices)):
+            arrays[f"v{l}"] = np.asarray(self.vertices[l], dtype=np.float64)
+            arrays[f"f{l}"] = np.asarray(self.faces[l], dtype=np.int64)
+        for l, (k, U) in enumerate(zip(self.kept, self.up)):
+            U = U.tocsr()
+            arrays[f"kept{l}"] = np.asarray(k, dtype=np.int64)
+            arrays[f"U{l}_data"], arrays[f"U{l}_indices"], arrays[f"U{l}_indptr"] = U.data, U.indices, U.indptr
+        return arrays
+
+    @staticmethod
+    def from_arrays(arrays, vertices=None, faces=None, seconds: float = 0.0, from_cache: bool = True) -> "MeshSampling":
+        """The inverse of :meth:`to_arrays`. With ``vertices``/``faces`` of the finest mesh, the
+        stored chain must have been built from exactly that mesh (same content key), else
+        ValueError; the up-sampling rows are checked to be barycentric."""
+        get = (lambda k: arrays[k]) if isinstance(arrays, dict) else arrays.__getitem__
+        try:
+            factors = tuple(float(x) for x in np.asarray(get("factors")).tolist())
+            key = str(np.asarray(get("key")))
+            n_levels = len(factors) + 1
+            V = [np.asarray(get(f"v{l}"), dtype=np.float64) for l in range(n_levels)]
+            F = [np.asarray(get(f"f{l}"), dtype=np.int64) for l in range(n_levels)]
+            kept, down, up = [], [], []
+            for l in range(n_levels - 1):
+                k = np.asarray(get(f"kept{l}"), dtype=np.int64)
+                kept.append(k)
+                down.append(sp.csr_matrix((np.ones(len(k)), (np.arange(len(k)), k)), shape=(len(k), len(V[l]))))
+                up.append(sp.csr_matrix((np.asarray(get(f"U{l}_data")), np.asarray(get(f"U{l}_indices")),
+                                         np.asarray(get(f"U{l}_indptr"))), shape=(len(V[l]), len(V[l + 1]))))
+        except KeyError as e:
+            raise ValueError(f"mesh-sampling arrays lack {e}: expected the keys of MeshSampling.to_arrays()") from None
+        for l in range(n_levels):  # coarse levels may be slightly non-manifold (decimation): check the layout only
+            if F[l].ndim != 2 or F[l].shape[1] != 3 or (F[l].size and (F[l].min() < 0 or F[l].max() >= len(V[l]))):
+                raise ValueError(f"mesh-sampling level {l}: faces must be (F, 3) indices into its {len(V[l])} vertices")
+            if l < n_levels - 1 and (kept[l].max(initial=-1) >= len(V[l]) or len(kept[l]) != len(V[l + 1])):
+                raise ValueError(f"mesh-sampling level {l}: kept indices do not match the next level's vertices")
+        for U in up:
+            _check_upsampling(U)
+        if vertices is not None and faces is not None:
+            want = _mesh_key(_numpy(vertices, np.float64), _numpy(faces, np.int64), factors)
+            if want != key:
+                raise ValueError("the stored mesh sampling was built from another mesh or other factors than the "
+                                 "body's template (its content key differs)")
+        return MeshSampling(V, F, kept, down, up, factors, key, seconds, from_cache)
+
+
+def _numpy(x, dtype) -> np.ndarray:
+    return np.asarray(x.detach().cpu() if isinstance(x, torch.Tensor) else x, dtype=dtype)
+
 
 def _mesh_key(vertices, faces, factors) -> str:
     h = hashlib.sha256()
@@ -305,8 +352,7 @@ def mesh_sampling(vertices, faces, factors=(2, 2, 2), cache: bool | str | Path =
     Taught in notebook 03.
     """
     t0 = time.perf_counter()
-    v0 = np.asarray(vertices.detach().cpu() if isinstance(vertices, torch.Tensor) else vertices, dtype=np.float64)
-    f0 = np.asarray(faces.detach().cpu() if isinstance(faces, torch.Tensor) else faces, dtype=np.int64)
+    v0, f0 = _numpy(vertices, np.float64), _numpy(faces, np.int64)
     factors = tuple(float(f) for f in factors)
     if any(f <= 1 for f in factors):
         raise ValueError(f"down-sampling factors must be > 1, got {factors}")
@@ -341,33 +387,14 @@ def mesh_sampling(vertices, faces, factors=(2, 2, 2), cache: bool | str | Path =
 
 
 def _save_sampling(path: Path, s: MeshSampling):
-    arrays = {"key": np.array(s.key), "factors": np.array(s.factors)}
-    for l in range(len(s.vertices)):
-        arrays[f"v{l}"], arrays[f"f{l}"] = s.vertices[l], s.faces[l]
-    for l, (k, U) in enumerate(zip(s.kept, s.up)):
-        U = U.tocsr()
-        arrays[f"kept{l}"] = k
-        arrays[f"U{l}_data"], arrays[f"U{l}_indices"], arrays[f"U{l}_indptr"] = U.data, U.indices, U.indptr
-    atomic_savez(path, **arrays)
+    atomic_savez(path, **s.to_arrays())
 
 
 def _load_sampling(path: Path, key: str, t0: float) -> MeshSampling:
     with np.load(path, allow_pickle=False) as z:
         if str(z["key"]) != key:
             raise ValueError("cache key mismatch")
-        n_levels = len(z["factors"]) + 1
-        V = [z[f"v{l}"] for l in range(n_levels)]
-        F = [z[f"f{l}"] for l in range(n_levels)]
-        kept, down, up = [], [], []
-        for l in range(n_levels - 1):
-            k = z[f"kept{l}"]
-            kept.append(k)
-            down.append(sp.csr_matrix((np.ones(len(k)), (np.arange(len(k)), k)), shape=(len(k), len(V[l]))))
-            up.append(sp.csr_matrix((z[f"U{l}_data"], z[f"U{l}_indices"], z[f"U{l}_indptr"]), shape=(len(V[l]), len(V[l + 1]))))
-        factors = tuple(z["factors"].tolist())
-    for U in up:
-        _check_upsampling(U)
-    return MeshSampling(V, F, kept, down, up, factors, key, time.perf_counter() - t0, True)
+        return MeshSampling.from_arrays(z, seconds=time.perf_counter() - t0, from_cache=True)
 
 
 def _check_upsampling(U: sp.csr_matrix):

@@ -122,6 +122,9 @@ class CAPE(nn.Module):
             sampling = mesh_sampling(body.v_template, body.faces, c.sampling_factors)
         if len(sampling.down) < len(c.pool_after):
             raise ValueError(f"the config down-samples {len(c.pool_after)} times but the sampling has {len(sampling.down)} levels")
+        # kept so that a checkpoint stores the coarse meshes (MeshSampling.to_arrays) and loads
+        # without re-running the decimation
+        self.sampling = sampling
         self.num_vertices = sampling.sizes[0]
         Ls = sampling.laplacians()
         cond = c.nz_cond + c.nz_cond2 if c.conditional else 0

@@ -207,3 +207,24 @@ def test_feature_size_mismatch():
         conv(torch.zeros(1, 7, 3))
     with pytest.raises(ValueError, match=r"\(B, N, F\)"):
         conv(torch.zeros(len(m.vertices), 3))
+
+
+def test_sampling_round_trips_through_arrays_without_decimating(body2k, tmp_path, monkeypatch):
+    from cape_lite import graph
+    from cape_lite.graph import MeshSampling
+    v, f = body2k
+    a = mesh_sampling(v, f, cache=False)
+    arrays = a.to_arrays()
+
+    def no_decimation(*args, **kw):
+        raise AssertionError("the decimation must not run")
+    monkeypatch.setattr(graph, "_decimate_subset", no_decimation)
+    b = MeshSampling.from_arrays(arrays, vertices=v, faces=f)
+    assert b.sizes == a.sizes and all((x != y).nnz == 0 for x, y in zip(a.up, b.up))
+    assert all(np.array_equal(x, y) for x, y in zip(a.faces, b.faces))
+    with pytest.raises(ValueError, match="another mesh"):
+        MeshSampling.from_arrays(arrays, vertices=v + 1e-3, faces=f)
+    broken = dict(arrays)
+    del broken["U0_data"]
+    with pytest.raises(ValueError, match="lack"):
+        MeshSampling.from_arrays(broken)

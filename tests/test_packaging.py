@@ -52,3 +52,33 @@ def test_readme_starts_with_the_two_commands():
     assert blocks and "make demo" in blocks[0] and "make test" in blocks[0]
     ci = (ROOT / ".ci" / "run").read_text()
     assert "make test" in ci and "CAPE_LITE_PROFILE=ci" in ci
+
+
+def test_installed_wheel_finds_the_shipped_data(tmp_path):
+    """A wheel built from the repository, installed outside it, loads the open bodies, the
+    SynthCAPE sample and the shipped model (package data), and names CAPE_LITE_DATA when the
+    data is missing."""
+    import subprocess
+    import sys
+    wheels, site, elsewhere = tmp_path / "wheels", tmp_path / "site", tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    subprocess.run([sys.executable, "-m", "pip", "wheel", str(ROOT), "--no-deps", "--no-build-isolation", "-q",
+                    "-w", str(wheels)], check=True, cwd=tmp_path, capture_output=True)
+    wheel = next(wheels.glob("cape_lite-*.whl"))
+    subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(site), str(wheel)],
+                   check=True, capture_output=True)
+    probe = ("import cape_lite, torch; from cape_lite.synthcape import load_sample; "
+             "b = cape_lite.load_body('openbody-2k'); d = load_sample(); m, info = cape_lite.load_pretrained(); "
+             "print(cape_lite.__file__); print(cape_lite.shipped_bodies(), len(d), info['body_name'])")
+    env = {k: v for k, v in __import__("os").environ.items() if k != "CAPE_LITE_DATA"}
+    env.update(PYTHONPATH=str(site), OMP_NUM_THREADS="1")
+    out = subprocess.run([sys.executable, "-c", probe], cwd=elsewhere, env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-2000:]
+    file_line, data_line = out.stdout.strip().splitlines()[-2:]
+    assert file_line.startswith(str(site)), file_line  # the installed copy, not the repository
+    assert "openbody-2k" in data_line and "openbody-7k" in data_line and " 48 " in data_line
+    # a CAPE_LITE_DATA that points nowhere is named in the error
+    env["CAPE_LITE_DATA"] = str(tmp_path / "nowhere")
+    bad = subprocess.run([sys.executable, "-c", "import cape_lite; cape_lite.load_body('openbody-2k')"],
+                         cwd=elsewhere, env=env, capture_output=True, text=True)
+    assert bad.returncode != 0 and "CAPE_LITE_DATA" in bad.stderr

@@ -1,0 +1,45 @@
+"""The committed notebooks: what nbval and readers need from them (no test here executes them;
+``make test`` runs them under nbval, ``make notebooks`` under the course profile)."""
+import json
+from pathlib import Path
+
+import pytest
+
+NOTEBOOKS = sorted((Path(__file__).resolve().parent.parent / "notebooks").glob("[0-9A-Z][0-9]_*.ipynb"))
+
+
+@pytest.fixture(params=NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+def notebook(request):
+    return request.param, json.loads(request.param.read_text())
+
+
+def _code(nb):
+    return [("".join(c["source"]), c) for c in nb["cells"] if c["cell_type"] == "code"]
+
+
+def test_there_are_notebooks():
+    assert len(NOTEBOOKS) >= 6
+
+
+def test_no_display_handles(notebook):
+    # nbval cannot follow update_display_data messages: a cell that updates a display handle
+    # times out under nbval ("Timeout … waiting for output"), so notebooks redraw in place
+    # with clear_output(wait=True) or draw once at the end instead
+    path, nb = notebook
+    bad = [src.splitlines()[0] for src, _ in _code(nb) if "update_display" in src or "display_id" in src]
+    assert not bad, f"{path.name}: cells use display handles: {bad}"
+
+
+def test_committed_with_outputs_and_no_errors(notebook):
+    path, nb = notebook
+    cells = _code(nb)
+    assert all(c.get("execution_count") for _, c in cells), f"{path.name}: not every code cell was executed"
+    errors = [o.get("ename") for _, c in cells for o in c.get("outputs", []) if o.get("output_type") == "error"]
+    assert not errors, f"{path.name}: committed with errors {errors}"
+    assert path.stat().st_size < 3.2e6, f"{path.name} is {path.stat().st_size / 1e6:.1f} MB (keep ≤ ~3 MB)"
+
+
+def test_stock_kernel(notebook):
+    # a kernelspec unknown to the machine fails nbval with NoSuchKernel
+    path, nb = notebook
+    assert nb["metadata"].get("kernelspec", {}).get("name") == "python3", path.name
