@@ -23,7 +23,7 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["Profile", "PROFILES", "get_profile", "ModelConfig", "TrainConfig", "LossWeights", "model_config",
+__all__ = ["Profile", "PROFILES", "get_profile", "ModelConfig", "TrainConfig", "LossWeights", "StudyConfig", "model_config",
            "train_config", "device", "cache_dir", "data_dir", "data_path", "DataNotFoundError"]
 
 
@@ -33,11 +33,19 @@ __all__ = ["Profile", "PROFILES", "get_profile", "ModelConfig", "TrainConfig", "
 
 @dataclass(frozen=True)
 class LossWeights:
-    """Eq. 9's weights, as in the official release."""
+    """Eq. 9's weights, as in the official release, and the form of the edge term:
+    ``edge_form='paper'`` is Eq. 6 (the Euclidean norm of each edge's difference, averaged over
+    the edges, as the release's ``edge_loss_calc``); ``'squared'`` is the squared norm that the
+    course's first networks (and the shipped checkpoint) were trained with."""
 
     edge: float = 1.0     # γ_edge
     kl: float = 8e-4      # γ_kl
     gan: float = 0.1      # γ_gan
+    edge_form: str = "paper"
+
+    def __post_init__(self):
+        if self.edge_form not in ("paper", "squared"):
+            raise ValueError(f"edge_form must be 'paper' or 'squared', got {self.edge_form!r}")
 
 
 @dataclass(frozen=True)
@@ -74,6 +82,12 @@ class ModelConfig:
     variational: bool = True       # False: z = μ (a plain auto-encoder, as CoMA)
     discriminator: bool = True     # trained with the patchwise discriminator (the GAN part)
     disc_filters: tuple = (32, 64, 64)  # three conv + down-sampling blocks, then a conv to one logit
+    # the official release's choices, each a switch (on in `paper`; the defaults keep the course
+    # network and the shipped checkpoint as trained)
+    encoder_activation: str = "elu"      # 'leaky_relu': the release's bias + leaky ReLU after each encoder conv
+    condition_output: bool = False       # the condition features appended again before the decoder's output conv
+    disc_K: int | None = None            # the discriminator's Chebyshev order (the release's Kd = 3); None: K
+    disc_shared_condition: bool = False  # D reads G's condition networks (trained by G only), as the release
     name: str = "cape"
 
     def to_dict(self) -> dict:
@@ -102,7 +116,12 @@ class TrainConfig:
     generator with ``lr`` and for the discriminator with ``disc_lr``; both decay by ``lr_decay``
     after every epoch (ExponentialLR). ``weight_decay``: L2 on all parameters of both networks
     (the release's 2e-3 acts on its fully-connected layers). ``max_steps``: stop after this many
-    optimiser steps in all, even mid-epoch (tests, ci); a resumed run continues where it stopped."""
+    optimiser steps in all, even mid-epoch (tests, ci); a resumed run continues where it stopped.
+
+    ``checkpoint_every`` (epochs), ``checkpoint_every_steps`` and ``checkpoint_every_minutes``
+    (None: off): the resumable checkpoint is written at whichever comes first, mid-epoch too (a
+    kill -9 loses at most that much). ``amp``: bf16 autocast on CUDA (fp32 otherwise). ``compile``:
+    ``torch.compile`` the training step (True: the inductor backend; or a backend's name)."""
 
     epochs: int
     batch_size: int = 16
@@ -116,6 +135,10 @@ class TrainConfig:
     seed: int = 0
     max_steps: int | None = None
     checkpoint_every: int = 1
+    checkpoint_every_steps: int | None = None
+    checkpoint_every_minutes: float | None = None
+    amp: bool = False
+    compile: bool | str = False
 
     def __post_init__(self):
         if not isinstance(self.epochs, int) or self.epochs < 1:
@@ -134,6 +157,16 @@ class TrainConfig:
             raise ValueError(f"max_steps must be None or a positive integer, got {self.max_steps!r}")
         if not isinstance(self.checkpoint_every, int) or self.checkpoint_every < 1:
             raise ValueError(f"checkpoint_every must be a positive integer (epochs), got {self.checkpoint_every!r}")
+        if self.checkpoint_every_steps is not None and (not isinstance(self.checkpoint_every_steps, int)
+                                                        or self.checkpoint_every_steps < 1):
+            raise ValueError(f"checkpoint_every_steps must be None or a positive integer, got {self.checkpoint_every_steps!r}")
+        m = self.checkpoint_every_minutes
+        if m is not None and not (isinstance(m, (int, float)) and m > 0 and math.isfinite(m)):
+            raise ValueError(f"checkpoint_every_minutes must be None or a positive number, got {m!r}")
+        if not isinstance(self.amp, bool):
+            raise ValueError(f"amp must be True or False, got {self.amp!r}")
+        if not isinstance(self.compile, (bool, str)) or self.compile == "":
+            raise ValueError(f"compile must be True, False or a torch.compile backend name, got {self.compile!r}")
         if isinstance(self.loss_weights, dict):  # tolerate a dict, as from_dict / JSON hands it
             object.__setattr__(self, "loss_weights", LossWeights(**self.loss_weights))
         if not isinstance(self.loss_weights, LossWeights):
@@ -151,13 +184,32 @@ class TrainConfig:
             raise ValueError(f"unknown train-config fields {sorted(unknown)}: expected a subset of {sorted(known)}")
         d = dict(d)
         if isinstance(d.get("loss_weights"), dict):
-            d["loss_weights"] = LossWeights(**d["loss_weights"])
+            # written before the edge term had a form: it was the squared one
+            d["loss_weights"] = LossWeights(**{"edge_form": "squared", **d["loss_weights"]})
         return TrainConfig(**d)
 
 
 # --------------------------------------------------------------------------------------
 # profiles
 # --------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class StudyConfig:
+    """Chapter 07's sizes: the real-vs-fake study (the paper: 300 shortlong pairs in varied poses,
+    100 A-pose samples per type, 10 raters per pair) and its simulation and judge."""
+
+    varied_pairs: int = 16        # test case 1: held-out shortlong frames in their own poses
+    apose_per_type: int = 2       # test case 2: A-pose pairs per clothing type
+    raters_per_pair: int = 5      # the paper: 10
+    trials_per_rater: int | None = None  # None: every rater sees every test pair
+    practice: int = 2             # practice pairs with feedback, first
+    catch: int = 2                # obviously broken fakes among the test pairs
+    render_size: tuple = (300, 450)
+    sim_raters: int = 30          # simulated raters in the notebook's study
+    sim_pairs: int = 120          # pairs of the simulated study (no renders needed)
+    bootstrap: int = 1000
+    judge_train: int = 600        # real training frames for the automated judge (and as many fakes)
+
 
 @dataclass(frozen=True)
 class Profile:
@@ -175,6 +227,7 @@ class Profile:
     synth_frames: int = 8       # frames per sequence
     synth_batch: int = 8        # sequences draped at once
     model_body: str = "openbody-2k"
+    study: StudyConfig = StudyConfig()
 
     def __post_init__(self):
         if self.model.body != self.model_body:
@@ -189,7 +242,10 @@ PROFILES = {
         # tiny: seconds
         model=ModelConfig(body="openbody-2k", filters=(4, 4, 8, 8), pool_after=(1, 3), reduction=4, nz_cond=8,
                           nz_cond2=4, disc_filters=(4, 8, 8)),
-        train=TrainConfig(epochs=2, batch_size=8, optimizer="adam", lr=1e-3, disc_lr=1e-4)),
+        train=TrainConfig(epochs=2, batch_size=8, optimizer="adam", lr=1e-3, disc_lr=1e-4,
+                          loss_weights=LossWeights(edge_form="squared")),
+        study=StudyConfig(varied_pairs=4, apose_per_type=1, raters_per_pair=3, practice=1, catch=1, render_size=(120, 180),
+                          sim_raters=12, sim_pairs=24, bootstrap=200, judge_train=24)),
     # many short sequences rather than few long ones: each sequence is one garment, and the
     # networks learn garments (notebook 05: 128 × 10 beats 32 × 40 frames at the same cost)
     "course": Profile(
@@ -200,16 +256,24 @@ PROFILES = {
                           disc_filters=(16, 32, 32)),
         # Adam converges in far fewer epochs than the release's SGD: minutes on a laptop CPU. lr 3e-3:
         # after 3 epochs 1.85 mm held-out against 2.04 with 1e-3 (notebook 05)
-        train=TrainConfig(epochs=10, batch_size=16, optimizer="adam", lr=3e-3, lr_decay=0.9, disc_lr=1e-4)),
+        # the squared edge term: what the shipped course model was trained with (which form trains
+        # better on SynthCAPE is to be measured before it changes)
+        train=TrainConfig(epochs=10, batch_size=16, optimizer="adam", lr=3e-3, lr_decay=0.9, disc_lr=1e-4,
+                          loss_weights=LossWeights(edge_form="squared"))),
     "paper": Profile(
         "paper", body="openbody-7k", render_size=(1200, 800), n_check_samples=64, bench_repeats=20,
         synth_sequences=150, synth_frames=50, synth_batch=32, model_body="openbody-7k",
         # the official release's network (8 conv layers, filters 64…512, ×2 down-sampling three times, K = 2)
-        model=ModelConfig(body="openbody-7k", encoder_residual=False, narrow_decoder=True),
+        model=ModelConfig(body="openbody-7k", encoder_residual=False, narrow_decoder=True, encoder_activation="leaky_relu",
+                          condition_output=True, disc_K=3, disc_shared_condition=True,
+                          disc_filters=(64, 64, 128, 128)),  # four conv + down-sampling blocks (the paper's text)
         # the official release: SGD with momentum 0.9, lr 8e-3 (the discriminator's a tenth of it),
         # ×0.99 per epoch, L2 2e-3, batch 16, 60 epochs
         train=TrainConfig(epochs=60, batch_size=16, optimizer="sgd", lr=8e-3, momentum=0.9, lr_decay=0.99,
-                          weight_decay=2e-3, disc_lr=8e-4)),
+                          weight_decay=2e-3, disc_lr=8e-4),
+        study=StudyConfig(varied_pairs=300, apose_per_type=100, raters_per_pair=10, trials_per_rater=50, practice=5,
+                          catch=10, render_size=(600, 900), sim_raters=100, sim_pairs=700, bootstrap=10000,
+                          judge_train=4000)),
 }
 
 

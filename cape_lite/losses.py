@@ -33,12 +33,21 @@ def reconstruction_l1(pred, target, mask=None):
     return (_masked(pred, mask) - _masked(target, mask)).abs().mean()
 
 
-def edge_loss(pred, target, edges, mask=None):
-    """Eq. 6: squared difference of every mesh edge vector, predicted against true, averaged over
-    the edges (both ends in the mask). The body is the same on both sides, so the edges of the
-    clothed meshes T + D differ exactly as the edges of D do: it is computed on D. edges (E, 2)."""
+def edge_loss(pred, target, edges, mask=None, form: str = "paper"):
+    """Eq. 6 on every mesh edge (i, j): the difference of the predicted and the true edge vector,
+    d_ij = (p_i − p_j) − (t_i − t_j), averaged over the edges (both ends in ``mask`` when given).
+    ``form='paper'``: the Euclidean norm ‖d_ij‖ (the paper's Eq. 6 and the release's
+    ``edge_loss_calc``); ``'squared'``: ‖d_ij‖², which weights large edge errors more and small
+    ones (fine wrinkles) less. The body is the same on both sides, so the edges of the clothed
+    meshes T + D differ exactly as the edges of D do: it is computed on D. edges (E, 2).
+
+    Why it helps: an L1 on vertices is blind to how neighbouring errors relate; penalising edge
+    differences asks the prediction to reproduce the local shape — the slopes of folds — and not
+    only each vertex's position, which the paper credits for sharper wrinkles."""
     if pred.shape != target.shape:
         raise ValueError(f"prediction {tuple(pred.shape)} and target {tuple(target.shape)} differ in shape")
+    if form not in ("paper", "squared"):
+        raise ValueError(f"form must be 'paper' or 'squared', got {form!r}")
     edges = torch.as_tensor(edges, device=pred.device)
     if edges.ndim != 2 or edges.shape[1] != 2 or edges.is_floating_point():
         raise ValueError(f"edges must be an (E, 2) integer array (geometry.mesh_edges), got {tuple(edges.shape)} {edges.dtype}")
@@ -47,7 +56,9 @@ def edge_loss(pred, target, edges, mask=None):
         m = _mask_tensor(mask, pred.shape[1], pred.device)
         edges = edges[m[edges].all(1)]
     d = pred - target
-    return (d[:, edges[:, 0]] - d[:, edges[:, 1]]).pow(2).sum(-1).mean()
+    sq = (d[:, edges[:, 0]] - d[:, edges[:, 1]]).pow(2).sum(-1)
+    # the clamp keeps the norm's gradient finite where an edge is exact
+    return sq.mean() if form == "squared" else sq.clamp_min(1e-24).sqrt().mean()
 
 
 def kl_divergence(mu, logvar):
@@ -72,7 +83,7 @@ def generator_loss(pred, target, mu, logvar, edges, mask=None, fake_logits=None,
     """Eq. 9: L = L_recon + γ_edge L_edge + γ_kl L_KL (+ γ_gan L_GAN when discriminator logits of
     ``pred`` are given). Returns a dict of the terms and their weighted sum under 'total'."""
     terms = {"recon": reconstruction_l1(pred, target, mask),
-             "edge": edge_loss(pred, target, edges, mask),
+             "edge": edge_loss(pred, target, edges, mask, form=weights.edge_form),
              "kl": kl_divergence(mu, logvar)}
     total = terms["recon"] + weights.edge * terms["edge"] + weights.kl * terms["kl"]
     if fake_logits is not None:

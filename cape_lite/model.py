@@ -95,12 +95,22 @@ def _tile(c, n):
     return c[:, None, :].expand(-1, n, -1)
 
 
-class _Plain(nn.Module):
-    """A graph conv + activation (the no-residual ablation and CoMA)."""
+_ACTIVATIONS = {"elu": nn.ELU, "leaky_relu": lambda: nn.LeakyReLU(0.2)}
 
-    def __init__(self, cin, cout, K, L):
+
+def _activation(name: str) -> nn.Module:
+    if name not in _ACTIVATIONS:
+        raise ValueError(f"unknown activation {name!r}: expected one of {sorted(_ACTIVATIONS)}")
+    return _ACTIVATIONS[name]()
+
+
+class _Plain(nn.Module):
+    """A graph conv (with a bias per filter) + activation: the release's encoder layer (with
+    'leaky_relu'), the no-residual ablation and CoMA."""
+
+    def __init__(self, cin, cout, K, L, activation: str = "elu"):
         super().__init__()
-        self.conv, self.act = ChebConv(cin, cout, K, L), nn.ELU()
+        self.conv, self.act = ChebConv(cin, cout, K, L), _activation(activation)
 
     def forward(self, x):
         return self.act(self.conv(x))
@@ -139,7 +149,7 @@ class CAPE(nn.Module):
         self.enc, self.enc_pool = nn.ModuleList(), nn.ModuleDict()
         for i, f in enumerate(c.filters):
             self.enc.append(ResBlock(cin, f, c.K, Ls[level], "full") if c.encoder_residual
-                            else _Plain(cin, f, c.K, Ls[level]))
+                            else _Plain(cin, f, c.K, Ls[level], c.encoder_activation))
             cin = f
             if i in c.pool_after:
                 self.enc_pool[str(i)] = Pool(sampling.down[level])
@@ -168,7 +178,8 @@ class CAPE(nn.Module):
             self.dec.append(ResBlock(cin + cond, f, c.K, Ls[level], "bottleneck") if c.residual
                             else _Plain(cin + cond, f, c.K, Ls[level]))
             cin = f
-        self.out = ChebConv(cin, 3, c.K, Ls[0], bias=False)
+        # the release appends the condition once more before its output convolution
+        self.out = ChebConv(cin + (cond if c.condition_output else 0), 3, c.K, Ls[0], bias=False)
         with torch.no_grad():
             self.out.weight.mul_(OUTPUT_INIT_SCALE)
         self.out_bias = nn.Parameter(torch.zeros(self.num_vertices, 3))  # a per-vertex output bias
@@ -240,6 +251,8 @@ class CAPE(nn.Module):
             if str(i) in self.dec_unpool:
                 x = self.dec_unpool[str(i)](x)
             x = block(torch.cat([x, _tile(h, x.shape[1])], -1) if h is not None else x)
+        if h is not None and c.condition_output:
+            x = torch.cat([x, _tile(h, x.shape[1])], -1)
         return (self.out(x) + self.out_bias) * self.disp_scale + self.disp_mean
 
     def forward(self, disp, rot=None, clo=None, sample: bool | None = None):
@@ -274,35 +287,49 @@ class PatchDiscriminator(nn.Module):
     (each logit judges the patch of the body its receptive field covers). Returns (B, N_coarse)
     logits."""
 
-    def __init__(self, config: ModelConfig, sampling: MeshSampling | None = None):
+    def __init__(self, config: ModelConfig, sampling: MeshSampling | None = None,
+                 condition_nets: "ConditionNets | None" = None):
         super().__init__()
         c = config
         if sampling is None:
             from .body import load_body_cached
             body = load_body_cached(c.body)
             sampling = mesh_sampling(body.v_template, body.faces, c.sampling_factors)
+        if c.conditional and c.disc_shared_condition and condition_nets is None:
+            raise ValueError("this configuration shares the generator's condition networks with the discriminator "
+                             "(disc_shared_condition=True): pass condition_nets=generator.cond")
         n_blocks = len(c.disc_filters)
         if len(sampling.down) < n_blocks:
             raise ValueError(f"the discriminator down-samples {n_blocks} times but the sampling has {len(sampling.down)} levels")
         Ls = sampling.laplacians()
         self.num_vertices = sampling.sizes[0]
-        self.cond = ConditionNets(c.nz_cond, c.nz_cond2) if c.conditional else None
-        cond = self.cond.dim if self.cond is not None else 0
-        cin = 3 + cond
+        # shared: the generator's condition networks embed rot and clo, held here by reference and
+        # not registered, so that they are neither in D's parameters (only the generator's optimiser
+        # trains them, as the release's `optim_condnet`) nor in D's state dict
+        self.cond = None
+        if c.conditional and c.disc_shared_condition:
+            object.__setattr__(self, "_shared_cond", condition_nets)
+        elif c.conditional:
+            self.cond = ConditionNets(c.nz_cond, c.nz_cond2)
+        cond = c.nz_cond + c.nz_cond2 if c.conditional else 0
+        cin, K = 3 + cond, c.disc_K or c.K
         self.convs, self.pools = nn.ModuleList(), nn.ModuleList()
         for l, f in enumerate(c.disc_filters):
-            self.convs.append(ChebConv(cin, f, c.K, Ls[l]))
+            self.convs.append(ChebConv(cin, f, K, Ls[l]))
             self.pools.append(Pool(sampling.down[l]))
             cin = f
         self.act = nn.LeakyReLU(0.2)
-        self.logit = ChebConv(cin, 1, c.K, Ls[n_blocks])
+        self.logit = ChebConv(cin, 1, K, Ls[n_blocks])
         self.n_patches = sampling.sizes[n_blocks]
 
     def forward(self, disp, rot=None, clo=None):
-        _check_inputs(disp, rot, clo, self.num_vertices, self.cond is not None)
+        """disp (B, N, 3) [+ rot (B, 126), clo (B, 4)] → (B, n_patches) logits."""
+        cond = self.cond if self.cond is not None else getattr(self, "_shared_cond", None)
+        _check_inputs(disp, rot, clo, self.num_vertices, cond is not None)
+        h = cond(rot, clo) if cond is not None else None
         x = disp
-        if self.cond is not None:
-            x = torch.cat([x, _tile(self.cond(rot, clo), x.shape[1])], -1)
+        if h is not None:
+            x = torch.cat([x, _tile(h, x.shape[1])], -1)
         for conv, pool in zip(self.convs, self.pools):
             x = pool(self.act(conv(x)))
         return self.logit(x)[..., 0]

@@ -35,15 +35,20 @@ def test_edge_loss_by_hand():
     pred = torch.zeros(1, 4, 3, dtype=f64)
     target = torch.zeros(1, 4, 3, dtype=f64)
     target[0, 2] = torch.tensor([0.0, 0.0, 1.0])   # move vertex 2 by 1: its three edges change by 1
-    # edges 12, 02, 23 each differ by a unit vector → squared norm 1; edges 01, 03 by 0
+    # edges 12, 02, 23 each differ by a unit vector → norm 1; edges 01, 03 by 0
     assert losses.edge_loss(pred, target, EDGES).item() == pytest.approx(3 / 5)
     # vertex 3 outside the mask drops edges 23 and 03
     mask = np.array([True, True, True, False])
     assert losses.edge_loss(pred, target, EDGES, mask).item() == pytest.approx(2 / 3)
     # a uniform translation of every vertex changes no edge
-    assert losses.edge_loss(pred + 0.3, pred, EDGES).item() == pytest.approx(0, abs=1e-15)
+    assert losses.edge_loss(pred + 0.3, pred, EDGES).item() == pytest.approx(0, abs=1e-11)
+    # Eq. 6 is a norm, the 'squared' variant its square: moving vertex 2 by 2 doubles one, quadruples the other
+    assert losses.edge_loss(pred, 2 * target, EDGES).item() == pytest.approx(6 / 5)
+    assert losses.edge_loss(pred, 2 * target, EDGES, form="squared").item() == pytest.approx(12 / 5)
     with pytest.raises(ValueError, match=r"\(E, 2\) integer"):
         losses.edge_loss(pred, target, EDGES.astype(float))
+    with pytest.raises(ValueError, match="'paper' or 'squared'"):
+        losses.edge_loss(pred, target, EDGES, form="l1")
 
 
 def test_edge_loss_equals_edge_loss_of_clothed_meshes():
@@ -55,11 +60,12 @@ def test_edge_loss_equals_edge_loss_of_clothed_meshes():
     D_true = 0.01 * torch.randn(2, body.num_vertices, 3, generator=g, dtype=f64)
     # the edges of T + D, directly
     e = lambda V: V[:, edges[:, 0]] - V[:, edges[:, 1]]  # noqa: E731
-    direct = (e(T + D_pred) - e(T + D_true)).pow(2).sum(-1).mean()
-    ours = losses.edge_loss(D_pred, D_true, edges)
-    assert ours.item() > 0
-    assert torch.allclose(ours, direct, rtol=1e-10)
-    assert torch.allclose(losses.edge_loss(T + D_pred, T + D_true, edges), ours, rtol=1e-10)
+    for form, direct in (("paper", (e(T + D_pred) - e(T + D_true)).norm(dim=-1).mean()),
+                         ("squared", (e(T + D_pred) - e(T + D_true)).pow(2).sum(-1).mean())):
+        ours = losses.edge_loss(D_pred, D_true, edges, form=form)
+        assert ours.item() > 0
+        assert torch.allclose(ours, direct, rtol=1e-10)
+        assert torch.allclose(losses.edge_loss(T + D_pred, T + D_true, edges, form=form), ours, rtol=1e-10)
 
 
 def test_kl_divergence():

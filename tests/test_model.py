@@ -287,3 +287,52 @@ def test_untrained_decoder_outputs_millimetres(nets):
     with torch.no_grad():
         out = net.decode(torch.randn(B, cfg.nz, generator=torch.Generator().manual_seed(0)), rot, clo)
     assert 1e-4 < out.abs().mean().item() < 0.05   # the data's scale (mm to cm), not ~1 m
+
+
+def test_release_switches():
+    """The release's encoder activation, condition before the output conv, Kd and the shared
+    condition networks: each changes the network the way it says, and the defaults don't."""
+    base = model_config("ci", encoder_residual=False)
+    s = _sampling(base)
+    torch.manual_seed(0)
+    plain = CAPE(base, s)
+    assert isinstance(plain.enc[0].act, torch.nn.ELU) and plain.out.in_channels == base.filters[0]
+    rel = model_config(base, encoder_activation="leaky_relu", condition_output=True, disc_K=3,
+                       disc_shared_condition=True)
+    G = CAPE(rel, s)
+    assert isinstance(G.enc[0].act, torch.nn.LeakyReLU)
+    assert G.out.in_channels == base.filters[0] + base.nz_cond + base.nz_cond2
+    disp, rot, clo = _inputs(G.num_vertices)
+    G.eval()
+    out = G.decode(torch.zeros(B, rel.nz), rot, clo)
+    assert out.shape == (B, G.num_vertices, 3)
+    with pytest.raises(ValueError, match="condition_nets=generator.cond"):
+        PatchDiscriminator(rel, s)
+    D = PatchDiscriminator(rel, s, condition_nets=G.cond)
+    assert all(c.K == 3 for c in D.convs) and D.logit.K == 3
+    # G's condition networks are used by D but are not D's parameters nor in its state dict
+    g_ids = {id(p) for p in G.cond.parameters()}
+    assert not g_ids & {id(p) for p in D.parameters()}
+    assert not any(k.startswith("cond") for k in D.state_dict())
+    logits = D(disp, rot, clo)
+    logits.sum().backward()
+    assert G.cond.pose[0].weight.grad is not None and G.cond.pose[0].weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="unknown activation"):
+        CAPE(model_config(base, encoder_activation="tanh"), s)
+
+
+def test_paper_profile_uses_the_release_switches():
+    c = model_config("paper")
+    assert (c.encoder_activation, c.condition_output, c.disc_K, c.disc_shared_condition) == ("leaky_relu", True, 3, True)
+    assert len(c.disc_filters) == 4   # four graph-conv + down-sampling blocks, as the paper's text
+    assert model_config("course").disc_K is None and not model_config("course").disc_shared_condition
+
+
+def test_old_train_configs_read_as_the_squared_edge_form():
+    from cape_lite.config import LossWeights, TrainConfig, train_config
+    old = train_config("course").to_dict()
+    del old["loss_weights"]["edge_form"]
+    assert TrainConfig.from_dict(old).loss_weights.edge_form == "squared"
+    assert LossWeights().edge_form == "paper"
+    with pytest.raises(ValueError, match="edge_form"):
+        LossWeights(edge_form="cubic")
