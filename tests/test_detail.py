@@ -1,0 +1,55 @@
+import numpy as np
+import pytest
+import torch
+
+from cape_lite.body import load_body_cached
+from cape_lite.detail import band_errors, highpass_share, normal_error_deg, spectral_basis
+
+
+@pytest.fixture(scope="module")
+def body():
+    return load_body_cached("openbody-2k")
+
+
+def test_basis_is_orthonormal_with_the_normalised_spectrum(body):
+    b = spectral_basis(body.faces)
+    U, lam = b.eigenvectors, b.eigenvalues
+    assert U.shape == (body.num_vertices, body.num_vertices)
+    assert abs(lam[0]) < 1e-9 and lam.max() <= 2 + 1e-9           # L = I − D^−½ W D^−½
+    np.testing.assert_allclose(U.T @ U, np.eye(len(U)), atol=1e-8)
+    assert spectral_basis(body.faces.numpy()) is b                # cached per mesh
+
+
+def test_split_separates_smooth_from_rough(body):
+    b = spectral_basis(body.faces)
+    rng = np.random.default_rng(0)
+    smooth = body.v_template.double().numpy()[None] * 0.01        # a smooth field: coordinates
+    rough = rng.normal(size=(1, body.num_vertices, 3)) * 0.001    # white noise: most energy in high modes
+    lo, hi = b.split(smooth + rough)
+    np.testing.assert_allclose(lo + hi, smooth + rough, atol=1e-12)
+    assert np.abs(hi).mean() < np.abs(rough).mean() * 1.5 and np.abs(lo - smooth).mean() < np.abs(rough).mean()
+    fields = np.concatenate([smooth * s for s in (1.0, 1.1, 0.9)])
+    assert highpass_share(fields, body.faces) < 0.02
+    assert highpass_share(rng.normal(size=(5, body.num_vertices, 3)), body.faces) > 0.6
+    with pytest.raises(ValueError, match=r"M ≥ 2"):
+        highpass_share(fields[:1], body.faces)
+
+
+def test_band_errors_see_what_the_mean_error_blurs(body):
+    rng = np.random.default_rng(1)
+    truth = rng.normal(size=(3, body.num_vertices, 3)) * 0.003
+    lo, hi = spectral_basis(body.faces).split(truth)
+    smoothed = band_errors(lo, truth, body.faces)                 # a model that keeps only the smooth band
+    assert smoothed["low_mm"] < 1e-6 and smoothed["high_mm"] > 1.0
+    assert band_errors(truth, truth, body.faces)["all_mm"] == 0
+    with pytest.raises(ValueError, match=r"\(M, N, 3\)"):
+        band_errors(truth[0], truth[0], body.faces)
+
+
+def test_normal_error(body):
+    T = body.v_template[None].double()
+    assert normal_error_deg(T, T, body.faces) == pytest.approx(0, abs=1e-5)
+    bumped = T + 0.01 * torch.randn(T.shape, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    assert normal_error_deg(bumped, T, body.faces) > 5
+    with pytest.raises(ValueError, match="equal in shape"):
+        normal_error_deg(T, T[:, :10], body.faces)
