@@ -42,10 +42,13 @@ class LossWeights:
     kl: float = 8e-4      # γ_kl
     gan: float = 0.1      # γ_gan
     edge_form: str = "paper"
+    label_smoothing: float = 0.0  # GAN targets 1 − s / s (the release: 0.1)
 
     def __post_init__(self):
         if self.edge_form not in ("paper", "squared"):
             raise ValueError(f"edge_form must be 'paper' or 'squared', got {self.edge_form!r}")
+        if not 0 <= self.label_smoothing < 0.5:
+            raise ValueError(f"label_smoothing must be in [0, 0.5), got {self.label_smoothing!r}")
 
 
 @dataclass(frozen=True)
@@ -88,6 +91,7 @@ class ModelConfig:
     condition_output: bool = False       # the condition features appended again before the decoder's output conv
     disc_K: int | None = None            # the discriminator's Chebyshev order (the release's Kd = 3); None: K
     disc_shared_condition: bool = False  # D reads G's condition networks (trained by G only), as the release
+    normalization: str = "global"        # 'per_vertex': the release's per-vertex-and-coordinate std (floored)
     name: str = "cape"
 
     def to_dict(self) -> dict:
@@ -209,6 +213,7 @@ class StudyConfig:
     sim_pairs: int = 120          # pairs of the simulated study (no renders needed)
     bootstrap: int = 1000
     judge_train: int = 600        # real training frames for the automated judge (and as many fakes)
+    judge_steps: int | None = 400  # optimiser steps of the judge's CoMA-1 / CAPE w/o discriminator (None: full training)
 
 
 @dataclass(frozen=True)
@@ -245,7 +250,7 @@ PROFILES = {
         train=TrainConfig(epochs=2, batch_size=8, optimizer="adam", lr=1e-3, disc_lr=1e-4,
                           loss_weights=LossWeights(edge_form="squared")),
         study=StudyConfig(varied_pairs=4, apose_per_type=1, raters_per_pair=3, practice=1, catch=1, render_size=(120, 180),
-                          sim_raters=12, sim_pairs=24, bootstrap=200, judge_train=24)),
+                          sim_raters=12, sim_pairs=24, bootstrap=200, judge_train=24, judge_steps=6)),
     # many short sequences rather than few long ones: each sequence is one garment, and the
     # networks learn garments (notebook 05: 128 × 10 beats 32 × 40 frames at the same cost)
     "course": Profile(
@@ -265,15 +270,15 @@ PROFILES = {
         synth_sequences=150, synth_frames=50, synth_batch=32, model_body="openbody-7k",
         # the official release's network (8 conv layers, filters 64…512, ×2 down-sampling three times, K = 2)
         model=ModelConfig(body="openbody-7k", encoder_residual=False, narrow_decoder=True, encoder_activation="leaky_relu",
-                          condition_output=True, disc_K=3, disc_shared_condition=True,
+                          condition_output=True, disc_K=3, disc_shared_condition=True, normalization="per_vertex",
                           disc_filters=(64, 64, 128, 128)),  # four conv + down-sampling blocks (the paper's text)
         # the official release: SGD with momentum 0.9, lr 8e-3 (the discriminator's a tenth of it),
         # ×0.99 per epoch, L2 2e-3, batch 16, 60 epochs
         train=TrainConfig(epochs=60, batch_size=16, optimizer="sgd", lr=8e-3, momentum=0.9, lr_decay=0.99,
-                          weight_decay=2e-3, disc_lr=8e-4),
+                          weight_decay=2e-3, disc_lr=8e-4, loss_weights=LossWeights(label_smoothing=0.1)),
         study=StudyConfig(varied_pairs=300, apose_per_type=100, raters_per_pair=10, trials_per_rater=50, practice=5,
                           catch=10, render_size=(600, 900), sim_raters=100, sim_pairs=700, bootstrap=10000,
-                          judge_train=4000)),
+                          judge_train=4000, judge_steps=None)),
 }
 
 

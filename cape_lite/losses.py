@@ -68,15 +68,26 @@ def kl_divergence(mu, logvar):
     return (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp()).sum(-1)).mean()
 
 
-def discriminator_gan_loss(real_logits, fake_logits):
-    """Eq. 8, the discriminator's side: every patch of a real mesh is real, of a generated mesh fake."""
-    return (F.binary_cross_entropy_with_logits(real_logits, torch.ones_like(real_logits))
-            + F.binary_cross_entropy_with_logits(fake_logits, torch.zeros_like(fake_logits)))
+def discriminator_gan_loss(real_logits, fake_logits, label_smoothing: float = 0.0):
+    """Eq. 8, the discriminator's side: every patch of a real mesh is real, of a generated mesh
+    fake. ``label_smoothing`` s makes the targets 1 − s and s (the release: s = 0.1), which
+    keeps an over-confident discriminator from saturating the generator's gradients."""
+    s = _smoothing(label_smoothing)
+    return (F.binary_cross_entropy_with_logits(real_logits, torch.full_like(real_logits, 1 - s))
+            + F.binary_cross_entropy_with_logits(fake_logits, torch.full_like(fake_logits, s)))
 
 
-def generator_gan_loss(fake_logits):
-    """Eq. 8, the generator's side (the non-saturating form): make every patch look real."""
-    return F.binary_cross_entropy_with_logits(fake_logits, torch.ones_like(fake_logits))
+def generator_gan_loss(fake_logits, label_smoothing: float = 0.0):
+    """Eq. 8, the generator's side (the non-saturating form): make every patch look real (target
+    1 − s, as the release)."""
+    s = _smoothing(label_smoothing)
+    return F.binary_cross_entropy_with_logits(fake_logits, torch.full_like(fake_logits, 1 - s))
+
+
+def _smoothing(s: float) -> float:
+    if not 0 <= s < 0.5:
+        raise ValueError(f"label_smoothing must be in [0, 0.5), got {s!r}")
+    return float(s)
 
 
 def generator_loss(pred, target, mu, logvar, edges, mask=None, fake_logits=None, weights: LossWeights = LossWeights()):
@@ -87,7 +98,7 @@ def generator_loss(pred, target, mu, logvar, edges, mask=None, fake_logits=None,
              "kl": kl_divergence(mu, logvar)}
     total = terms["recon"] + weights.edge * terms["edge"] + weights.kl * terms["kl"]
     if fake_logits is not None:
-        terms["gan"] = generator_gan_loss(fake_logits)
+        terms["gan"] = generator_gan_loss(fake_logits, weights.label_smoothing)
         total = total + weights.gan * terms["gan"]
     terms["total"] = total
     return terms

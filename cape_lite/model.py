@@ -187,7 +187,9 @@ class CAPE(nn.Module):
         # the networks see standardised displacements (as CoMA's data loader): raw D is a few mm,
         # so an encoder fed metres gives μ ~ 1e-3 next to ε ~ 1 and the decoder learns only the mean
         self.register_buffer("disp_mean", torch.zeros(self.num_vertices, 3))
-        self.register_buffer("disp_scale", torch.ones(()))
+        if c.normalization not in ("global", "per_vertex"):
+            raise ValueError(f"normalization must be 'global' or 'per_vertex', got {c.normalization!r}")
+        self.register_buffer("disp_scale", torch.ones(()) if c.normalization == "global" else torch.ones(self.num_vertices, 3))
 
     def normalize(self, disp):
         """(disp − per-vertex mean) / scale: the units the networks and the training losses use."""
@@ -195,9 +197,11 @@ class CAPE(nn.Module):
 
     @torch.no_grad()
     def set_normalization(self, disp) -> None:
-        """Standardise with the training displacements (M, N, 3): the per-vertex mean and one
-        global scale (the std of D − mean over every vertex and coordinate; per-vertex stds would
-        blow up on bare skin, where D is 0). Stored as buffers, so checkpoints carry them."""
+        """Standardise with the training displacements (M, N, 3): the per-vertex mean and, with
+        ``normalization='global'``, one scale (the std of D − mean over every vertex and
+        coordinate); with ``'per_vertex'`` (the release's ``trainset_stats``) one std per vertex
+        and coordinate, floored at a tenth of the global one so that bare skin, where D is
+        nearly constant, is not blown up. Stored as buffers, so checkpoints carry them."""
         d = np.asarray(disp.detach().cpu() if isinstance(disp, torch.Tensor) else disp)
         if d.ndim != 3 or d.shape[1:] != (self.num_vertices, 3) or len(d) == 0:
             raise ValueError(f"set_normalization needs training displacements (M, {self.num_vertices}, 3), got {d.shape}")
@@ -205,10 +209,21 @@ class CAPE(nn.Module):
         for i in range(0, len(d), 512):  # float64 sums in chunks: M·N·3 can be large
             mean += d[i:i + 512].astype(np.float64).sum(0)
         mean /= len(d)
-        sq = sum(float(((d[i:i + 512].astype(np.float64) - mean) ** 2).sum()) for i in range(0, len(d), 512))
-        scale = max(np.sqrt(sq / d[..., 0].size / 3), 1e-6)
+        sq = np.zeros((self.num_vertices, 3))
+        for i in range(0, len(d), 512):
+            sq += ((d[i:i + 512].astype(np.float64) - mean) ** 2).sum(0)
+        scale = max(np.sqrt(sq.sum() / d[..., 0].size / 3), 1e-6)
         self.disp_mean.copy_(torch.as_tensor(mean))
-        self.disp_scale.fill_(scale)
+        if self.disp_scale.ndim == 0:
+            self.disp_scale.fill_(scale)
+        else:
+            self.disp_scale.copy_(torch.as_tensor(np.maximum(np.sqrt(sq / len(d)), 0.1 * scale)))
+
+    @property
+    def scale_m(self) -> float:
+        """The standardisation's scale in metres (the mean over vertices for 'per_vertex'): how
+        many metres one unit of the training losses is."""
+        return float(self.disp_scale.mean())
 
     def condition(self, rot, clo):
         """(B, nz_cond + nz_cond2) condition features, or None for an unconditional model."""

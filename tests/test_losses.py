@@ -132,3 +132,20 @@ def test_clothed_region_mask_excludes_head_hands_feet():
 
     with pytest.raises(ValueError, match="part_labels"):
         clothed_region_mask(NoLabels())
+
+
+def test_gan_label_smoothing():
+    real, fake = torch.full((2, 5), 4.0, dtype=f64), torch.full((2, 5), -4.0, dtype=f64)
+    sharp = losses.discriminator_gan_loss(real, fake)
+    smooth = losses.discriminator_gan_loss(real, fake, label_smoothing=0.1)
+    # a confident, correct discriminator pays almost nothing without smoothing, and ~2·(0.1·4 + softplus(−4)) with it
+    assert sharp.item() < 0.04 and smooth.item() == pytest.approx(2 * (0.1 * 4 + np.log1p(np.exp(-4))), rel=1e-6)
+    g = losses.generator_gan_loss(real, label_smoothing=0.1)
+    assert g.item() == pytest.approx(0.1 * 4 + np.log1p(np.exp(-4)), rel=1e-6)
+    w = losses.LossWeights(label_smoothing=0.1)
+    pred = target = torch.zeros(1, 4, 3, dtype=f64)
+    t = losses.generator_loss(pred, target, torch.zeros(1, 2, dtype=f64), torch.zeros(1, 2, dtype=f64), EDGES,
+                              fake_logits=real, weights=w)
+    assert t["gan"].item() == pytest.approx(g.item())
+    with pytest.raises(ValueError, match="label_smoothing"):
+        losses.discriminator_gan_loss(real, fake, label_smoothing=0.6)

@@ -336,3 +336,23 @@ def test_old_train_configs_read_as_the_squared_edge_form():
     assert LossWeights().edge_form == "paper"
     with pytest.raises(ValueError, match="edge_form"):
         LossWeights(edge_form="cubic")
+
+
+def test_per_vertex_normalization():
+    base = model_config("ci")
+    s = _sampling(base)
+    rng = np.random.default_rng(0)
+    n = s.sizes[0]
+    disp = rng.normal(0, 1, (40, n, 3)) * np.where(np.arange(n) < n // 2, 0.01, 0.0001)[None, :, None]
+    g, v = CAPE(base, s), CAPE(model_config(base, normalization="per_vertex"), s)
+    g.set_normalization(disp)
+    v.set_normalization(disp)
+    assert g.disp_scale.shape == () and v.disp_scale.shape == (n, 3)
+    x = torch.as_tensor(disp, dtype=torch.float32)
+    z = v.normalize(x)
+    # per vertex: the loose half in units of its own std; the near-constant half floored
+    assert abs(float(z[:, : n // 2].std()) - 1) < 0.1
+    assert float(v.disp_scale[n // 2:].min()) >= 0.1 * g.scale_m - 1e-9
+    assert v.scale_m < g.scale_m * 1.01
+    with pytest.raises(ValueError, match="normalization"):
+        CAPE(model_config(base, normalization="minmax"), s)
