@@ -6,6 +6,12 @@ convolution replaced by PyG's ``ChebConv`` (same weights), measured in the same 
     python benchmarks/bench_train.py --quick     # course only, 3 steps
     python benchmarks/bench_train.py --configs course --steps 10
     python benchmarks/bench_train.py --quick --time-to-quality   # + retrain the course model, timed
+    python benchmarks/bench_train.py --ddp --configs ci,course   # data-parallel scaling only (gloo, CPU)
+
+``--ddp``: the Trainer's own step (``Trainer.train_step``) at one global batch of 16 in 1 process
+and in 2 processes (``torchrun``, gloo), steps/s and the scaling efficiency (speed-up / 2).
+``--compile`` adds a 1-process row with ``train_config(compile=True)`` (inductor; its compile
+time is printed apart).
 
 One step is what ``cape_lite.train.Trainer`` does per batch: a discriminator update on real and
 (detached) generated meshes, then a generator update with the full loss (L1 + edge + KL + GAN).
@@ -107,6 +113,75 @@ def worker(config: str, impl: str, steps: int) -> dict:
             "peak_mib": peak, "step_mib": peak - rss0, "params": n_params, "N": N}
 
 
+def ddp_worker(config: str, steps: int, compile_: bool = False) -> dict | None:
+    """One process of the scaling table (run alone, or by torchrun): ``steps`` timed Trainer steps
+    at global batch 16 after a warm-up; rank 0 returns the times."""
+    import tempfile
+    import numpy as np
+    from cape_lite.config import model_config, train_config
+    from cape_lite.synthcape import load_sample
+    from cape_lite.train import Trainer, init_distributed
+    rank, world, _ = init_distributed()
+    data = load_sample()
+    tc = train_config(config, epochs=1000, batch_size=BATCH, compile=compile_)
+    with tempfile.TemporaryDirectory() as d:
+        tr = Trainer(model_config(config), tc, data, np.arange(len(data)), d, progress=False)
+        t0 = time.perf_counter()
+        tr.train_step(tr.batch_at(0))
+        first = time.perf_counter() - t0
+        times = []
+        for s in range(1, steps + 1):
+            t0 = time.perf_counter()
+            tr.train_step(tr.batch_at(s))
+            times.append(time.perf_counter() - t0)
+    if world > 1:
+        import torch.distributed as dist
+        dist.destroy_process_group()
+    if rank:
+        return None
+    return {"config": config, "world": world, "median_s": float(np.median(times)), "first_s": first,
+            "max_over_min": max(times) / min(times), "N": data.num_vertices}
+
+
+def ddp_table(configs, steps, compile_=False):
+    """Markdown table: 1 vs 2 processes at the same global batch."""
+    res, rows, noisy = {}, [], []
+    for c in configs:
+        runs = [("1 process", [sys.executable, __file__, "--ddp-worker", c]),
+                ("2 processes (gloo)", [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2",
+                                        "--master-port", str(_free_port()), __file__, "--ddp-worker", c])]
+        if compile_:
+            runs.append(("1 process, torch.compile", [sys.executable, __file__, "--ddp-worker", c, "--compile"]))
+        for name, cmd in runs:
+            env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
+            out = subprocess.run(cmd + ["--steps", str(steps)], capture_output=True, text=True, env=env)
+            if out.returncode != 0:
+                print(f"{c}/{name} failed:\n{out.stderr[-2000:]}")
+                continue
+            res[c, name] = r = json.loads([l for l in out.stdout.splitlines() if l.startswith("{")][-1])
+            if r["max_over_min"] > 1.5:
+                noisy.append(f"{c}/{name}")
+        one = res.get((c, "1 process"))
+        for name, _ in runs:
+            r = res.get((c, name))
+            if r is None:
+                continue
+            speed = one["median_s"] / r["median_s"] if one else float("nan")
+            eff = f"{100 * speed / r['world']:.0f} %" if r["world"] > 1 else "—"
+            rows.append([f"{c} ({r['N']} v)", name, f"{1000 * r['median_s']:.0f}", f"{1 / r['median_s']:.2f}",
+                         f"{BATCH / r['median_s']:.1f}", f"{speed:.2f}×", eff, f"{r['first_s']:.1f}"])
+    print_table(f"Data-parallel training, global batch {BATCH} (Trainer.train_step; torch.distributed, gloo, CPU)",
+                ["config", "processes", "ms/step", "steps/s", "meshes/s", "speed-up vs 1 process",
+                 "scaling efficiency", "first step s"], rows, noisy)
+
+
+def _free_port() -> int:
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def shipped_training_time():
     try:
         from cape_lite.sample import PRETRAINED_PATH, load_pretrained
@@ -163,10 +238,22 @@ def main():
     ap.add_argument("--time-to-quality", action="store_true",
                     help="also retrain the course model from scratch and time it to the shipped checkpoint's quality (~13 min)")
     ap.add_argument("--worker", nargs=2, metavar=("CONFIG", "IMPL"), help=argparse.SUPPRESS)
+    ap.add_argument("--ddp", action="store_true", help="only the data-parallel scaling table (1 vs 2 processes)")
+    ap.add_argument("--compile", action="store_true", help="with --ddp: add a torch.compile row")
+    ap.add_argument("--ddp-worker", metavar="CONFIG", help=argparse.SUPPRESS)
     a = ap.parse_args()
     steps = a.steps or (3 if a.quick else 5)
     if a.worker:
         print(json.dumps(worker(a.worker[0], a.worker[1], steps)))
+        return
+    if a.ddp_worker:
+        r = ddp_worker(a.ddp_worker, steps, a.compile)
+        if r is not None:
+            print(json.dumps(r))
+        return
+    if a.ddp:
+        print(machine_line())
+        ddp_table((a.configs or "ci,course").split(","), a.steps or 10, a.compile)
         return
     configs = (a.configs or ("course" if a.quick else "course,paper")).split(",")
     try:

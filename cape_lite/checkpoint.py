@@ -3,11 +3,16 @@ configs and the identity of the data and the body it was trained on), reading it
 (``torch.load(weights_only=True)`` only), the checks that refuse a checkpoint made for another
 network, dataset or body, and the generator-only export that ships. Taught in
 ``notebooks/05_training_and_evaluation.ipynb``.
+
+Format 2 (written now): ``step`` is the one position counter (``epoch`` = completed epochs is
+kept for readers), ``epoch_acc`` the running loss sums of an epoch stopped in the middle,
+``world_size`` the number of processes that trained it and ``rng['ranks']`` every process's RNG
+state (the trainer's ε generator). Format 1 (the shipped model) is read too, and a training run
+resumes from it.
 """
 from __future__ import annotations
 
 import hashlib
-import random
 import warnings
 from pathlib import Path
 
@@ -17,19 +22,22 @@ import torch
 from ._io import atomic_write, content_hash
 from .body import body_hash, load_body_cached
 from .config import ModelConfig, TrainConfig
+from .graph import MeshSampling
 from .model import CAPE
 
-__all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "CHECKPOINT_NAME", "RESUMABLE_FIELDS", "CheckpointError",
-           "dataset_hash", "index_hash", "body_record", "rng_state", "set_rng_state", "seed_all", "read_checkpoint",
-           "check_body", "check_resumable", "load_checkpoint", "export_generator"]
+__all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "READABLE_VERSIONS", "CHECKPOINT_NAME", "RESUMABLE_FIELDS",
+           "CheckpointError", "dataset_hash", "index_hash", "body_record", "read_checkpoint", "check_body",
+           "check_resumable", "load_checkpoint", "export_generator", "sampling_state", "attach"]
 
 CHECKPOINT_FORMAT = "cape_lite.checkpoint"
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 CHECKPOINT_NAME = "checkpoint.pt"
 
-# fields that may change between a run and its resumption: they change how long it trains or how
-# often it saves, not what any step computes
-RESUMABLE_FIELDS = ("epochs", "max_steps", "checkpoint_every")
+# fields that may change between a run and its resumption: they change how long it trains, how
+# often it saves or how the step is executed, not what any step computes
+RESUMABLE_FIELDS = ("epochs", "max_steps", "checkpoint_every", "checkpoint_every_steps", "checkpoint_every_minutes",
+                    "compile")
 
 
 class CheckpointError(ValueError):
@@ -53,36 +61,6 @@ def index_hash(idx: np.ndarray) -> str:
 
 def body_record(body) -> dict:
     return {"name": str(body.name), "content_hash": body_hash(body), "num_vertices": int(body.num_vertices)}
-
-
-def rng_state() -> dict:
-    """Every global RNG, as tensors / lists / ints / floats / str (loadable with weights_only)."""
-    np_name, np_keys, np_pos, np_has_gauss, np_gauss = np.random.get_state()
-    py_version, py_state, py_gauss = random.getstate()
-    state = {"torch": torch.get_rng_state(),
-             "numpy": {"name": str(np_name), "keys": torch.from_numpy(np_keys.astype(np.int64)), "pos": int(np_pos),
-                       "has_gauss": int(np_has_gauss), "cached_gaussian": float(np_gauss)},
-             "python": {"version": int(py_version), "state": [int(x) for x in py_state],
-                        "gauss_next": None if py_gauss is None else float(py_gauss)}}
-    if torch.cuda.is_available() and torch.cuda.is_initialized():
-        state["cuda"] = list(torch.cuda.get_rng_state_all())
-    return state
-
-
-def set_rng_state(state: dict):
-    torch.set_rng_state(state["torch"])
-    n = state["numpy"]
-    np.random.set_state((n["name"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached_gaussian"]))
-    p = state["python"]
-    random.setstate((p["version"], tuple(p["state"]), p["gauss_next"]))
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def seed_all(seed: int):
-    torch.manual_seed(seed)
-    np.random.seed(seed % 2**32)
-    random.seed(seed)
 
 
 def _diff_dicts(a: dict, b: dict, prefix="") -> list:
@@ -112,9 +90,9 @@ def read_checkpoint(path) -> dict:
     if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path} is not a cape_lite checkpoint (expected a dict with format "
                               f"{CHECKPOINT_FORMAT!r}; write one with train.Trainer)")
-    if ck.get("format_version") != CHECKPOINT_VERSION:
+    if ck.get("format_version") not in READABLE_VERSIONS:
         raise CheckpointError(f"{path} has checkpoint format version {ck.get('format_version')!r}; this cape_lite "
-                              f"reads version {CHECKPOINT_VERSION}")
+                              f"reads versions {', '.join(map(str, READABLE_VERSIONS))}")
     missing = [k for k in ("model", "model_config", "train_config", "body", "epoch", "step", "history") if k not in ck]
     if missing:
         raise CheckpointError(f"{path} lacks the checkpoint fields {missing}")
@@ -132,18 +110,32 @@ def check_body(ck: dict, body, path):
 
 
 
-def check_resumable(ck: dict, path, model_config: ModelConfig, train_config: TrainConfig, data, train_idx, body):
+def _train_dict(d: dict) -> dict:
+    """A stored train config with the fields added since it was written at their defaults."""
+    try:
+        return TrainConfig.from_dict(d).to_dict()
+    except (TypeError, ValueError):
+        return dict(d)
+
+
+def check_resumable(ck: dict, path, model_config: ModelConfig, train_config: TrainConfig, data, train_idx, body,
+                    world_size: int = 1):
     """Refuse to resume from ``ck`` (read from ``path``) a run of another network, training
-    configuration (``RESUMABLE_FIELDS`` excepted), dataset, set of frames or body: a
-    :class:`CheckpointError` naming every field that differs."""
+    configuration (``RESUMABLE_FIELDS`` excepted), dataset, set of frames, body or number of
+    processes (``world_size``): a :class:`CheckpointError` naming every field that differs."""
     if ck.get("exported"):
         raise CheckpointError(f"cannot resume from {path}: it is an exported generator (export_generator), "
                               "without the discriminator, optimiser and RNG states a resumption needs")
+    written = int(ck.get("world_size", 1))
+    if written != int(world_size):
+        raise CheckpointError(f"cannot resume from {path}: it was written by a run of {written} process(es) and this "
+                              f"one has {world_size}; relaunch with {written} (torchrun --nproc-per-node {written}, "
+                              "or one process when 1) or start a new run in another folder")
     diffs = _diff_dicts(ck["model_config"], model_config.to_dict())
     if diffs:
         raise CheckpointError(f"cannot resume from {path}: the model config differs: " + "; ".join(diffs))
     keep = lambda d: {k: v for k, v in d.items() if k not in RESUMABLE_FIELDS}  # noqa: E731
-    diffs = _diff_dicts(keep(ck["train_config"]), keep(train_config.to_dict()))
+    diffs = _diff_dicts(keep(_train_dict(ck["train_config"])), keep(train_config.to_dict()))
     if diffs:
         raise CheckpointError(f"cannot resume from {path}: the train config differs (only "
                               f"{', '.join(RESUMABLE_FIELDS)} may change): " + "; ".join(diffs))
@@ -156,6 +148,27 @@ def check_resumable(ck: dict, path, model_config: ModelConfig, train_config: Tra
         check_body(ck, body, path)
     except CheckpointError as e:
         raise CheckpointError(f"cannot resume: {e}") from None
+
+
+def sampling_state(sampling: MeshSampling) -> dict:
+    """A network's mesh sampling (coarse meshes, D and U) as tensors and strings, for a checkpoint:
+    loading it needs no decimation, so a model does not depend on what the local
+    fast-simplification would produce."""
+    return {k: (str(v) if v.dtype.kind in "US" else torch.from_numpy(np.ascontiguousarray(v)))
+            for k, v in sampling.to_arrays().items()}
+
+
+def _sampling_of(ck: dict, body, path) -> MeshSampling | None:
+    """The checkpoint's stored mesh sampling, checked against the body's template; None for a
+    checkpoint written before it was stored (the sampling is then rebuilt)."""
+    st = ck.get("sampling")
+    if st is None:
+        return None
+    try:
+        return MeshSampling.from_arrays({k: (v.numpy() if isinstance(v, torch.Tensor) else np.asarray(v)) for k, v in st.items()},
+                                        vertices=body.v_template, faces=body.faces)
+    except ValueError as e:
+        raise CheckpointError(f"{path}: its stored mesh sampling does not fit body {body.name!r}: {e}") from e
 
 
 def load_checkpoint(path, body=None, model_config: ModelConfig | None = None, data=None, map_location="cpu"):
@@ -180,7 +193,8 @@ def load_checkpoint(path, body=None, model_config: ModelConfig | None = None, da
         diffs = _diff_dicts(ck["model_config"], model_config.to_dict())
         if diffs:
             raise CheckpointError(f"{path} holds another network than the model config given: " + "; ".join(diffs))
-    check_body(ck, body if body is not None else load_body_cached(mc.body), path)
+    body = body if body is not None else load_body_cached(mc.body)
+    check_body(ck, body, path)
     same = None
     if data is not None:
         rec = ck["body"]
@@ -192,7 +206,7 @@ def load_checkpoint(path, body=None, model_config: ModelConfig | None = None, da
             raise CheckpointError(f"the data was made for body {drec.get('name')!r} (hash {drec['content_hash'][:12]}…) "
                                   f"but {path} was trained on {rec['name']!r} (hash {rec['content_hash'][:12]}…)")
         same = dataset_hash(data) == ck.get("dataset_sha256")
-    model = CAPE(mc)
+    model = CAPE(mc, _sampling_of(ck, body, path))
     try:
         model.load_state_dict(ck["model"])
     except RuntimeError as e:
@@ -202,7 +216,14 @@ def load_checkpoint(path, body=None, model_config: ModelConfig | None = None, da
             "history": [dict(r) for r in ck["history"]], "dataset_sha256": ck.get("dataset_sha256"),
             "body_name": ck["body"]["name"], "body_hash": ck["body"]["content_hash"],
             "cape_lite_version": ck.get("cape_lite_version"), "same_dataset": same,
-            "has_discriminator": ck.get("discriminator") is not None}
+            "has_discriminator": ck.get("discriminator") is not None,
+            "latent_density": None}
+    if ck.get("latent_density") is not None:
+        from .latent import LatentDensity
+        try:
+            info["latent_density"] = LatentDensity.from_state(ck["latent_density"])
+        except (ValueError, KeyError, np.linalg.LinAlgError) as e:
+            raise CheckpointError(f"{path}: its latent density is unreadable: {e}") from e
     return model, info
 
 
@@ -213,7 +234,20 @@ def export_generator(checkpoint, out_path) -> Path:
     resume from it. Written atomically; returns ``out_path``."""
     ck = read_checkpoint(checkpoint)
     keep = ("format", "format_version", "cape_lite_version", "model_config", "train_config", "dataset_sha256",
-            "train_idx_sha256", "body", "epoch", "step", "history", "model")
+            "train_idx_sha256", "body", "epoch", "step", "steps_per_epoch", "world_size", "history", "model",
+            "sampling", "latent_density")
     slim = {k: ck[k] for k in keep if k in ck}
     slim.update(discriminator=None, exported=True)
     return atomic_write(Path(out_path), lambda f: torch.save(slim, f))
+
+
+def attach(checkpoint, sampling: MeshSampling | None = None, latent_density=None) -> Path:
+    """Store a mesh sampling and/or a latent density (:class:`cape_lite.latent.LatentDensity`) in
+    an existing checkpoint, in place and atomically (e.g. to ship an older checkpoint
+    self-contained, or the ex-post density fitted after training)."""
+    ck = read_checkpoint(checkpoint)
+    if sampling is not None:
+        ck["sampling"] = sampling_state(sampling)
+    if latent_density is not None:
+        ck["latent_density"] = latent_density.to_state()
+    return atomic_write(Path(checkpoint), lambda f: torch.save(ck, f))

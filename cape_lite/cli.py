@@ -1,5 +1,5 @@
-"""Command line: ``python -m cape_lite demo | build-body | synth | train | evaluate``. Later
-chapters add sample, fit and study; each command only calls library functions."""
+"""Command line: ``python -m cape_lite demo | build-body | synth | train | evaluate | fit``. Later
+chapters add explore, fit and study; each command only calls library functions."""
 from __future__ import annotations
 
 import argparse
@@ -61,6 +61,9 @@ def _cmd_synth(a) -> int:
     q = q or data.meta.get("quality")
     if q is not None:
         print(json.dumps(q, indent=1))
+    from .synthcape import detail_measures, format_detail_measures
+    detail = (q or {}).get("detail") or detail_measures(data)  # measured now for a file that lacks them
+    print("detail measures (issue 11's targets):\n" + format_detail_measures(detail))
     return 0
 
 
@@ -80,7 +83,7 @@ def _guarded(run) -> int:
     from .clothing import ClothingTypeError
     from .datasets import DatasetError
     from .smpl_files import BodyFileError
-    from .train import TrainingDiverged
+    from .train import DistributedError, TrainingDiverged
     try:
         return run()
     except (DatasetError, CheckpointError, ClothingTypeError, BodyFileError, FileNotFoundError) as e:
@@ -89,6 +92,9 @@ def _guarded(run) -> int:
     except TrainingDiverged as e:
         print(f"error: training diverged: {e}", file=sys.stderr)
         return 3
+    except DistributedError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 4
 
 
 def _cmd_train(a) -> int:
@@ -96,9 +102,16 @@ def _cmd_train(a) -> int:
     from .config import cache_dir, get_profile
     from .splits import split
     from .config import model_config, train_config
-    from .train import Trainer
+    from .train import Trainer, init_distributed
     prof = get_profile(a.profile)
-    overrides = {k: v for k, v in (("epochs", a.epochs), ("seed", a.seed)) if v is not None}
+    overrides = {k: v for k, v in (("epochs", a.epochs), ("seed", a.seed), ("batch_size", a.batch_size),
+                                   ("max_steps", a.max_steps), ("checkpoint_every_steps", a.checkpoint_every_steps),
+                                   ("checkpoint_every_minutes", a.checkpoint_every_minutes),
+                                   ("checkpoint_every", a.checkpoint_every)) if v is not None}
+    if a.amp:
+        overrides["amp"] = True
+    if a.compile:
+        overrides["compile"] = True if a.compile == "inductor" else a.compile
     mc = model_config(prof.name, nz=a.nz, body=a.body or prof.model_body)
     tc = train_config(prof.name, **overrides)
     out = Path(a.out) if a.out else cache_dir() / "runs" / f"cape-{prof.name}-nz{a.nz}"
@@ -107,11 +120,25 @@ def _cmd_train(a) -> int:
         return 2
 
     def run():
-        data = _training_data(prof.name, a.data, a.body)
-        parts = split(data, seed=tc.seed)
-        trainer = Trainer(mc, tc, data, parts["train"], out, val_idx=parts["test"])
-        trainer.fit(resume=a.resume)
-        return _report_training(trainer, a.export)
+        # under torchrun (WORLD_SIZE > 1) every process joins the group and trains its share
+        rank, world, dev = init_distributed()
+        try:
+            if rank == 0:  # rank 0 makes (or finds) the data first; the others then read the cache
+                data = _training_data(prof.name, a.data, a.body)
+            if world > 1:
+                import torch.distributed as dist
+                dist.barrier()
+            if rank != 0:
+                data = _training_data(prof.name, a.data, a.body)
+            parts = split(data, seed=tc.seed)
+            trainer = Trainer(mc, tc, data, parts["train"], out, val_idx=parts["test"], device=dev)
+            trainer.fit(resume=a.resume)
+            return _report_training(trainer, a.export) if rank == 0 else 0
+        finally:
+            if world > 1:
+                import torch.distributed as dist
+                if dist.is_initialized():
+                    dist.destroy_process_group()
     return _guarded(run)
 
 
@@ -136,6 +163,99 @@ def _cmd_evaluate(a) -> int:
         rows = run_table2(prof.name, out_dir=a.out, nz=a.nz, data=data, retrain=a.retrain,
                           methods=a.methods.split(",") if a.methods else None)
         print(table2_markdown(rows))
+        return 0
+    return _guarded(run)
+
+
+def _cmd_explore(a) -> int:
+    """explore: the latent-space explorer as a trame web page on localhost (chapter 06)."""
+    def run():
+        from .explore import ExplorerError, serve
+        try:
+            return serve(a.checkpoint, port=a.port, host=a.host, open_browser=a.open)
+        except ExplorerError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+    return _guarded(run)
+
+
+def _cmd_study(a) -> int:
+    """study make | serve | export | analyse (chapter 07)."""
+    from pathlib import Path
+
+    def run():
+        from .study import StoreError
+        try:
+            return _study(a, Path(a.study))
+        except (StoreError, FileExistsError, ValueError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+    return _guarded(run)
+
+
+def _study(a, study) -> int:
+    from .study import Store
+    if a.action == "make":
+        from .study import make_study
+        data = None
+        if a.data:
+            from .datasets import load
+            data = load(a.data, None)
+        s = make_study(study, a.profile, data=data, seed=a.seed, n_raters=a.raters, overwrite=a.overwrite)
+        print(f"study in {study}: {len(s.tokens())} raters, {s.plan().n_answers()} answers expected")
+        print(f"admin key in {study / 'admin_key.txt'}; rater links (one per person):")
+        for t in s.tokens():
+            print(f"  /r/{t}")
+        return 0
+    if a.action == "serve":
+        from .study import serve
+        Store(study / "study.sqlite")  # refuses a missing or foreign database before binding the port
+        serve(study, host=a.host, port=a.port, threads=a.threads)
+        return 0
+    store = Store(study / "study.sqlite")
+    if a.action == "export":
+        text = store.export_csv(a.out, with_tokens=a.with_tokens)
+        if a.out is None:
+            sys.stdout.write(text)
+        else:
+            print(f"{store.count()} answers written to {a.out}")
+        return 0
+    from .study import summary
+    res = summary(store.answers(), max_catch_fooled=a.max_catch_fooled, n_boot=a.bootstrap, seed=a.seed)
+    p, b = res["paper"], res["bootstrap"]
+    print(f"answers {p['n_answers']} from {p['n_raters']} raters; excluded by catch trials: {res['excluded_raters']}")
+    print(f"fooling rate (mean ± std over raters, as the paper): {100 * p['mean']:.1f} ± {100 * p['std']:.1f} %")
+    print(f"pooled {100 * b['rate']:.1f} %, two-level bootstrap 95 % CI [{100 * b['lo']:.1f}, {100 * b['hi']:.1f}] %")
+    if "mixed" in res:
+        m = res["mixed"]
+        print(f"mixed model (rater × item): {100 * m['rate']:.1f} % [{100 * m['lo']:.1f}, {100 * m['hi']:.1f}], "
+              f"z = {m['z']:.2f} against 50 %, p = {m['p']:.3g}")
+    print(res["by_clothing"].to_string(index=False))
+    if a.json:
+        out = {k: (v.to_dict("records") if hasattr(v, "to_dict") else v) for k, v in res.items()}
+        from ._io import atomic_write_bytes
+        atomic_write_bytes(a.json, json.dumps(out, indent=1).encode())
+    return 0
+
+
+def _cmd_fit(a) -> int:
+    def run():
+        from .fit import FitError, run_table3
+        if a.n is not None and a.n < 1:
+            print(f"error: --n must be ≥ 1, got {a.n}", file=sys.stderr)
+            return 2
+        try:
+            res = run_table3(a.profile, n=a.n, out=a.out, seed=a.seed, data=a.data)
+        except FitError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        print(f"Table 3 replica on {len(res['rows'])} held-out examples ({res['seconds'] / len(res['rows']):.1f} s per image) "
+              f"→ {res['path']}")
+        print("group         n  SMPLify (m²)         SMPLify+CAPE (m²)    silhouette only (m²)  gain")
+        for s in res["summary"]:
+            print(f"{s['group']:<12} {s['n']:>3}  {s['smplify_mean']:.5f} ± {s['smplify_std']:.5f}    "
+                  f"{s['smplify_cape_mean']:.5f} ± {s['smplify_cape_std']:.5f}    "
+                  f"{s['smplify_silhouette_mean']:.5f} ± {s['smplify_silhouette_std']:.5f}  {s['gain_percent']:+.1f} %")
         return 0
     return _guarded(run)
 
@@ -178,6 +298,16 @@ def main(argv=None) -> int:
                    "name or an SMPL .pkl/.npz path, e.g. for real CAPE data (default: the profile's)")
     t.add_argument("--out", default=None, help="run folder (default: ~/.cache/cape_lite/runs/cape-<profile>-nz<nz>)")
     t.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoint")
+    t.add_argument("--batch-size", type=int, default=None, help="override the profile's global batch size "
+                   "(under torchrun, shared by the processes)")
+    t.add_argument("--max-steps", type=int, default=None, help="stop after this many optimiser steps in all")
+    t.add_argument("--checkpoint-every-steps", type=int, default=None, help="also write the resumable checkpoint "
+                   "every N steps, mid-epoch too")
+    t.add_argument("--checkpoint-every-minutes", type=float, default=None, help="also write it every M minutes")
+    t.add_argument("--checkpoint-every", type=int, default=None, help="write it every N epochs (default: 1)")
+    t.add_argument("--amp", action="store_true", help="bf16 autocast on CUDA (ignored on CPU)")
+    t.add_argument("--compile", nargs="?", const="inductor", default=None, metavar="BACKEND",
+                   help="torch.compile the training step (default backend: inductor)")
     t.add_argument("--export", default=None, help="also write the generator alone (no optimiser state) to this .pt")
     t.set_defaults(func=_cmd_train)
     e = sub.add_parser("evaluate", formatter_class=fmt,
@@ -189,5 +319,35 @@ def main(argv=None) -> int:
     e.add_argument("--methods", default=None, help="comma-separated subset of the Table 2 rows")
     e.add_argument("--retrain", action="store_true", help="retrain even finished runs")
     e.set_defaults(func=_cmd_evaluate)
+    s = sub.add_parser("study", formatter_class=fmt, help="the real-vs-fake user study: make | serve | export | analyse")
+    s.add_argument("action", choices=["make", "serve", "export", "analyse"])
+    s.add_argument("--study", required=True, help="the study's folder (study.sqlite, renders/, plan.json)")
+    s.add_argument("--profile", default=None, help="make: sizes from this profile (default: $CAPE_LITE_PROFILE or course)")
+    s.add_argument("--data", default=None, help="make: a packed dataset .npz (default: the profile's SynthCAPE)")
+    s.add_argument("--raters", type=int, default=None, help="make: number of raters (default: the fewest that cover every pair)")
+    s.add_argument("--seed", type=int, default=0, help="make/analyse: random seed")
+    s.add_argument("--overwrite", action="store_true", help="make: replace an existing study database")
+    s.add_argument("--host", default="127.0.0.1", help="serve: address to bind (0.0.0.0 for a class network)")
+    s.add_argument("--port", type=int, default=8050, help="serve: port")
+    s.add_argument("--threads", type=int, default=8, help="serve: worker threads")
+    s.add_argument("--out", default=None, help="export: CSV file (default: stdout)")
+    s.add_argument("--with-tokens", action="store_true", help="export: include the rater tokens")
+    s.add_argument("--max-catch-fooled", type=float, default=0.0, help="analyse: exclude raters fooled on more than this fraction of catch trials")
+    s.add_argument("--bootstrap", type=int, default=2000, help="analyse: bootstrap replicates")
+    s.add_argument("--json", default=None, help="analyse: also write the results as JSON here")
+    s.set_defaults(func=_cmd_study)
+    x = sub.add_parser("explore", formatter_class=fmt, help="the latent-space explorer as a web page on localhost (trame)")
+    x.add_argument("--checkpoint", default=None, help="a cape_lite checkpoint (default: the shipped course generator)")
+    x.add_argument("--port", type=int, default=8080, help="port on localhost")
+    x.add_argument("--host", default="127.0.0.1", help="address to bind (localhost only by default)")
+    x.add_argument("--open", action="store_true", help="open a browser tab")
+    x.set_defaults(func=_cmd_explore)
+    f = sub.add_parser("fit", formatter_class=fmt, help="Table 3: SMPLify vs SMPLify + CAPE on held-out SynthCAPE renders")
+    f.add_argument("--profile", default=None, help="ci, course or paper (default: $CAPE_LITE_PROFILE or course)")
+    f.add_argument("--n", type=int, default=None, help="examples (default: the profile's fit.n_examples; the paper: 120)")
+    f.add_argument("--out", default=None, help="CSV (default: data_samples/checkpoints/table3-<profile>.csv)")
+    f.add_argument("--seed", type=int, default=0, help="random seed (examples, cameras, keypoint noise)")
+    f.add_argument("--data", default=None, help="a packed dataset .npz on the profile's body (default: the profile's SynthCAPE)")
+    f.set_defaults(func=_cmd_fit)
     a = p.parse_args(argv)
     return a.func(a)

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["Profile", "PROFILES", "get_profile", "ModelConfig", "TrainConfig", "LossWeights", "StudyConfig", "model_config",
+__all__ = ["Profile", "PROFILES", "get_profile", "ModelConfig", "TrainConfig", "LossWeights", "StudyConfig", "FitConfig", "model_config",
            "train_config", "device", "cache_dir", "data_dir", "data_path", "DataNotFoundError"]
 
 
@@ -114,7 +114,7 @@ class ModelConfig:
 @dataclass(frozen=True)
 class TrainConfig:
     """How a network is trained (stored in checkpoints; resuming under another one is refused,
-    except for ``epochs``, ``max_steps`` and ``checkpoint_every``).
+    except for ``epochs``, ``max_steps``, the checkpoint intervals and ``compile``).
 
     ``optimizer``: 'adam' or 'sgd' (SGD with ``momentum``, as the official release), for the
     generator with ``lr`` and for the discriminator with ``disc_lr``; both decay by ``lr_decay``
@@ -143,6 +143,7 @@ class TrainConfig:
     checkpoint_every_minutes: float | None = None
     amp: bool = False
     compile: bool | str = False
+    grad_clip: float | None = None  # clip the generator's gradients at this global norm (the release: 5)
 
     def __post_init__(self):
         if not isinstance(self.epochs, int) or self.epochs < 1:
@@ -169,6 +170,9 @@ class TrainConfig:
             raise ValueError(f"checkpoint_every_minutes must be None or a positive number, got {m!r}")
         if not isinstance(self.amp, bool):
             raise ValueError(f"amp must be True or False, got {self.amp!r}")
+        if self.grad_clip is not None and not (isinstance(self.grad_clip, (int, float)) and self.grad_clip > 0
+                                               and math.isfinite(self.grad_clip)):
+            raise ValueError(f"grad_clip must be None or a positive finite number, got {self.grad_clip!r}")
         if not isinstance(self.compile, (bool, str)) or self.compile == "":
             raise ValueError(f"compile must be True, False or a torch.compile backend name, got {self.compile!r}")
         if isinstance(self.loss_weights, dict):  # tolerate a dict, as from_dict / JSON hands it
@@ -217,6 +221,53 @@ class StudyConfig:
 
 
 @dataclass(frozen=True)
+class SampleConfig:
+    """Chapter 06's sizes: the figures, the animation, the factor analysis and the explorer."""
+
+    fig5_shapes: int = 3          # unseen body shapes in Fig. 5
+    fig5_codes: int = 2           # codes z per clothing type and shape
+    interp_steps: int = 7         # codes along an interpolation
+    anim_frames: int = 24         # frames of the animation (GIF)
+    anim_size: tuple = (240, 320)
+    factor_frames_per_seq: int = 2  # frames per sequence encoded for "what z means" (factors are per garment)
+    explorer_axes: int = 6        # z sliders (principal axes of the posterior)
+    explorer_size: tuple = (640, 560)
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Chapter 08's sizes: image fitting (SMPLify, SMPLify + CAPE, Table 3; the paper: 120
+    examples). Weights follow SMPLify-X's ``fit_smpl.yaml`` schedule, scaled by ``prior_scale``
+    to the course's 256² images."""
+
+    image_size: int = 256          # rendered ground-truth masks and keypoints (pixels, square)
+    fit_size: int = 128            # silhouettes are fitted at this size (area-averaged targets)
+    focal: float = 500.0           # pixels
+    distance: tuple = (3.5, 4.5)   # camera distance range (m)
+    yaw: float = 0.5               # camera turn about the vertical, ± radians
+    keypoint_noise_px: float = 2.0
+    split: str = "test"            # held-out sequences of the profile's SynthCAPE
+    n_examples: int = 120          # Table 3 from the command line (the paper's 120)
+    notebook_examples: int = 8     # the subset the notebook fits
+    batch: int = 8                 # images fitted at once
+    camera_steps: int = 60
+    smplify_steps: int = 60        # per stage
+    pose_weights: tuple = (404.0, 404.0, 57.4, 4.78)
+    shape_weights: tuple = (100.0, 50.0, 10.0, 5.0)
+    prior_scale: float = 1e-3
+    angle_weight: float = 0.1
+    rho: float = 20.0              # Geman–McClure scale (pixels)
+    flip_ratio: float = 0.4        # try the 180° turn when shoulder width < this × torso length
+    lr: float = 0.03
+    cape_steps: int = 40
+    cape_lr: float = 0.01
+    sigma: float = 1e-4            # soft silhouette sharpness (squared NDC units)
+    sil_weight: float = 100.0
+    cape_kp_weight: float = 0.1
+    z_weight: float = 1.0
+
+
+@dataclass(frozen=True)
 class Profile:
     """The sizes of one profile, for every chapter. ``model`` / ``train``: the network and its
     training; ``model_body``: the body SynthCAPE is stored on and the network is built on."""
@@ -233,6 +284,8 @@ class Profile:
     synth_batch: int = 8        # sequences draped at once
     model_body: str = "openbody-2k"
     study: StudyConfig = StudyConfig()
+    sample: SampleConfig = SampleConfig()
+    fit: FitConfig = FitConfig()
 
     def __post_init__(self):
         if self.model.body != self.model_body:
@@ -250,7 +303,11 @@ PROFILES = {
         train=TrainConfig(epochs=2, batch_size=8, optimizer="adam", lr=1e-3, disc_lr=1e-4,
                           loss_weights=LossWeights(edge_form="squared")),
         study=StudyConfig(varied_pairs=4, apose_per_type=1, raters_per_pair=3, practice=1, catch=1, render_size=(120, 180),
-                          sim_raters=12, sim_pairs=24, bootstrap=200, judge_train=24, judge_steps=6)),
+                          sim_raters=12, sim_pairs=24, bootstrap=200, judge_train=24, judge_steps=6),
+        sample=SampleConfig(fig5_shapes=2, fig5_codes=1, interp_steps=4, anim_frames=6, anim_size=(120, 160),
+                            factor_frames_per_seq=6, explorer_axes=4, explorer_size=(480, 400)),
+        fit=FitConfig(image_size=128, fit_size=64, focal=250.0, n_examples=4, notebook_examples=2, batch=2,
+                      camera_steps=15, smplify_steps=10, cape_steps=4)),
     # many short sequences rather than few long ones: each sequence is one garment, and the
     # networks learn garments (notebook 05: 128 × 10 beats 32 × 40 frames at the same cost)
     "course": Profile(
@@ -275,10 +332,14 @@ PROFILES = {
         # the official release: SGD with momentum 0.9, lr 8e-3 (the discriminator's a tenth of it),
         # ×0.99 per epoch, L2 2e-3, batch 16, 60 epochs
         train=TrainConfig(epochs=60, batch_size=16, optimizer="sgd", lr=8e-3, momentum=0.9, lr_decay=0.99,
-                          weight_decay=2e-3, disc_lr=8e-4, loss_weights=LossWeights(label_smoothing=0.1)),
+                          weight_decay=2e-3, disc_lr=8e-4, loss_weights=LossWeights(label_smoothing=0.1),
+                          grad_clip=5.0),
         study=StudyConfig(varied_pairs=300, apose_per_type=100, raters_per_pair=10, trials_per_rater=50, practice=5,
                           catch=10, render_size=(600, 900), sim_raters=100, sim_pairs=700, bootstrap=10000,
-                          judge_train=4000, judge_steps=None)),
+                          judge_train=4000, judge_steps=None),
+        sample=SampleConfig(fig5_shapes=5, fig5_codes=3, interp_steps=9, anim_frames=60, anim_size=(480, 640),
+                            factor_frames_per_seq=10, explorer_axes=8, explorer_size=(900, 700)),
+        fit=FitConfig(fit_size=256, notebook_examples=16, batch=16, camera_steps=100, smplify_steps=100, cape_steps=100)),
 }
 
 

@@ -272,16 +272,12 @@ def _plain(x):
 
 
 def _run_key(cfg, train_cfg, data, train_idx) -> dict:
-    """What a finished run must share with this one to be reused (or an unfinished one to be resumed)."""
+    """What a PCA fit must share with this one to be reused (the networks' runs are identified by
+    their checkpoints, see :func:`_train_model`)."""
     from .checkpoint import RESUMABLE_FIELDS, dataset_hash, index_hash  # the checkpoint's own identity of a run
     tc = {k: v for k, v in _plain(train_cfg).items() if k not in RESUMABLE_FIELDS}
     return {"model_config": None if cfg is None else _plain(cfg), "train_config": tc,
             "data": dataset_hash(data), "train_idx": index_hash(np.asarray(train_idx, dtype=np.int64))}
-
-
-def _target(train_cfg) -> dict:
-    d = _plain(train_cfg)
-    return {k: d.get(k) for k in ("epochs", "max_steps")}
 
 
 def _read_run(folder: Path):
@@ -291,9 +287,8 @@ def _read_run(folder: Path):
         return None
 
 
-def _write_run(folder: Path, key: dict, finished: bool, target=None):
-    atomic_write_bytes(folder / _RUN_FILE, json.dumps({"key": key, "target": target, "finished": finished},
-                                                      indent=1).encode())
+def _write_run(folder: Path, key: dict, finished: bool):
+    atomic_write_bytes(folder / _RUN_FILE, json.dumps({"key": key, "finished": finished}, indent=1).encode())
 
 
 def _fit_pca(folder: Path, nz, data, train_idx, retrain):
@@ -313,36 +308,30 @@ def _fit_pca(folder: Path, nz, data, train_idx, retrain):
 
 
 def _train_model(folder: Path, cfg, train_overrides, profile, data, train_idx, retrain, device, progress, val_idx=None):
-    """A finished run with the same key and target (epochs, max_steps) is loaded; one with the
-    same key but unfinished or shorter is resumed; anything else is trained afresh."""
-    from .checkpoint import load_checkpoint
+    """The trainer's own resume decides: a finished run of the same network, training config,
+    data and frames (the checkpoint's identity checks) is loaded as it is, a shorter or
+    interrupted one continues; a checkpoint that cannot be resumed (another configuration,
+    corrupt, or trained past this run's end) is replaced by a fresh run."""
+    from .checkpoint import CheckpointError
     from .config import train_config
     from .train import Trainer
     tcfg = train_config(profile, **train_overrides)
-    key, target = _run_key(cfg, tcfg, data, train_idx), _target(tcfg)
-    ckpt = folder / "checkpoint.pt"
-    run = _read_run(folder)
-    same = bool(run) and run.get("key") == key and ckpt.exists() and not retrain
-    if same and run.get("finished") and run.get("target") == target:
+
+    def trainer():
+        return Trainer(cfg, tcfg, data, train_idx, folder, val_idx=val_idx, device=device, progress=progress)
+    tr = trainer()
+    if not retrain and tr.checkpoint_path.exists():
         try:
-            model, _ = load_checkpoint(ckpt, model_config=cfg, data=data,
-                                       map_location=device if device is not None else "cpu")
-            return model
-        except (ValueError, RuntimeError, KeyError, OSError) as e:
-            warnings.warn(f"{ckpt}: could not reuse the checkpoint ({e}); training again")
-            same = False
-    _write_run(folder, key, False, target)
-    trainer = Trainer(cfg, tcfg, data, train_idx, folder, val_idx=val_idx, device=device, progress=progress)
-    try:
-        trainer.fit(resume=same)
-    except ValueError as e:  # train.CheckpointError: an unusable checkpoint to resume from
-        if not same or type(e).__name__ != "CheckpointError":
-            raise
-        warnings.warn(f"{ckpt}: could not resume ({e}); training afresh")
-        trainer = Trainer(cfg, tcfg, data, train_idx, folder, val_idx=val_idx, device=device, progress=progress)
-        trainer.fit(resume=False)
-    _write_run(folder, key, True, target)
-    return trainer.model.eval()
+            tr.fit(resume=True)
+            if tr.step == tr.total_steps:
+                return tr.model.eval()
+            reason = f"it was trained for {tr.step} steps, more than this run's {tr.total_steps}"
+        except CheckpointError as e:
+            reason = str(e)
+        warnings.warn(f"{tr.checkpoint_path}: not resumable ({reason}); training afresh")
+        tr = trainer()
+    tr.fit(resume=False)
+    return tr.model.eval()
 
 
 def run_table2(profile=None, out_dir=None, nz: int = 18, data=None, retrain: bool = False, progress: bool = True,

@@ -125,17 +125,23 @@ class _SparseMatmul(torch.autograd.Function):
     @staticmethod
     def forward(ctx, M, Mt, X):
         ctx.Mt = Mt
-        return torch.sparse.mm(M, X) if M.layout != torch.strided else M @ X
+        with torch.autocast(X.device.type, enabled=False):  # no low-precision sparse kernels
+            return torch.sparse.mm(M, X) if M.layout != torch.strided else M @ X
 
     @staticmethod
     def backward(ctx, G):
         Mt = ctx.Mt
-        return None, None, (torch.sparse.mm(Mt, G) if Mt.layout != torch.strided else Mt @ G)
+        G = G.to(Mt.dtype)
+        with torch.autocast(G.device.type, enabled=False):
+            return None, None, (torch.sparse.mm(Mt, G) if Mt.layout != torch.strided else Mt @ G)
 
 
 def sparse_matmul(M: torch.Tensor, X: torch.Tensor, Mt: torch.Tensor | None = None) -> torch.Tensor:
     """M (N, N') · X (N', C) for a constant sparse M; ``Mt`` = Mᵀ for the backward (defaults to
-    M, right for symmetric matrices such as L̃)."""
+    M, right for symmetric matrices such as L̃). Under mixed precision X is cast to M's dtype:
+    torch has no bf16 / fp16 sparse CSR product, and the sparse sums are where low precision hurts."""
+    if X.dtype != M.dtype:
+        X = X.to(M.dtype)
     return _SparseMatmul.apply(M, M if Mt is None else Mt, X)
 
 
@@ -449,13 +455,15 @@ class Unpool(nn.Module):
 
 
 def _as(M, x, cache: dict):
-    """M in the dtype and on the device of x, converted once and cached."""
-    if M.dtype == x.dtype and M.device == x.device:
+    """M in the dtype (float32 for bf16 / fp16 features: there are no low-precision sparse
+    kernels) and on the device of x, converted once and cached."""
+    dtype = torch.float32 if x.dtype in (torch.bfloat16, torch.float16) else x.dtype
+    if M.dtype == dtype and M.device == x.device:
         return M
-    key = (id(M), x.dtype, x.device)
+    key = (id(M), dtype, x.device)
     if key not in cache:
         cache.clear() if len(cache) > 8 else None
-        cache[key] = M.to(device=x.device, dtype=x.dtype)
+        cache[key] = M.to(device=x.device, dtype=dtype)
     return cache[key]
 
 

@@ -1,47 +1,66 @@
 """Training CAPE: the generator/discriminator alternation, the learning-rate schedule, logs,
-checkpoints that resume bit-identically, and a guard against divergence. Taught in
+checkpoints that resume bit-identically (at epoch ends and mid-epoch, every N steps or M
+minutes), data-parallel training over several processes (``torch.distributed``, launched by
+``torchrun``) and a guard against divergence. Taught in
 ``notebooks/05_training_and_evaluation.ipynb``.
 
-Shapes (B = batch, N = body vertices, M = frames in the dataset):
+Shapes (B = global batch, b = one process's share of it, N = body vertices, M = frames):
 
 * the data: ``ClothingData`` with ``disp`` (M, N, 3), ``rot`` (M, 126), ``clo_label`` (M, 4);
-* each step takes a batch ``disp`` (B, N, 3), ``rot`` (B, 126), ``clo`` (B, 4); the generator
-  returns the reconstruction (B, N, 3) and μ, log σ² (B, nz); the discriminator (B, n_patches)
+* each step takes a batch ``disp`` (b, N, 3), ``rot`` (b, 126), ``clo`` (b, 4); the generator
+  returns the reconstruction (b, N, 3) and μ, log σ² (b, nz); the discriminator (b, n_patches)
   logits.
+
+One counter drives the loop, as nanoGPT's ``iter_num``: ``step`` (optimiser steps taken). The
+epoch is ``step // steps_per_epoch``, the batch within it ``step % steps_per_epoch``; the order of
+an epoch's frames comes from a generator seeded by ``(seed, epoch)``, so any step's batch is known
+from the step alone.
+
+Randomness, all of it explicit: the initial weights are drawn under ``torch.random.fork_rng``
+from ``torch.manual_seed(seed)`` (the caller's global RNG is left as it was); the
+re-parameterisation's ε comes from the trainer's own ``generator`` (a CPU ``torch.Generator``
+seeded by ``seed``, saved in every checkpoint); the trainer never reseeds or reads the global RNGs.
 
 A minimal run::
 
-    from cape_lite import datasets, model, train
-    data = datasets.load_sample()
-    idx = datasets.split(data)
-    trainer = train.Trainer(model.model_config("ci"), train.train_config("ci"), data, idx["train"],
+    from cape_lite import config, splits, synthcape, train, checkpoint
+    data = synthcape.load_sample()
+    idx = splits.split(data)
+    trainer = train.Trainer(config.model_config("ci"), config.train_config("ci"), data, idx["train"],
                             "runs/ci", val_idx=idx["test"])
     history = trainer.fit()                      # …/log.csv, …/checkpoint.pt
-    cape, info = train.load_checkpoint("runs/ci/checkpoint.pt")
+    cape, info = checkpoint.load_checkpoint("runs/ci/checkpoint.pt")
+
+Several processes: ``torchrun --nproc-per-node 2 -m cape_lite train ...`` (the CLI calls
+:func:`init_distributed`); a Trainer built after ``torch.distributed.init_process_group`` trains
+its share of every global batch (see :class:`Trainer`).
 """
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import math
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
 import torch
+from torch import nn
 
 from ._io import atomic_write, atomic_write_bytes
 from .body import body_hash, load_body_cached
 from .checkpoint import (CHECKPOINT_FORMAT, CHECKPOINT_NAME, CHECKPOINT_VERSION, CheckpointError, body_record,
-                         check_resumable, dataset_hash, index_hash, read_checkpoint, rng_state, seed_all,
-                         set_rng_state)
-from .config import ModelConfig, TrainConfig, train_config
+                         check_resumable, sampling_state, dataset_hash, index_hash, read_checkpoint)
+from .config import ModelConfig, TrainConfig
 from .datasets import frame_indices
+from .distributed import DistributedError, init_distributed, world  # noqa: F401 (re-exported)
 from .geometry import mesh_edges
 from .losses import discriminator_gan_loss, generator_loss
 from .model import CAPE, PatchDiscriminator, clothed_region_mask
 
-__all__ = ["Trainer", "TrainingDiverged", "LOG_NAME"]
+__all__ = ["Trainer", "TrainingDiverged", "DistributedError", "LOG_NAME", "init_distributed", "world"]
 
 LOG_NAME = "log.csv"
 
@@ -82,6 +101,38 @@ def _write_csv(path: Path, rows: list):
     atomic_write_bytes(path, buf.getvalue().encode())
 
 
+def _new_acc() -> dict:
+    """The running sums of the epoch in progress (its row of the log is their mean)."""
+    return {"n": 0, "seconds": 0.0, "terms": {}}
+
+
+class _GeneratorStep(nn.Module):
+    """The generator's training forward with ε given: z = μ + σ·ε, the reconstruction, μ, log σ².
+    (``CAPE.forward`` draws ε from the global RNG; the trainer draws it from its own generator, for
+    the whole global batch, so that 1 and N processes see the same numbers.) The module DDP wraps."""
+
+    def __init__(self, G: CAPE):
+        super().__init__()
+        self.G = G
+
+    def forward(self, disp, rot, clo, eps):
+        mu, logvar = self.G.encode(disp, rot, clo)
+        z = mu + torch.exp(0.5 * logvar) * eps if logvar is not None else mu
+        return self.G.decode(z, rot, clo), mu, logvar
+
+
+class _DiscriminatorStep(nn.Module):
+    """The discriminator's logits of the real and of the (detached) generated batch: one forward
+    of the module DDP wraps."""
+
+    def __init__(self, D: PatchDiscriminator):
+        super().__init__()
+        self.D = D
+
+    def forward(self, real, fake, rot, clo):
+        return self.D(real, rot, clo), self.D(fake, rot, clo)
+
+
 # --------------------------------------------------------------------------------------
 # the trainer
 # --------------------------------------------------------------------------------------
@@ -98,7 +149,8 @@ class Trainer:
     Writes into ``out_dir``: ``log.csv`` (a row per epoch: epoch, step, the loss terms averaged
     over the epoch, ``val_recon_mm`` when ``val_idx`` is given, the learning rates, seconds, and
     ``complete`` = 0 for a last epoch cut short by ``max_steps``), ``checkpoint.pt`` (every
-    ``checkpoint_every`` epochs and at the end) and TensorBoard events under ``tb/`` when
+    ``checkpoint_every`` epochs, every ``checkpoint_every_steps`` steps, every
+    ``checkpoint_every_minutes`` minutes and at the end) and TensorBoard events under ``tb/`` when
     TensorBoard is installed.
 
     ``callbacks``: callables ``cb(trainer, row)`` run after every epoch, once its checkpoint (if
@@ -107,10 +159,20 @@ class Trainer:
     ``val_recon_mm``: the mean per-vertex Euclidean error (mm) over the clothed region of the
     reconstructions (z = μ) of the ``val_idx`` frames.
 
-    ``device``: default ``config.device()`` (CUDA when available); bit-identical resumption is
-    promised on CPU. The trainer owns the global RNGs (torch, numpy, random): it seeds them with
-    ``seed`` before building the networks and at the start of a fresh ``fit``, because the
-    re-parameterisation draws ε from torch's global generator.
+    Seeds: ``train_config.seed`` alone decides the initial weights (drawn under a forked global
+    RNG, which is restored afterwards), the order of every epoch and the ε of every step (the
+    trainer's ``generator``); two fresh runs with the same seed are identical whatever else the
+    program draws, and a resumed run continues bit-identically (promised on CPU).
+
+    Data-parallel: built in every process after ``torch.distributed.init_process_group``, each of
+    the ``world_size`` processes takes its contiguous share of every global batch of
+    ``batch_size`` frames (frames, not sequences: CAPE's frames are independent samples, and
+    cutting each global batch keeps the run the same as one process's, to float rounding);
+    gradients are averaged by DDP over both networks, the logged losses over all processes. Rank
+    0 writes the checkpoint (holding every rank's RNG state) and the log; a resumption must use
+    the same number of processes (a clear CheckpointError otherwise).
+
+    ``device``: default ``config.device()`` (CUDA when available; under NCCL the process's GPU).
     """
 
     def __init__(self, model_config: ModelConfig, train_config: TrainConfig, data, train_idx, out_dir, *,
@@ -121,24 +183,43 @@ class Trainer:
             raise TypeError(f"train_config must be a train.TrainConfig, got {type(train_config).__name__}")
         self.model_config, self.train_config = model_config, train_config
         self.data, self.out_dir = data, Path(out_dir)
+        self.rank, self.world_size = world()
         from .config import device as default_device
+        if device is None and self.world_size > 1 and torch.cuda.is_available():
+            device = torch.device("cuda", torch.cuda.current_device())
         self.device = torch.device(device) if device is not None else default_device()
-        self.progress, self.callbacks = progress, tuple(callbacks)
+        self.progress, self.callbacks = progress and self.rank == 0, tuple(callbacks)
         self.body = body = load_body_cached(model_config.body)
         _check_data_body(data, body)
         self.train_idx = self._indices(train_idx, "train_idx")
         if len(self.train_idx) == 0:
             raise ValueError("train_idx is empty: nothing to train on")
         self.val_idx = None if val_idx is None else self._indices(val_idx, "val_idx")
+        tc = train_config
+        self.steps_per_epoch = math.ceil(len(self.train_idx) / tc.batch_size)
+        last = len(self.train_idx) - (self.steps_per_epoch - 1) * tc.batch_size
+        if min(last, tc.batch_size) < self.world_size:
+            raise ValueError(f"{self.world_size} processes cannot share a batch of {min(last, tc.batch_size)} frames "
+                             f"({len(self.train_idx)} training frames in batches of {tc.batch_size}): every global "
+                             f"batch needs at least one frame per process; choose another batch_size")
+        if tc.amp and self.device.type == "cuda" and not torch.cuda.is_bf16_supported():
+            raise ValueError("amp=True needs bf16 on the GPU, which this one lacks: train with amp=False")
 
-        # the networks' initial weights depend on the seed only
-        seed_all(train_config.seed)
-        self.model = CAPE(model_config)
+        # the initial weights depend on the seed only, and leave the caller's global RNG alone
+        with torch.random.fork_rng(devices=[]):
+            torch.random.default_generator.manual_seed(int(tc.seed))
+            self.model = CAPE(model_config)
+            # with disc_shared_condition D reads G's condition networks (by reference; G alone trains them)
+            self.discriminator = PatchDiscriminator(
+                model_config, condition_nets=self.model.cond if model_config.disc_shared_condition else None) \
+                if model_config.discriminator else None
         self.model.set_normalization(data.disp[self.train_idx])  # the training frames' statistics only
         self.model = self.model.to(self.device)
-        self.discriminator = PatchDiscriminator(model_config).to(self.device) if model_config.discriminator else None
+        if self.discriminator is not None:
+            self.discriminator = self.discriminator.to(self.device)
+        #: the ε of the re-parameterisation: one draw per global batch, the same in every process
+        self.generator = torch.Generator().manual_seed(int(tc.seed))
 
-        tc = train_config
         self.optimizer = self._make_optimizer(self.model.parameters(), tc.lr)
         self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer, gamma=tc.lr_decay)
         if self.discriminator is not None:
@@ -146,6 +227,8 @@ class Trainer:
             self.disc_scheduler = torch.optim.lr_scheduler.ExponentialLR(self.disc_optimizer, gamma=tc.lr_decay)
         else:
             self.disc_optimizer = self.disc_scheduler = None
+        self._g_step, self._d_step = self._wrap(_GeneratorStep(self.model)), (
+            self._wrap(_DiscriminatorStep(self.discriminator)) if self.discriminator is not None else None)
 
         mask = torch.as_tensor(clothed_region_mask(body), dtype=torch.bool)
         edges = torch.as_tensor(mesh_edges(body.faces), dtype=torch.long)
@@ -156,8 +239,9 @@ class Trainer:
         self._disp = torch.from_numpy(np.ascontiguousarray(data.disp, dtype=np.float32))
         self._rot = torch.from_numpy(np.ascontiguousarray(data.rot, dtype=np.float32))
         self._clo = torch.from_numpy(np.ascontiguousarray(data.clo_label, dtype=np.float32))
-        self.epoch, self.step, self.history = 0, 0, []
-        self._batch, self._partial = 0, None
+        self.step, self.history, self._acc = 0, [], _new_acc()
+        self._order = (None, None)
+        self._saved_step, self._last_save = None, time.monotonic()  # the checkpoint's step, when written
         # a second fresh fit() must start from these, not from the weights the first one left
         # (serialised: deepcopy cannot copy the sparse CSR sampling matrices)
         self._initial = io.BytesIO()
@@ -173,6 +257,33 @@ class Trainer:
             return torch.optim.SGD(params, lr=lr, momentum=tc.momentum, weight_decay=tc.weight_decay)
         return torch.optim.Adam(params, lr=lr, weight_decay=tc.weight_decay)
 
+    def _wrap(self, module: nn.Module):
+        """DDP around a step module when several processes train; ``torch.compile`` when asked."""
+        if self.world_size > 1:
+            from torch.nn.parallel import DistributedDataParallel as DDP
+            with warnings.catch_warnings():
+                # buffers (the data's normalisation, the sparse sampling matrices) are equal in every
+                # process by construction and never change: no broadcast (gloo has no sparse CSR one)
+                warnings.filterwarnings("ignore", category=FutureWarning, message=".*broadcast_buffers.*")
+                module = DDP(module, device_ids=[self.device.index] if self.device.type == "cuda" else None,
+                             broadcast_buffers=False)
+        c = self.train_config.compile
+        if c:
+            module = torch.compile(module, backend="inductor" if c is True else c)
+        return module
+
+    @property
+    def epoch(self) -> int:
+        """Epochs completed: ``step // steps_per_epoch``."""
+        return self.step // self.steps_per_epoch
+
+    @property
+    def total_steps(self) -> int:
+        """Where this run ends: ``epochs`` epochs, or ``max_steps`` when sooner."""
+        tc = self.train_config
+        end = tc.epochs * self.steps_per_epoch
+        return end if tc.max_steps is None else min(end, tc.max_steps)
+
     @property
     def checkpoint_path(self) -> Path:
         return self.out_dir / CHECKPOINT_NAME
@@ -182,16 +293,56 @@ class Trainer:
         return self.out_dir / LOG_NAME
 
     def _epoch_batches(self, epoch: int) -> list:
-        """The epoch's batches of frame indices, from a generator seeded by (seed, epoch) alone, so
-        a resumed run sees the same order without replaying earlier epochs."""
-        rng = np.random.default_rng([int(self.train_config.seed), int(epoch)])
-        order = self.train_idx[rng.permutation(len(self.train_idx))]
-        bs = self.train_config.batch_size
-        return [order[i:i + bs] for i in range(0, len(order), bs)]
+        """The epoch's global batches of frame indices, from a generator seeded by (seed, epoch)
+        alone, so a resumed run sees the same order without replaying earlier epochs."""
+        if self._order[0] != epoch:
+            rng = np.random.default_rng([int(self.train_config.seed), int(epoch)])
+            order = self.train_idx[rng.permutation(len(self.train_idx))]
+            bs = self.train_config.batch_size
+            self._order = (epoch, [order[i:i + bs] for i in range(0, len(order), bs)])
+        return self._order[1]
+
+    def batch_at(self, step: int) -> np.ndarray:
+        """The global batch (frame indices) of optimiser step ``step`` (0-based)."""
+        epoch, b = divmod(int(step), self.steps_per_epoch)
+        return self._epoch_batches(epoch)[b]
+
+    def _shard(self, idx) -> tuple:
+        """This process's contiguous share of a global batch and where it starts in it."""
+        parts = np.array_split(np.asarray(idx), self.world_size)
+        return parts[self.rank], sum(len(p) for p in parts[:self.rank])
 
     def _batch_tensors(self, idx):
-        t = torch.from_numpy(idx)
-        return tuple(a[t].to(self.device, non_blocking=True) for a in (self._disp, self._rot, self._clo))
+        t = torch.from_numpy(np.asarray(idx))
+        cuda = self.device.type == "cuda"
+        # pinned host memory lets the copies overlap the GPU's work (non_blocking)
+        return tuple((a[t].pin_memory() if cuda else a[t]).to(self.device, non_blocking=True)
+                     for a in (self._disp, self._rot, self._clo))
+
+    def _autocast(self):
+        if self.train_config.amp and self.device.type == "cuda":
+            return torch.autocast("cuda", dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    # ---- collectives ----
+    def _all_reduce(self, t: torch.Tensor, what: str) -> torch.Tensor:
+        if self.world_size == 1:
+            return t
+        import torch.distributed as dist
+        t = t.to(self.device)
+        try:
+            dist.all_reduce(t)
+        except RuntimeError as e:
+            raise self._peer_lost(e, what) from e
+        return t.cpu()
+
+    def _peer_lost(self, e, what) -> DistributedError:
+        ck = f"{self.checkpoint_path} (step {self._saved_step})" if self._saved_step is not None else \
+            f"{self.checkpoint_path}, if one was written"
+        return DistributedError(
+            f"rank {self.rank} of {self.world_size}: {what} failed at step {self.step + 1}: another process of the "
+            f"run probably died or lost the network ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}). "
+            f"The last checkpoint is {ck}: relaunch the same {self.world_size} processes with --resume")
 
     # ---- one step ----
     def _guard(self, values: dict, epoch: int):
@@ -203,50 +354,92 @@ class Trainer:
                                    f"{self.checkpoint_path} is untouched. Check the data for NaN/inf or lower the "
                                    "learning rate")
 
-    def train_step(self, idx, epoch: int) -> dict:
-        """One discriminator + one generator update on the frames ``idx`` (B,); returns the loss
-        terms as floats. Raises TrainingDiverged before any update a non-finite loss would make."""
+    def train_step(self, idx, epoch: int | None = None, *, generator: torch.Generator | None = None) -> dict:
+        """One discriminator + one generator update on the global batch of frames ``idx`` (B,)
+        (each process takes its share); returns the loss terms as floats, the means over the whole
+        batch. ε (B, nz) is drawn from ``generator`` (default the trainer's ``generator``). Raises
+        TrainingDiverged before any update a non-finite loss would make."""
+        return self._step(idx, epoch, generator, vote=False)[0]
+
+    def _step(self, idx, epoch, generator, vote: bool) -> tuple:
+        """train_step, and the sum over the processes of their ``vote`` (added to the losses'
+        collective: rank 0 tells the others that a checkpoint is due at no extra cost)."""
         tc, G, D = self.train_config, self.model, self.discriminator
-        disp, rot, clo = self._batch_tensors(idx)
+        epoch = self.epoch if epoch is None else epoch
+        gen = self.generator if generator is None else generator
+        idx = np.asarray(idx)
+        local, start = self._shard(idx)
+        # the shares' losses are means over b frames; weighted by b·W/B, DDP's mean of the
+        # gradients is the gradient of the mean over the global batch (b = B/W: weight 1)
+        weight = len(local) * self.world_size / len(idx)
+        share = len(local) / len(idx)
+        disp, rot, clo = self._batch_tensors(local)
+        eps = None
+        if self.model_config.variational:
+            eps = torch.randn(len(idx), self.model_config.nz, generator=gen)[start:start + len(local)]
+            eps = eps.to(self.device, non_blocking=True)
         G.train()
-        recon, mu, logvar = G(disp, rot, clo)
+        with self._autocast():
+            recon, mu, logvar = self._g_step(disp, rot, clo, eps)
+        recon = recon.float()
         out = {}
         if D is not None:
             D.train()
             D.requires_grad_(True)
-            d_loss = discriminator_gan_loss(D(G.normalize(disp), rot, clo), D(G.normalize(recon.detach()), rot, clo))
-            self._guard({"disc": d_loss.item()}, epoch)
+            shared = D.cond is None and G.cond is not None and self.model_config.disc_shared_condition
+            if shared:  # D's own loss must not train G's condition networks
+                G.cond.requires_grad_(False)
+            with self._autocast():
+                real_l, fake_l = self._d_step(G.normalize(disp), G.normalize(recon.detach()), rot, clo)
+            if shared:
+                G.cond.requires_grad_(True)
+            d_loss = discriminator_gan_loss(real_l.float(), fake_l.float(), tc.loss_weights.label_smoothing)
+            d_val = float(self._all_reduce((d_loss.detach() * share).reshape(1).cpu(), "the discriminator's loss")[0]) \
+                if self.world_size > 1 else d_loss.item()
+            self._guard({"disc": d_val}, epoch)
             self.disc_optimizer.zero_grad(set_to_none=True)
-            d_loss.backward()
+            (d_loss * weight if weight != 1.0 else d_loss).backward()
             self.disc_optimizer.step()
-            out["disc"] = d_loss.item()
-            # the generator's step needs gradients through D, not of D's own weights
+            out["disc"] = d_val
+            # the generator's step needs gradients through D, not of D's own weights (the bare
+            # network, not DDP's wrapper: D's weights get no gradient here to average)
             D.requires_grad_(False)
-            fake_logits = D(G.normalize(recon), rot, clo)
+            with self._autocast():
+                fake_logits = D(G.normalize(recon), rot, clo).float()
         else:
             fake_logits = None
         # the losses are taken on standardised displacements (units of the data's std, as the
         # release's normalised data): in metres an L1 of ~3e-3 would leave γ_kl·KL dominant and
         # collapse the posterior; the discriminator sees the same units
-        terms = generator_loss(G.normalize(recon), G.normalize(disp), mu, logvar, self.edges, self.mask,
-                               fake_logits=fake_logits, weights=tc.loss_weights)
-        # one device sync for all terms
-        values = dict(zip(terms, torch.stack([terms[k].detach() for k in terms]).tolist()))
+        terms = generator_loss(G.normalize(recon), G.normalize(disp), mu.float(), None if logvar is None else logvar.float(),
+                               self.edges, self.mask, fake_logits=fake_logits, weights=tc.loss_weights)
+        # one device sync (and one collective) for all terms
+        stacked = torch.stack([terms[k].detach().float() for k in terms])
+        if self.world_size > 1:
+            reduced = self._all_reduce(torch.cat([(stacked * share).cpu(), torch.tensor([float(vote)])]),
+                                       "the losses' average")
+            values, votes = dict(zip(terms, reduced[:-1].tolist())), float(reduced[-1])
+        else:
+            values, votes = dict(zip(terms, stacked.tolist())), float(vote)
         self._guard(values, epoch)
         self.optimizer.zero_grad(set_to_none=True)
-        terms["total"].backward()
+        (terms["total"] * weight if weight != 1.0 else terms["total"]).backward()
+        if tc.grad_clip is not None:  # the release clips the generator's gradients at global norm 5
+            torch.nn.utils.clip_grad_norm_(G.parameters(), tc.grad_clip)
         self.optimizer.step()
         if D is not None:
             D.requires_grad_(True)
-        return {**values, **out}
+        return {**values, **out}, votes > 0
 
     @torch.no_grad()
     def validate(self, idx=None) -> float:
         """Mean per-vertex Euclidean reconstruction error (mm) over the clothed region of the frames
-        ``idx`` (default ``val_idx``), with z = μ (eval mode: consumes no random numbers)."""
+        ``idx`` (default ``val_idx``), with z = μ (eval mode: consumes no random numbers). Under
+        several processes each takes a share of the frames and the sums are added."""
         idx = self.val_idx if idx is None else self._indices(idx, "idx")
         if idx is None or len(idx) == 0:
             raise ValueError("validate needs frames: pass val_idx to the Trainer or idx here")
+        idx = np.array_split(idx, self.world_size)[self.rank]
         G = self.model
         was_training = G.training
         G.eval()
@@ -259,7 +452,40 @@ class Trainer:
             total += float(err.sum()) * 1000.0
             count += err.numel()
         G.train(was_training)
+        if self.world_size > 1:
+            total, count = self._all_reduce(torch.tensor([total, float(count)], dtype=torch.float64),
+                                            "the validation's sums").tolist()
         return total / count
+
+    @torch.no_grad()
+    def discriminator_accuracy(self, idx=None) -> float:
+        """The discriminator's accuracy at telling real patches from generated ones on the frames
+        ``idx`` (default ``val_idx``): each frame's patches real, its reconstruction's (z = μ)
+        patches generated, a logit > 0 read as 'real'; 0.5 is chance. Eval mode: consumes no
+        random numbers."""
+        idx = self.val_idx if idx is None else self._indices(idx, "idx")
+        if self.discriminator is None:
+            raise ValueError("this model has no discriminator (discriminator=False)")
+        if idx is None or len(idx) == 0:
+            raise ValueError("discriminator_accuracy needs frames: pass val_idx to the Trainer or idx here")
+        idx = np.array_split(idx, self.world_size)[self.rank]
+        G, D = self.model, self.discriminator
+        was_g, was_d = G.training, D.training
+        G.eval()
+        D.eval()
+        right, count = 0.0, 0.0
+        for i in range(0, len(idx), self.train_config.batch_size):
+            disp, rot, clo = self._batch_tensors(idx[i:i + self.train_config.batch_size])
+            recon = G(disp, rot, clo)[0]
+            real_l, fake_l = D(G.normalize(disp), rot, clo), D(G.normalize(recon), rot, clo)
+            right += float((real_l > 0).sum() + (fake_l <= 0).sum())
+            count += real_l.numel() + fake_l.numel()
+        G.train(was_g)
+        D.train(was_d)
+        if self.world_size > 1:
+            right, count = self._all_reduce(torch.tensor([right, count], dtype=torch.float64),
+                                            "the discriminator's accuracy").tolist()
+        return right / count
 
     # ---- checkpoints ----
     def _nets_state(self) -> dict:
@@ -279,20 +505,40 @@ class Trainer:
             self.disc_optimizer.load_state_dict(ck["disc_optimizer"])
             self.disc_scheduler.load_state_dict(ck["disc_scheduler"])
 
-    def _state(self) -> dict:
+    def _rng_states(self) -> list:
+        """Every rank's RNG state (the trainer's generator), gathered to all ranks."""
+        mine = {"generator": self.generator.get_state()}
+        if self.world_size == 1:
+            return [mine]
+        import torch.distributed as dist
+        states = [None] * self.world_size
+        try:
+            dist.all_gather_object(states, mine)
+        except RuntimeError as e:
+            raise self._peer_lost(e, "gathering the RNG states for the checkpoint") from e
+        return states
+
+    def _state(self, rngs=None) -> dict:
         import cape_lite
         return {"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION,
                 "cape_lite_version": cape_lite.__version__,
                 "model_config": self.model_config.to_dict(), "train_config": self.train_config.to_dict(),
                 "dataset_sha256": dataset_hash(self.data), "train_idx_sha256": index_hash(self.train_idx),
-                "body": body_record(self.body),
-                "epoch": self.epoch, "batch": self._batch, "step": self.step,
-                "history": [dict(r) for r in self.history], "partial": self._partial,
-                **self._nets_state(), "rng": rng_state()}
+                "body": body_record(self.body), "world_size": self.world_size,
+                "epoch": self.epoch, "step": self.step, "steps_per_epoch": self.steps_per_epoch,
+                "history": [dict(r) for r in self.history], "epoch_acc": self._acc,
+                # the coarse meshes and sampling matrices: loading needs no decimation library
+                "sampling": sampling_state(self.model.sampling),
+                **self._nets_state(), "rng": {"ranks": rngs if rngs is not None else self._rng_states()}}
 
     def save_checkpoint(self) -> Path:
-        """Write ``out_dir/checkpoint.pt`` atomically (the previous one survives an interruption)."""
+        """Write ``out_dir/checkpoint.pt`` atomically (the previous one survives an interruption);
+        under several processes every rank must call it (the RNG states are gathered) and rank 0
+        writes."""
         state = self._state()
+        self._saved_step, self._last_save = self.step, time.monotonic()
+        if self.rank != 0:
+            return self.checkpoint_path
         return atomic_write(self.checkpoint_path, lambda f: torch.save(state, f))
 
     def _restore(self, ck: dict):
@@ -300,106 +546,138 @@ class Trainer:
             self._load_nets_state(ck)
         except (RuntimeError, KeyError, ValueError, TypeError) as e:
             raise CheckpointError(f"{self.checkpoint_path} does not fit this network: {e}") from e
-        self.epoch, self.step, self._batch = int(ck["epoch"]), int(ck["step"]), int(ck.get("batch", 0))
+        self.step = int(ck["step"])
         self.history = [dict(r) for r in ck["history"]]
-        self._partial = ck.get("partial")
-        set_rng_state(ck["rng"])
+        rng = ck["rng"]
+        if "ranks" in rng:
+            self.generator.set_state(rng["ranks"][self.rank]["generator"])
+            self._acc = ck.get("epoch_acc") or _new_acc()
+        else:  # format 1: ε came from the global torch RNG, saved under 'torch'; the epoch's sums in 'partial'
+            self.generator.set_state(rng["torch"])
+            self._acc = ck.get("partial") or _new_acc()
+        self._acc = {"n": int(self._acc["n"]), "seconds": float(self._acc["seconds"]),
+                     "terms": {k: float(v) for k, v in self._acc["terms"].items()}}
+        self._saved_step = self.step
+
+    def _fresh(self):
+        self._initial.seek(0)
+        self._load_nets_state(torch.load(self._initial, map_location=self.device, weights_only=True))
+        self.generator.manual_seed(int(self.train_config.seed))
+        self.step, self.history, self._acc, self._saved_step = 0, [], _new_acc(), None
+
+    def _row(self, epoch: int, complete: bool) -> dict:
+        acc = self._acc
+        row = {"epoch": epoch + 1, "step": self.step, "complete": int(complete)}
+        row.update({k: v / max(acc["n"], 1) for k, v in acc["terms"].items()})
+        if self.val_idx is not None and len(self.val_idx):
+            row["val_recon_mm"] = self.validate()
+            if self.discriminator is not None:
+                row["disc_acc"] = self.discriminator_accuracy()
+        row["lr"] = self.optimizer.param_groups[0]["lr"]
+        if self.disc_optimizer is not None:
+            row["disc_lr"] = self.disc_optimizer.param_groups[0]["lr"]
+        row["seconds"] = acc["seconds"]
+        return row
+
+    def _due(self) -> bool:
+        """Rank 0's answer to: is a mid-epoch checkpoint due after this step (every N steps or M
+        minutes)? The other ranks follow rank 0's vote (summed with the losses)."""
+        tc = self.train_config
+        if tc.checkpoint_every_steps and (self.step + 1) % tc.checkpoint_every_steps == 0:
+            return True
+        return bool(tc.checkpoint_every_minutes) and self.rank == 0 and \
+            time.monotonic() - self._last_save >= 60.0 * tc.checkpoint_every_minutes
 
     # ---- the loop ----
     def fit(self, resume: bool = False) -> list:
         """Train until ``epochs`` (or ``max_steps``); returns the history, a dict per epoch (the
         rows of log.csv). ``resume=True`` continues from ``out_dir/checkpoint.pt`` when it exists
-        (bit-identical to an uninterrupted run on CPU) and refuses one made for another model
-        config, train config (``epochs``/``max_steps``/``checkpoint_every`` excepted), dataset,
-        frames or body; without a checkpoint it starts afresh. ``resume=False`` starts afresh and
-        overwrites the checkpoint and log."""
+        (bit-identical to an uninterrupted run on CPU, from an epoch's end or from mid-epoch) and
+        refuses one made for another model config, train config (``epochs``, ``max_steps`` and
+        the checkpoint intervals excepted), dataset, frames, body or number of processes; without
+        a checkpoint it starts afresh. ``resume=False`` starts afresh and overwrites the
+        checkpoint and log."""
         from tqdm.auto import tqdm
         tc = self.train_config
+        self._saved_step = None
         if resume and self.checkpoint_path.exists():
             ck = read_checkpoint(self.checkpoint_path)
             check_resumable(ck, self.checkpoint_path, self.model_config, self.train_config, self.data,
-                            self.train_idx, self.body)
+                            self.train_idx, self.body, world_size=self.world_size)
             self._restore(ck)
         else:
-            # the training's random draws (z = μ + σ·ε) start from the seed, whatever ran since __init__
-            self._initial.seek(0)
-            self._load_nets_state(torch.load(self._initial, map_location=self.device, weights_only=True))
-            seed_all(tc.seed)
-            self.epoch, self.step, self.history, self._batch, self._partial = 0, 0, [], 0, None
-        self.out_dir.mkdir(parents=True, exist_ok=True)
-        writer = self._tensorboard()
-        n_batches = len(self._epoch_batches(0))
-        total = (tc.epochs - self.epoch) * n_batches - self._batch
-        if tc.max_steps is not None:
-            total = max(0, min(total, tc.max_steps - self.step))
-        bar = tqdm(total=total, desc="training", unit="step", disable=not self.progress)
-        l1_mm = 1000.0 * float(self.model.disp_scale)  # the losses are in units of the data's std
+            self._fresh()
+        self._last_save = time.monotonic()
+        if self.rank == 0:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+        writer = self._tensorboard() if self.rank == 0 else None
+        end, n = self.total_steps, self.steps_per_epoch
+        bar = tqdm(total=max(0, end - self.step), desc="training", unit="step", disable=not self.progress)
+        l1_mm = 1000.0 * self.model.scale_m  # the losses are in units of the data's std
         try:
-            while self.epoch < tc.epochs:
-                if tc.max_steps is not None and self.step >= tc.max_steps:
-                    break
-                if self._partial is not None and self.history and not self.history[-1].get("complete", 1):
-                    self.history.pop()  # the cut-short epoch's row is replaced once the epoch completes
-                epoch = self.epoch
-                batches = self._epoch_batches(epoch)
-                sums = dict(self._partial or {"n": 0, "seconds": 0.0, "terms": {}})
+            while self.step < end:
+                epoch, b = divmod(self.step, n)
+                if self.history and not self.history[-1].get("complete", 1):
+                    self.history.pop()  # the cut-short epoch's row is replaced once the epoch goes on
+                if b == 0:
+                    self._acc = _new_acc()
+                idx = self.batch_at(self.step)
                 t0 = time.perf_counter()
-                lr = self.optimizer.param_groups[0]["lr"]
-                stopped = False
-                while self._batch < len(batches):
-                    if tc.max_steps is not None and self.step >= tc.max_steps:
-                        stopped = True
-                        break
-                    idx = batches[self._batch]
-                    values = self.train_step(idx, epoch)
-                    self.step += 1
-                    self._batch += 1
-                    sums["terms"] = {k: sums["terms"].get(k, 0.0) + v * len(idx) for k, v in values.items()}
-                    sums["n"] += len(idx)
-                    if writer is not None:
-                        for k, v in values.items():
-                            writer.add_scalar(f"train_step/{k}", v, self.step)
-                    bar.update(1)
-                    bar.set_postfix(epoch=epoch + 1, total=f"{values['total']:.4g}", l1_mm=f"{values['recon'] * l1_mm:.2f}")
-                sums["seconds"] = sums["seconds"] + time.perf_counter() - t0
-                row = {"epoch": epoch + 1, "step": self.step, "complete": int(not stopped)}
-                row.update({k: v / max(sums["n"], 1) for k, v in sums["terms"].items()})
-                if self.val_idx is not None and len(self.val_idx):
-                    row["val_recon_mm"] = self.validate()
-                row["lr"] = lr
-                if self.disc_optimizer is not None:
-                    row["disc_lr"] = self.disc_optimizer.param_groups[0]["lr"]
-                row["seconds"] = sums["seconds"]
-                self.history.append(row)
-                if stopped:
-                    # cut short by max_steps: the checkpoint remembers where in the epoch it stopped
-                    self._partial = sums
-                    _write_csv(self.log_path, self.history)
-                    self.save_checkpoint()
-                    break
-                self.scheduler.step()
-                if self.disc_scheduler is not None:
-                    self.disc_scheduler.step()
-                self.epoch, self._batch, self._partial = epoch + 1, 0, None
-                _write_csv(self.log_path, self.history)
+                try:
+                    values, due = self._step(idx, epoch, None, vote=self._due())
+                except (TrainingDiverged, DistributedError):
+                    raise
+                except RuntimeError as e:  # DDP's gradient average inside backward()
+                    if self.world_size > 1:
+                        raise self._peer_lost(e, "a collective of the training step") from e
+                    raise
+                self.step += 1
+                acc = self._acc
+                acc["terms"] = {k: acc["terms"].get(k, 0.0) + v * len(idx) for k, v in values.items()}
+                acc["n"] += len(idx)
+                acc["seconds"] += time.perf_counter() - t0
                 if writer is not None:
-                    for k, v in row.items():
-                        if k not in ("epoch", "step", "complete"):
-                            writer.add_scalar(f"epoch/{k}", v, self.epoch)
-                last = self.epoch == tc.epochs or (tc.max_steps is not None and self.step >= tc.max_steps)
-                if last or self.epoch % tc.checkpoint_every == 0:
+                    for k, v in values.items():
+                        writer.add_scalar(f"train_step/{k}", v, self.step)
+                bar.update(1)
+                bar.set_postfix(epoch=epoch + 1, total=f"{values['total']:.4g}", l1_mm=f"{values['recon'] * l1_mm:.2f}")
+                if self.step % n == 0:
+                    self._end_epoch(epoch, writer, due)
+                elif self.step == end:
+                    # cut short by max_steps: the log gets the epoch so far, the checkpoint where it stopped
+                    self.history.append(self._row(epoch, complete=False))
+                    if self.rank == 0:
+                        _write_csv(self.log_path, self.history)
                     self.save_checkpoint()
-                for cb in self.callbacks:
-                    cb(self, row)
-            else:
-                # resumed at or past the end: nothing trained, but leave a checkpoint and log in place
-                if not self.checkpoint_path.exists():
+                elif due:
                     self.save_checkpoint()
+            if self._saved_step is None:
+                # resumed at or past the end: nothing trained, but leave a checkpoint in place
+                self.save_checkpoint()
         finally:
             bar.close()
             if writer is not None:
                 writer.close()
         return self.history
+
+    def _end_epoch(self, epoch: int, writer, due: bool):
+        tc = self.train_config
+        row = self._row(epoch, complete=True)
+        self.history.append(row)
+        self.scheduler.step()
+        if self.disc_scheduler is not None:
+            self.disc_scheduler.step()
+        self._acc = _new_acc()
+        if self.rank == 0:
+            _write_csv(self.log_path, self.history)
+        if writer is not None:
+            for k, v in row.items():
+                if k not in ("epoch", "step", "complete"):
+                    writer.add_scalar(f"epoch/{k}", v, self.epoch)
+        if due or self.step == self.total_steps or self.epoch % tc.checkpoint_every == 0:
+            self.save_checkpoint()
+        for cb in self.callbacks:
+            cb(self, row)
 
     def _tensorboard(self):
         try:
@@ -410,5 +688,3 @@ class Trainer:
             return SummaryWriter(str(self.out_dir / "tb"))
         except Exception:
             return None
-
-

@@ -247,6 +247,13 @@ def test_run_table2_tiny(sample, mask, tmp_path):
     assert [r["name"] for r in longer] == ["CoMA-4", "CoMA-4"]
     assert load_checkpoint(ckpts["CoMA-4"])[1]["step"] == 3
     assert load_checkpoint(ckpts["CAPE"])[1]["step"] == 2          # the others untouched
+    # an unusable checkpoint (here: truncated) is replaced by a fresh run, with a warning
+    raw = ckpts["CAPE"].read_bytes()
+    ckpts["CAPE"].write_bytes(raw[: len(raw) // 3])
+    with pytest.warns(UserWarning, match="not resumable.*not a readable cape_lite checkpoint"):
+        fresh = run_table2("ci", out, nz=8, data=data, progress=False, train_overrides=over, methods=["CAPE"])
+    assert load_checkpoint(ckpts["CAPE"])[1]["step"] == 2
+    assert [r["mean"] for r in fresh] == pytest.approx([r["mean"] for r in rows if r["name"] == "CAPE"], rel=1e-6)
 
 
 # --------------------------------------------------------------------------------------

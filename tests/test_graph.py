@@ -228,3 +228,14 @@ def test_sampling_round_trips_through_arrays_without_decimating(body2k, tmp_path
     del broken["U0_data"]
     with pytest.raises(ValueError, match="lack"):
         MeshSampling.from_arrays(broken)
+
+
+def test_chebconv_under_bf16_autocast(sampling):
+    # torch has no bf16 sparse CSR product: the sparse step runs in the matrix's dtype
+    conv = ChebConv(4, 5, 3, sampling.laplacians()[0]).float()
+    x = torch.randn(2, sampling.sizes[0], 4, requires_grad=True)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y = conv(x.bfloat16())
+    y.float().sum().backward()
+    ref = conv(x)
+    assert torch.isfinite(y.float()).all() and (y.float() - ref).abs().max() < 0.1 * ref.abs().max()

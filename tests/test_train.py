@@ -275,3 +275,113 @@ def test_train_config_roundtrip_and_profiles():
         config.train_config("ci", optimizer="rmsprop")
     with pytest.raises(ValueError, match="unknown train-config fields"):
         config.TrainConfig.from_dict({"epochs": 1, "learning_rate": 1})
+
+
+# ---- 6. one step counter, explicit seeds, format 1, the new switches ----------------------
+
+def test_old_train_config_dicts_load_with_defaults_for_new_fields():
+    tc = config.train_config("ci")
+    old = {k: v for k, v in tc.to_dict().items()
+           if k not in ("checkpoint_every_steps", "checkpoint_every_minutes", "amp", "compile")}
+    assert config.TrainConfig.from_dict(old) == tc
+    with pytest.raises(ValueError, match="checkpoint_every_steps must be None or a positive integer"):
+        config.train_config("ci", checkpoint_every_steps=0)
+    with pytest.raises(ValueError, match="checkpoint_every_minutes must be None or a positive number"):
+        config.train_config("ci", checkpoint_every_minutes=-1.0)
+
+
+def test_the_trainer_leaves_the_global_rng_alone(data, tmp_path):
+    torch.manual_seed(5)
+    before = torch.get_rng_state()
+    tr = Trainer(config.model_config("ci"), _tc(max_steps=2), data, FRAMES, tmp_path, progress=False)
+    tr.fit()
+    assert torch.equal(torch.get_rng_state(), before)
+    # the step counter alone says where the run is
+    assert (tr.step, tr.epoch, tr.steps_per_epoch, tr.total_steps) == (2, 1, 2, 2)
+    np.testing.assert_array_equal(tr.batch_at(3), tr._epoch_batches(1)[1])
+
+
+def test_a_format_1_checkpoint_resumes_bit_identically(data, tmp_path, reference):
+    """The layout before the step counter (epoch + batch + partial, the global torch RNG state)."""
+    ref, ref_history, _ = reference
+    part = Trainer(config.model_config("ci"), _tc(max_steps=3), data, FRAMES, tmp_path, val_idx=VAL, progress=False)
+    part.fit()
+    ck = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    v1 = {k: v for k, v in ck.items() if k not in ("world_size", "epoch_acc", "steps_per_epoch", "rng")}
+    v1.update(format_version=1, batch=1, partial=ck["epoch_acc"], rng={"torch": ck["rng"]["ranks"][0]["generator"]})
+    v1["train_config"] = {k: v for k, v in v1["train_config"].items()
+                          if k not in ("checkpoint_every_steps", "checkpoint_every_minutes", "amp", "compile")}
+    torch.save(v1, tmp_path / "checkpoint.pt")
+    rest = Trainer(config.model_config("ci"), _tc(), data, FRAMES, tmp_path, val_idx=VAL, progress=False)
+    history = rest.fit(resume=True)
+    _assert_same_weights(rest, ref)
+    assert _losses(history) == _losses(ref_history)
+
+
+def test_step_checkpoints_and_compile(data, tmp_path, reference):
+    ref, ref_history, _ = reference
+    # a checkpoint every step: the run is the same, and the last one is where it ended
+    tr = Trainer(config.model_config("ci"), _tc(checkpoint_every_steps=1, max_steps=3), data, FRAMES, tmp_path / "s",
+                 val_idx=VAL, progress=False)
+    tr.fit()
+    assert checkpoint.load_checkpoint(tmp_path / "s" / "checkpoint.pt")[1]["step"] == 3
+    # torch.compile (the cheap 'eager' backend: the tracing, not the code generation) trains alike
+    comp = Trainer(config.model_config("ci"), _tc(compile="eager", max_steps=2), data, FRAMES, tmp_path / "c",
+                   val_idx=VAL, progress=False)
+    h = comp.fit()
+    assert h[0]["total"] == pytest.approx(ref_history[0]["total"], rel=1e-5)
+
+
+def test_checkpoints_by_minutes(data, tmp_path, monkeypatch):
+    saved = []
+    real = Trainer.save_checkpoint
+
+    def counting(self):
+        saved.append(self.step)
+        return real(self)
+    monkeypatch.setattr(Trainer, "save_checkpoint", counting)
+    tc = _tc(epochs=2, checkpoint_every=100, checkpoint_every_minutes=1e-9)   # due after every step
+    Trainer(config.model_config("ci"), tc, data, FRAMES, tmp_path / "m", progress=False).fit()
+    assert saved == [1, 2, 3, 4]
+    saved.clear()
+    Trainer(config.model_config("ci"), _tc(epochs=2, checkpoint_every=100), data, FRAMES, tmp_path / "n",
+            progress=False).fit()
+    assert saved == [4]                                                       # only at the end
+
+
+def test_release_switches_train_and_report_the_discriminator(data, tmp_path):
+    """D sharing G's condition networks, label smoothing, gradient clipping: the run trains, D's
+    own loss leaves G's condition networks alone, and every epoch row reports D's accuracy."""
+    mc = config.model_config("ci", disc_shared_condition=True, disc_K=3, condition_output=True,
+                             encoder_activation="leaky_relu")
+    tc = _tc(epochs=2, grad_clip=5.0, loss_weights=config.LossWeights(label_smoothing=0.1))
+    tr = Trainer(mc, tc, data, FRAMES, tmp_path / "rel", val_idx=VAL, progress=False)
+    assert tr.discriminator.cond is None and not any(k.startswith("cond") for k in tr.discriminator.state_dict())
+    before = {k: v.clone() for k, v in tr.model.cond.state_dict().items()}
+    hist = tr.fit()
+    assert all(0.0 <= r["disc_acc"] <= 1.0 for r in hist) and len(hist) == 2
+    assert any(not torch.equal(before[k], v) for k, v in tr.model.cond.state_dict().items())  # G trains them
+    # the checkpoint carries the mesh sampling: it loads without running the decimation
+    ck = torch.load(tr.checkpoint_path, weights_only=True)
+    assert "sampling" in ck and ck["sampling"]["f1"].shape[1] == 3
+    with pytest.raises(ValueError, match="condition_nets"):
+        model.PatchDiscriminator(mc)
+
+
+def test_checkpoints_load_without_the_decimation(reference, data, tmp_path, monkeypatch):
+    """A checkpoint holds its coarse meshes: with the decimation unavailable and no sampling cache,
+    the shipped generator and a trained one load and reconstruct exactly as before."""
+    from cape_lite import graph
+    from cape_lite.sample import PRETRAINED_PATH
+    idx = np.arange(6)
+    batch = [torch.from_numpy(np.ascontiguousarray(a[idx], np.float32)) for a in (data.disp, data.rot, data.clo_label)]
+    normal = {p: checkpoint.load_checkpoint(p)[0](*batch)[0] for p in (PRETRAINED_PATH, reference[0].checkpoint_path)}
+
+    def unavailable(*a, **k):
+        raise ImportError("fast_simplification is not installed")
+    monkeypatch.setattr(graph, "_decimate_subset", unavailable)
+    monkeypatch.setenv("CAPE_LITE_CACHE", str(tmp_path))
+    for p, want in normal.items():
+        m, info = checkpoint.load_checkpoint(p)
+        torch.testing.assert_close(m(*batch)[0], want, rtol=0, atol=0)
+    assert checkpoint.load_checkpoint(PRETRAINED_PATH)[1]["latent_density"] is not None
