@@ -143,24 +143,36 @@ def evaluate_models(models: dict, data, splits: dict, mask=None, split_names=SPL
 
 class ClothingTypeJudge:
     """Which clothing type does a displacement field look like? A logistic regression on the
-    ``nz`` PCA codes of real training displacements (scikit-learn), fitted once per dataset.
-    ``judge(disp)`` (M, N, 3) → (M,) int indices into ``CLOTHING_TYPES``; ``judge.accuracy(data, idx)``
-    its accuracy on real frames (the reference for :func:`sample_type_accuracy`)."""
+    ``nz`` PCA codes of the field's *coverage* — 1 where |D| exceeds ``coverage_mm``, else 0 —
+    fitted on real training frames (scikit-learn). Coverage is what tells the four types apart
+    (sleeve and leg lengths); the displacements themselves would let each garment's looseness
+    and folds dominate the codes (on SynthCAPE v3 a judge on raw D told held-out garments apart
+    no better than chance on the shipped sample). ``judge(disp)`` (M, N, 3) → (M,) int indices
+    into ``CLOTHING_TYPES``; ``judge.accuracy(data, idx)`` its accuracy on real frames (the
+    reference for :func:`sample_type_accuracy`)."""
 
-    def __init__(self, data, train_idx, nz: int = 18, seed: int = 0):
+    def __init__(self, data, train_idx, nz: int = 18, seed: int = 0, coverage_mm: float = 3.0):
+        from sklearn.decomposition import PCA
         from sklearn.linear_model import LogisticRegression
-        from .baselines import PCABaseline
         from .datasets import frame_indices
         idx = frame_indices(data, train_idx)
         labels = np.asarray(data.outfit)[idx]
         if len(set(labels.tolist())) < 2:
             raise ValueError("the judge needs training frames of at least two clothing types")
-        self.pca = PCABaseline(nz, seed=seed).fit(data.disp[idx])
-        self.classifier = LogisticRegression(max_iter=5000).fit(self.pca.encode(data.disp[idx]), labels)
+        if not coverage_mm > 0:
+            raise ValueError(f"coverage_mm must be > 0, got {coverage_mm!r}")
+        self.coverage_m = coverage_mm / 1000.0
+        x = self._coverage(data.disp[idx])
+        self.pca = PCA(min(nz, len(idx) - 1, x.shape[1]), random_state=seed).fit(x)
+        self.classifier = LogisticRegression(max_iter=5000).fit(self.pca.transform(x), labels)
+
+    def _coverage(self, disp) -> np.ndarray:
+        d = np.asarray(disp, dtype=np.float64)
+        return (np.linalg.norm(d, axis=-1) > self.coverage_m).astype(np.float64)
 
     def __call__(self, disp) -> np.ndarray:
         d = disp.detach().cpu().numpy() if isinstance(disp, torch.Tensor) else np.asarray(disp)
-        return self.classifier.predict(self.pca.encode(d)).astype(np.int64)
+        return self.classifier.predict(self.pca.transform(self._coverage(d))).astype(np.int64)
 
     def accuracy(self, data, indices) -> float:
         from .datasets import frame_indices

@@ -65,7 +65,8 @@ def _losses(history):
 
 def test_overfits_a_few_meshes(data, tmp_path):
     idx = np.array([0, 21])
-    mc = config.model_config("ci", discriminator=False, variational=False)
+    # twice the ci widths: the ci network cannot hold two v3 garments' folds (the loss falls only 4.6×)
+    mc = config.model_config("ci", discriminator=False, variational=False, filters=(8, 8, 16, 16))
     tc = config.train_config("ci", epochs=800, batch_size=2, lr=1e-2, lr_decay=0.997, checkpoint_every=1000)
     tr = Trainer(mc, tc, data, idx, tmp_path, progress=False)
     h = tr.fit()
@@ -75,7 +76,7 @@ def test_overfits_a_few_meshes(data, tmp_path):
     # and far better than predicting no displacement at all (the loss is in units of the data's std)
     mask = model.clothed_region_mask(load_body_cached("openbody-2k"))
     zero_l1 = float(np.abs(data.disp[idx][:, mask]).mean())
-    recon_m = last["recon"] * float(tr.model.disp_scale)
+    recon_m = last["recon"] * tr.model.scale_m
     assert recon_m < 0.3 * zero_l1, (recon_m, zero_l1)
 
 
