@@ -23,6 +23,10 @@ sysdeps:
 		if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
 			apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends libosmesa6 >/dev/null; \
 		else echo "warning: libOSMesa not found; install libosmesa6 (Debian/Ubuntu) for off-screen rendering" >&2; fi; fi
+	@if ! command -v chromium >/dev/null 2>&1; then \
+		if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+			apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium fonts-dejavu-core >/dev/null; \
+		else echo "warning: chromium not found; the browser tests need it (apt-get install chromium fonts-dejavu-core)" >&2; fi; fi
 
 setup: sysdeps $(BIN)/python
 	$(BIN)/pip install --quiet "$(TORCH_SPEC)"

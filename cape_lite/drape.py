@@ -16,8 +16,13 @@ Taught in ``notebooks/02_clothing_as_displacements.ipynb``. The recipe (``../sha
 3. re-sample the relaxed surface on the ray along each body vertex's skinned normal (plain index
    correspondence would add centimetres of tangential sliding, and could not show a hem rising:
    a body vertex whose ray no longer meets the garment is bare skin);
-4. unpose with the exact inverse of each vertex's blended transform, clip |D| and flag spikes
-   (near-singular blends at shoulders and hip creases).
+4. a fold layer: the relaxed garment's principal compressive strain (from its edges against
+   their rest lengths, smoothed over the surface) raises folds across the compression direction,
+   of the garment's wavelength and phase, with the amplitude a buckled strip of that wavelength
+   needs to absorb the compression — a = softness · (λ/π) · √ε — capped at ``fold_max``;
+5. unpose with the inverse of each vertex's blended transform, its singular values floored at
+   ``min_singular`` (near-singular blends at shoulders and hip creases gave spikes of 6–7 cm),
+   and count what still exceeds ``spike`` (clipped at ``clip`` as a last guard).
 """
 from __future__ import annotations
 
@@ -37,17 +42,27 @@ __all__ = ["DrapeParams", "Draper", "DrapeResult"]
 class DrapeParams:
     iterations: int = 12            # PBD iterations per frame (warm starts carry the rest)
     relax: float = 1.5              # over-relaxation of the Jacobi-averaged corrections
-    gravity_step: float = 0.00005   # downward displacement per iteration (m): quasi-static sag
+    gravity_step: float = 0.00012   # downward displacement per iteration (m): quasi-static sag
     collision_margin: float = 0.003 # garment stays this far outside the body (m)
     tether: float = 0.03            # max distance from the skinned rest position (m)
     tether_stiffness: float = 0.005 # soft pull back to the skinned rest position per iteration:
                                     # gravity sags the cloth by about gravity_step / tether_stiffness
-    sleeve_tether_stiffness: float = 0.5  # sleeves wrap the limbs and follow them more closely
+    sleeve_tether_stiffness: float = 0.006 # sleeves and trouser legs sag too (about 2 cm, in the posed
+                                          # frame: which side of the limb hangs depends on the pose)
     long_range: bool = True         # long-range attachments: no garment vertex gets farther from its
                                     # anchors (armholes for the top, waistband for the bottom) than
                                     # at rest, so raised arms lift the whole shirt at once
+    folds: bool = True              # the fold layer (see Draper.fold_heights)
+    fold_gain: float = 4.0          # fold amplitude = gain · softness · (λ/π) · √(compression)
+    fold_max: float = 0.015         # largest fold amplitude (m)
+    fold_smoothing: int = 2         # neighbour-averaging passes over the strain tensor field
+    fold_threshold: float = 0.006   # compressive strain below this makes no fold (taut cloth)
+    min_singular: float = 0.6       # unposing: singular values of a vertex's blended transform are
+                                    # floored here (a near-singular blend at shoulders and hip creases
+                                    # would otherwise amplify a 2 cm offset into a 6 cm spike)
     clip: float = 0.08              # |D| above this is clipped (m)
-    spike: float = 0.05             # |D| above this (before clipping) is flagged as a spike (m)
+    spike: float = 0.02             # a garment-interior vertex whose D is farther than this from the
+                                    # mean D of its ring neighbours is counted as a spike (m)
     sample_rings: int = 2           # neighbourhood searched when re-sampling the surface on rays
     sample_radius: float = 1.0      # ray-to-garment-vertex distance (× local edge length) that still counts
 
@@ -55,8 +70,8 @@ class DrapeParams:
 @dataclass
 class DrapeResult:
     """Per frame (S sequences × T frames): disp (S, T, N, 3) canonical displacements, covered
-    (S, T, N) bool (the ray of the body vertex met the garment), spikes (S, T) number of
-    vertices clipped, posed (S, T, N, 3) the clothed posed meshes (if kept), canonical_garment
+    (S, T, N) bool (the ray of the body vertex met the garment), spikes (S, T) garment-interior
+    vertices more than ``spike`` from their neighbours' mean D, clipped (S, T) vertices clipped, posed (S, T, N, 3) the clothed posed meshes (if kept), canonical_garment
     (S, T, N, 3) the relaxed garment's own vertices brought back to the canonical pose (if kept:
     this is where a hem that slid up shows)."""
 
@@ -64,6 +79,7 @@ class DrapeResult:
     covered: torch.Tensor
     spikes: torch.Tensor
     posed: torch.Tensor | None = None
+    clipped: torch.Tensor | None = None  # (S, T) vertices whose |D| reached ``clip`` (the last guard)
     canonical_garment: torch.Tensor | None = None  # (S, T, N, 3) relaxed garment vertices, unposed
 
 
@@ -218,12 +234,20 @@ class Draper:
                              & ~torch.as_tensor(np.stack([_top_panel(self.body, x) for x in garments]), device=dev)
                              ).transpose(0, 1)[..., None, None]  # (N, S, 1, 1)
             cov_v = covered0.transpose(0, 1)[..., None]
+            if p.folds:
+                fold = self.fold_setup(garments, r0, L_edge, free, body.rest_joints(betas))
             inv_deg = self.inv_deg.reshape(-1, 1, 1)
             down = torch.zeros(1, 1, 3, dtype=dt, device=dev)
             down[..., 1] = -p.gravity_step
             disp = torch.empty(S, T, N, 3, dtype=dt, device=dev)
             covered = torch.empty(S, T, N, dtype=torch.bool, device=dev)
             spikes = torch.empty(S, T, dtype=torch.int64, device=dev)
+            clipped = torch.empty(S, T, dtype=torch.int64, device=dev)
+            # garment interior: the vertex and all its ring neighbours covered at rest
+            bare = (~covered0).transpose(0, 1).to(dt)  # (N, S)
+            nb_bare = torch.zeros_like(bare).index_add_(0, ei, bare[ej]).index_add_(0, ej, bare[ei])
+            interior = ((nb_bare == 0) & (bare == 0)).transpose(0, 1)  # (S, N)
+            deg_e = torch.bincount(e.reshape(-1), minlength=N).to(dt).clamp_min(1).reshape(1, N, 1)
             posed_all = torch.empty(S, T, N, 3, dtype=dt, device=dev) if keep_posed else None
             canon_all = torch.empty(S, T, N, 3, dtype=dt, device=dev) if keep_canonical else None
             canon_prev = None
@@ -263,20 +287,115 @@ class Draper:
                     depth = ((x - vbs) * nbs).sum(-1, keepdim=True)  # collision with the body
                     x = x + (p.collision_margin - depth).clamp_min(0) * nbs
                     x = torch.where(free_v, x, fixed)
+                canon_prev = torch.linalg.solve(A[..., :3], (x.transpose(0, 1) - A[..., 3])[..., None])[..., 0]
+                if p.folds:  # the fold layer rides on the relaxed drape; the warm start does not see it
+                    x = x + self.fold_heights(x, fold) * nbs
+                    depth = ((x - vbs) * nbs).sum(-1, keepdim=True)
+                    x = x + (p.collision_margin - depth).clamp_min(0) * nbs
                 x = x.transpose(0, 1)
-                canon_prev = torch.linalg.solve(A[..., :3], (x - A[..., 3])[..., None])[..., 0]
                 s, hit = self._sample_on_rays(x, vb, nb, covered0)
-                clothed = vb + s[..., None] * nb
-                d = torch.linalg.solve(A[..., :3], (clothed - A[..., 3])[..., None])[..., 0] - canon
+                d = self._unpose_offsets(A[..., :3], s[..., None] * nb)
+                clothed = vb + (A[..., :3] @ d[..., None])[..., 0]  # what the body model gives back from D
                 mag = d.norm(dim=-1, keepdim=True)
-                spikes[:, t] = (mag[..., 0] > p.spike).sum(1)
+                nbr = torch.zeros_like(d).index_add_(1, ei, d[:, ej]).index_add_(1, ej, d[:, ei]) / deg_e
+                spikes[:, t] = (((d - nbr).norm(dim=-1) > p.spike) & interior).sum(1)
+                clipped[:, t] = (mag[..., 0] > p.clip).sum(1)
                 disp[:, t] = d * (p.clip / mag.clamp_min(p.clip))
+                if p.clip < float(mag.max()):
+                    clothed = vb + (A[..., :3] @ disp[:, t][..., None])[..., 0]
                 covered[:, t] = hit
                 if keep_posed:
                     posed_all[:, t] = clothed
                 if keep_canonical:
                     canon_all[:, t] = canon_prev
-        return DrapeResult(disp, covered, spikes, posed_all, canon_all)
+        return DrapeResult(disp, covered, spikes, posed=posed_all, canonical_garment=canon_all, clipped=clipped)
+
+    def _unpose_offsets(self, A3, off):
+        """Canonical displacements d with A3 · d = off (S, N, 3) for blended transforms A3
+        (S, N, 3, 3), their singular values floored at ``min_singular``: exact where the blend is
+        a rotation, bounded (at most 1/min_singular times the offset) where it is near-singular."""
+        U, sv, Vh = torch.linalg.svd(A3)
+        y = (U.transpose(-1, -2) @ off[..., None])[..., 0] / sv.clamp_min(self.params.min_singular)
+        return (Vh.transpose(-1, -2) @ y[..., None])[..., 0]
+
+    # ---- the fold layer -----------------------------------------------------------------
+    def fold_setup(self, garments: list[Garment], r0, L_edge, free, joints):
+        """Per-sequence constants of the fold layer: rest-edge directions, the reference
+        direction that orients each vertex's compression axis (along the limb on arms and legs,
+        up on the torso), the garments' wavelength, phase, sharpness, softness and phase field."""
+        body, dev, dt = self.body, self.body.device, self.body.dtype
+        S, N = len(garments), body.num_vertices
+        e = self.edges
+        d = (r0[e[:, 1]] - r0[e[:, 0]]) / L_edge  # (E, S, 3)
+        dd = (d[..., :, None] * d[..., None, :]).reshape(len(e), S * 9)
+        deg = torch.bincount(e.reshape(-1), minlength=N).to(dt).clamp_min(1).reshape(N, 1)
+        parts = body.part_labels
+        ref = torch.zeros(N, 3, dtype=dt, device=dev)
+        ref[:, 1] = 1.0
+        x0 = body.v_template[:, 0]
+        arm = torch.as_tensor(np.isin(parts, [4, 5, 6]), device=dev)
+        leg = torch.as_tensor(np.isin(parts, [7, 8, 9]), device=dev)
+        ref[arm] = torch.stack([torch.sign(x0[arm]), torch.zeros_like(x0[arm]), torch.zeros_like(x0[arm])], 1).to(dt)
+        ref[leg, 1] = -1.0
+        fac = lambda n: torch.as_tensor([getattr(g.factors, n) for g in garments], dtype=dt, device=dev).reshape(1, S, 1)
+        warp = torch.as_tensor(np.stack([g.fold_warp if g.fold_warp is not None else np.zeros(N) for g in garments], 1),
+                               dtype=dt, device=dev)[..., None]  # (N, S, 1)
+        # the phase is measured from the vertex's own joint (its largest skinning weight), so that a
+        # small turn of the compression axis moves the fold lines by little
+        own = body.weights.argmax(1)
+        local = r0 - joints.transpose(0, 1)[own]  # (N, S, 3)
+        return dict(dd=dd, deg=deg, ref=ref[:, None], lam=fac("fold_wavelength"), phase=fac("fold_phase"),
+                    sharp=fac("fold_sharpness"), soft=fac("softness"), warp=warp, r0=local, L=L_edge,
+                    free=(free.transpose(0, 1) | torch.zeros(N, S, 1, dtype=torch.bool, device=dev)),
+                    cov=torch.as_tensor(np.stack([g.covered for g in garments], 1), device=dev)[..., None])
+
+    def principal_compression(self, x, fold):
+        """The relaxed garment's principal compressive strain (N, S) and its direction (N, S, 3,
+        in the canonical rest frame), from vertex-first positions x (N, S, 3): each edge's
+        compression max(0, 1 − length / rest length) spread as ε · d dᵀ over its two vertices
+        (d the rest edge direction), normalised by the vertex's edge count / 2, smoothed."""
+        e = self.edges
+        N, S, _ = x.shape
+        x2 = x.reshape(N, S * 3)
+        dx = (x2.index_select(0, e[:, 1]) - x2.index_select(0, e[:, 0])).view(-1, S, 3)
+        c = (1 - torch.linalg.vector_norm(dx, dim=-1, keepdim=True) / fold["L"]).clamp_min(0)  # (E, S, 1)
+        Te = (fold["dd"].view(-1, S, 9) * c).reshape(-1, S * 9)
+        Tv = torch.zeros(N, S * 9, dtype=x.dtype, device=x.device)
+        Tv.index_add_(0, e[:, 0], Te)
+        Tv.index_add_(0, e[:, 1], Te)
+        Tv = Tv * (2 / fold["deg"])
+        for _ in range(self.params.fold_smoothing):
+            nbr = torch.zeros_like(Tv)
+            nbr.index_add_(0, e[:, 0], Tv.index_select(0, e[:, 1]))
+            nbr.index_add_(0, e[:, 1], Tv.index_select(0, e[:, 0]))
+            Tv = 0.5 * Tv + 0.5 * nbr / fold["deg"]
+        w, V = torch.linalg.eigh(Tv.view(N, S, 3, 3))
+        u = V[..., 2]
+        u = u * torch.where((u * fold["ref"]).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(u.dtype)
+        return w[..., 2], u
+
+    def fold_amplitude(self, eps, fold):
+        """(N, S, 1) fold amplitude for principal compressive strains eps (N, S):
+        gain · softness · (λ/π) · √(ε − threshold), capped at ``fold_max`` (a sinusoid of
+        amplitude a and wavelength λ is longer than its chord by (π a / λ)²: the excess length a
+        compression ε must hide)."""
+        p = self.params
+        return (p.fold_gain * fold["soft"] * fold["lam"] / np.pi * (eps[..., None] - p.fold_threshold).clamp_min(0).sqrt()
+                ).clamp_max(p.fold_max)
+
+    def fold_heights(self, x, fold):
+        """The fold layer's height along the body normal (N, S, 1) for vertex-first relaxed
+        garment positions x (N, S, 3): folds run across the principal compression direction u,
+        h = a · (2 q − 1) with q = ((1 + sin θ) / 2)^(1 + 2·sharpness) (sharp ridges for sharp
+        fabrics), θ = 2π (r₀·u / λ + phase) + the garment's phase field, and the amplitude
+        a = gain · softness · (λ/π) · √(ε − threshold) that a strip buckled at wavelength λ needs
+        to absorb a compression ε, capped at ``fold_max``; zero off the garment."""
+        eps, u = self.principal_compression(x, fold)
+        lam = fold["lam"]
+        a = self.fold_amplitude(eps, fold)
+        theta = 2 * np.pi * ((fold["r0"] * u).sum(-1, keepdim=True) / lam + fold["phase"]) + fold["warp"]
+        q = ((1 + torch.sin(theta)) / 2) ** (1 + 2 * fold["sharp"])
+        return a * (2 * q - 1) * (fold["cov"] & fold["free"])
 
     def _sample_on_rays(self, x, vb, nb, garment_mask):
         """Distance along each body vertex's normal ray to the relaxed garment surface, from the
@@ -314,7 +433,8 @@ def quality_report(spec, n_frames: int = 18, progress: bool = False) -> dict:
     arm raises from arms down to arms up): the mean front-hem rise in the canonical pose with
     arms raised against lowered (a shirt must rise ≥ 1.5 cm), the fraction of garment vertices
     more than 2 mm inside the posed body (< 1 %), the fraction of flipped garment triangles
-    (< 3 %), and the clipped spikes. ``spec`` needs ``sim_body`` and ``seed``."""
+    (< 3 %), the spikes and the clipped vertices. ``spec`` needs ``sim_body`` and ``seed``. The
+    measures of detail of a generated set are :func:`cape_lite.synthcape.detail_measures`."""
     import trimesh
     from .body import load_body
     from .clothing import CLOTHING_TYPES
@@ -358,5 +478,6 @@ def quality_report(spec, n_frames: int = 18, progress: bool = False) -> dict:
         "front_hem_rise_cm_mean": round(100 * float(np.mean(rises)), 2) if rises else None,
         "inside_body_fraction": round(inside / max(n_cov, 1), 5),
         "flipped_triangle_fraction": round(flipped / max(n_faces, 1), 5),
-        "probe_clipped_spikes": int(r.spikes.sum()),
+        "probe_spikes": int(r.spikes.sum()),
+        "probe_clipped": int(r.clipped.sum()),
     }

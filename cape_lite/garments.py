@@ -1,6 +1,10 @@
 """CAPE's four outfits as garments that share the body's topology: coverage masks cut from the
-body's part labels with smooth, pose-independent boundaries, random garment factors, and the
-garment's rest shape in the canonical pose (body + looseness along the normal).
+body's part labels with smooth, pose-independent boundaries, random garment factors (shape,
+fabric and fold factors), and the garment's rest shape in the canonical pose (body + looseness
+along the normal, tapered over the last centimetres before hems and cuffs so that the step from
+cloth to skin does not zig-zag along the mesh, raised where the body is concave so that the cloth
+spans the navel, the small of the back and the crotch instead of following them, plus a small
+smooth per-garment noise). The fold factors drive :mod:`cape_lite.drape`'s fold layer.
 
 Taught in ``notebooks/02_clothing_as_displacements.ipynb``.
 
@@ -42,6 +46,17 @@ FACTOR_RANGES = {
     "stretch_stiffness": (0.8, 1.0),
     "compression_stiffness": (0.6, 0.9),
     "bending_stiffness": (0.01, 0.08),
+    # the fold layer (cape_lite.drape): how readily the fabric folds, the folds' wavelength (m;
+    # ≥ 5.5 cm: the 2k model body, ~3.5 cm edges, keeps about half of a 5 cm fold and three
+    # quarters of a 7 cm one, notebook 02), their
+    # phase, their sharpness (0: sinusoidal, 1: sharp ridges), how much the fold lines wander
+    # (in wavelengths) and the amplitude of a smooth per-garment rest-shape noise (m)
+    "softness": (0.4, 1.6),
+    "fold_wavelength": (0.055, 0.09),
+    "fold_phase": (0.0, 1.0),
+    "fold_sharpness": (0.0, 1.0),
+    "fold_wander": (0.1, 0.6),
+    "rest_noise": (0.0, 0.003),
 }
 
 
@@ -60,6 +75,12 @@ class GarmentFactors:
     stretch_stiffness: float
     compression_stiffness: float
     bending_stiffness: float
+    softness: float = 1.0
+    fold_wavelength: float = 0.08
+    fold_phase: float = 0.0
+    fold_sharpness: float = 0.5
+    fold_wander: float = 0.3
+    rest_noise: float = 0.0
 
     def as_dict(self) -> dict:
         return {k: v for k, v in self.__dict__.items() if k != "outfit"}
@@ -88,7 +109,9 @@ def sample_factors(outfit: str, rng: np.random.Generator) -> GarmentFactors:
         sleeve_length=u(f"sleeve_length_{sleeve}"), leg_length=u(f"leg_length_{legs}"),
         hem_drop=u("hem_drop"), waist_height=u("waist_height"), flare=u("flare"),
         stretch_stiffness=u("stretch_stiffness"), compression_stiffness=u("compression_stiffness"),
-        bending_stiffness=u("bending_stiffness"))
+        bending_stiffness=u("bending_stiffness"), softness=u("softness"), fold_wavelength=u("fold_wavelength"),
+        fold_phase=u("fold_phase"), fold_sharpness=u("fold_sharpness"), fold_wander=u("fold_wander"),
+        rest_noise=u("rest_noise"))
 
 
 @dataclass
@@ -109,6 +132,8 @@ class Garment:
     waistband: np.ndarray
     rest: np.ndarray
     hem: np.ndarray = field(default=None)  # (N,) bool: top-hem ring vertices (for the hem-rise measure)
+    fold_warp: np.ndarray = field(default=None)  # (N,) phase field (radians) added to the folds' phase: the fold
+                                                 # lines wander smoothly, differently for every garment
 
 
 def _ramp(x, width):
@@ -123,7 +148,8 @@ def _segment_coordinate(x, a, b):
     return ((x - a) @ ab) / (ab @ ab)
 
 
-def make_garment(body: BodyModel, betas, factors: GarmentFactors, ramp_width: float = 0.01) -> Garment:
+def make_garment(body: BodyModel, betas, factors: GarmentFactors, ramp_width: float = 0.01,
+                 taper_width: float = 0.04, span_iterations: int = 40) -> Garment:
     """The garment for one body shape: masks from the part labels and the shape's joints in the
     canonical pose (so they never depend on the pose), and its rest shape.
 
@@ -165,15 +191,19 @@ def make_garment(body: BodyModel, betas, factors: GarmentFactors, ramp_width: fl
     y_hem = y_waist - f.hem_drop
     y = V[:, 1]
 
-    top = np.zeros(N)
-    top[torso | pelvis] = _ramp(y[torso | pelvis] - y_hem, ramp_width)
-    top[arm] = _ramp((f.sleeve_length - a[arm]) * arm_len, ramp_width)
-    bottom = np.zeros(N)
-    bottom[torso | pelvis] = _ramp(y_waist - y[torso | pelvis], ramp_width)
-    bottom[leg] = _ramp((f.leg_length - l[leg]) * leg_len, ramp_width)
-    # the top's hem may hang over the upper thighs
-    thigh_top = leg & (y > y_hem)
-    top[thigh_top] = np.maximum(top[thigh_top], _ramp(y[thigh_top] - y_hem, ramp_width) * (l[thigh_top] < 0.15))
+    # signed distance (m, along the body) into each garment from its boundary: positive inside
+    sd_top = np.full(N, -1.0)
+    sd_top[torso | pelvis] = y[torso | pelvis] - y_hem
+    sd_top[arm] = (f.sleeve_length - a[arm]) * arm_len
+    thigh_top = leg & (y > y_hem) & (l < 0.15)  # the top's hem may hang over the upper thighs
+    sd_top[thigh_top] = y[thigh_top] - y_hem
+    sd_bottom = np.full(N, -1.0)
+    sd_bottom[torso | pelvis] = y_waist - y[torso | pelvis]
+    sd_bottom[leg] = (f.leg_length - l[leg]) * leg_len
+    top, bottom = _ramp(sd_top, ramp_width), _ramp(sd_bottom, ramp_width)
+    # anti-aliasing: the offset tapers over the last few cm before a hem or cuff, so that the
+    # step from cloth to skin does not zig-zag along the mesh's edges
+    taper = lambda sd: 0.3 + 0.7 * _ramp(sd - taper_width / 2, taper_width / 2)
 
     # looseness: flare towards hem and cuffs, tight at the waistband and at the collar
     top_off = f.top_looseness * np.ones(N)
@@ -185,11 +215,48 @@ def make_garment(body: BodyModel, betas, factors: GarmentFactors, ramp_width: fl
     bottom_off = f.bottom_looseness * np.ones(N)
     bottom_off *= 1 + f.flare * np.where(leg, np.clip(l, 0, 1) / max(f.leg_length, 1e-3), 0)
     bottom_off *= _ramp(y_waist - 0.03 - y, 0.02) * 0.85 + 0.15  # waistband sits close to the body
+    top_off *= taper(sd_top)
+    bottom_off *= taper(sd_bottom)
+    covered = (top >= 0.5) | (bottom >= 0.5)
+    rng = np.random.default_rng(int(f.fold_phase * 2 ** 31) + 7)
+    top_off += f.rest_noise * _smooth_noise(V, rng, 0.25) * taper(sd_top)  # small per-garment rest-shape noise
     offset = np.where(top >= 0.5, np.maximum(top_off * top, bottom_off * bottom + 0.003 * (bottom >= 0.5)),
                       bottom_off * bottom)
-    offset = np.where((top >= 0.5) | (bottom >= 0.5), np.maximum(offset, 0.002), 0.0)
-    covered = (top >= 0.5) | (bottom >= 0.5)
+    offset = np.where(covered, np.maximum(offset, 0.002), 0.0)
+    # cloth spans concavities (navel, between the breasts, the small of the back, the crotch)
+    # instead of following them: the offset grows where the garment's neighbours stand proud
+    offset = _span(V, n, offset, covered, body.faces.cpu().numpy(), span_iterations)
     waistband = (bottom >= 0.5) & (np.abs(y - y_waist) < 0.025) & (torso | pelvis)
     hem = (top >= 0.5) & (np.abs(y - y_hem) < 0.02) & (torso | pelvis)
     rest = V + offset[:, None] * n
-    return Garment(f, top, bottom, covered, offset, waistband, rest, hem)
+    warp = 2 * np.pi * f.fold_wander * _smooth_noise(V, rng, 0.4)
+    return Garment(f, top, bottom, covered, offset, waistband, rest, hem, warp)
+
+
+def _smooth_noise(V: np.ndarray, rng: np.random.Generator, scale: float, terms: int = 6) -> np.ndarray:
+    """A smooth random field on the points V (N, 3) in about [−1, 1]: a sum of ``terms`` plane
+    waves with random directions, wavelengths around ``scale`` (m) and phases."""
+    d = rng.normal(size=(terms, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    k = 2 * np.pi / (scale * rng.uniform(0.7, 1.4, terms))
+    ph = rng.uniform(0, 2 * np.pi, terms)
+    return np.sin(V @ (d * k[:, None]).T + ph).sum(1) * np.sqrt(2 / terms)
+
+
+def _span(V, n, offset, covered, faces, iterations: int) -> np.ndarray:
+    """Offsets (N,) raised so that the garment bridges the body's concavities: each iteration
+    moves every covered vertex's garment point to at least the height (along its own normal)
+    of the mean of its neighbours' garment points, never lower than the given offset."""
+    if iterations <= 0:
+        return offset
+    import scipy.sparse as sp
+    N = len(V)
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    W = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(N, N)).tocsr()
+    W = ((W + W.T) > 0).astype(np.float64)
+    W = sp.diags(1 / np.maximum(np.asarray(W.sum(1)).ravel(), 1)) @ W
+    o = offset.copy()
+    for _ in range(iterations):
+        avg = W @ (V + o[:, None] * n)
+        o = np.where(covered, np.maximum(offset, ((avg - V) * n).sum(1)), 0.0)
+    return np.minimum(o, offset + 0.03)

@@ -13,7 +13,8 @@ import numpy as np
 if not os.environ.get("DISPLAY") and "VTK_DEFAULT_OPENGL_WINDOW" not in os.environ:
     os.environ["VTK_DEFAULT_OPENGL_WINDOW"] = "vtkOSOpenGLRenderWindow"
 
-__all__ = ["to_polydata", "render_meshes", "side_by_side", "Picture", "SKIN", "part_colors", "VIEWS"]
+__all__ = ["to_polydata", "render_meshes", "side_by_side", "Picture", "SKIN", "part_colors", "VIEWS", "NEUTRAL",
+           "NEUTRAL_MATERIAL", "render_grid", "render_frames", "render_neutral"]
 
 SKIN = "#d9b8a0"
 # head, neck, torso, pelvis, upper arm, forearm, hand, thigh, shin, foot
@@ -196,6 +197,148 @@ def render_meshes(meshes, faces, titles=None, scalars=None, cmap="coolwarm", cli
     img = pl.screenshot(return_img=True)
     pl.close()
     pic = Picture(Image.fromarray(img))
+    if path is not None:
+        pic.save(path)
+    return pic
+
+
+# --------------------------------------------------------------------------------------
+# chapter 06: grids of samples, animation frames, a neutral shaded material
+# --------------------------------------------------------------------------------------
+
+NEUTRAL = "#c9c4bd"
+# a matte clay with a little specular: folds read from the shading, not from colours
+NEUTRAL_MATERIAL = dict(color=NEUTRAL, smooth_shading=True, ambient=0.18, diffuse=0.85, specular=0.25, specular_power=18)
+
+
+def _frame_camera(pl, pts, W, H, view="front", pad=1.06):
+    t = np.tan(np.radians(15))
+    d = np.asarray(VIEWS[view], dtype=float)
+    d /= np.linalg.norm(d)
+    right = np.cross(d, (0.0, 1.0, 0.0))
+    right /= np.linalg.norm(right)
+    up = np.cross(right, d)
+    c = (pts.max(0) + pts.min(0)) / 2
+    rel = pts - c
+    half_w, half_h, depth = np.abs(rel @ right).max(), np.abs(rel @ up).max(), np.abs(rel @ d).max()
+    dist = max(pad * half_h / t, pad * half_w / (t * W / H)) + 0.5 * depth
+    pl.camera_position = [tuple(c + dist * d), tuple(c), tuple(up)]
+    pl.camera.view_angle = 30
+
+
+def render_grid(rows, faces, rgb=None, row_labels=None, gap: float = 0.15, row_gap: float = 0.25,
+                window_size=(1200, 900), view="front", path=None) -> Picture:
+    """A grid of meshes in ONE scene (one scale): ``rows`` a list of rows, each a list of (N, 3)
+    vertex arrays sharing ``faces``; each mesh stands with its lowest point on its row's floor
+    (a grey line), columns spaced by the widest mesh + ``gap`` (m). ``rgb``: per-vertex uint8
+    colours, nested like ``rows``; ``row_labels``: one text per row at its left."""
+    import pyvista as pv
+    from PIL import Image
+    f = _np(faces).astype(np.int64)
+    R = len(rows)
+    verts = [[_np(v).astype(np.float64) for v in row] for row in rows]
+    width = max(np.ptp(v[:, 0]) for row in verts for v in row) + gap
+    height = max(np.ptp(v[:, 1]) for row in verts for v in row) + row_gap
+    label_room = 1.4 * width if row_labels else 0.0
+    all_v, all_f, all_c, off = [], [], [], 0
+    for r, row in enumerate(verts):
+        for c, v in enumerate(row):
+            x = v - [(v[:, 0].max() + v[:, 0].min()) / 2, v[:, 1].min(), (v[:, 2].max() + v[:, 2].min()) / 2]
+            x = x + [label_room + c * width, (R - 1 - r) * height, 0.0]
+            all_v.append(x)
+            all_f.append(f + off)
+            off += len(x)
+            col = rgb[r][c] if rgb is not None else None
+            all_c.append(np.broadcast_to(np.array([int(NEUTRAL[i:i + 2], 16) for i in (1, 3, 5)], np.uint8), x.shape)
+                         if col is None else _np(col).astype(np.uint8))
+    V, F, C = np.concatenate(all_v), np.concatenate(all_f), np.concatenate(all_c)
+    W, H = int(window_size[0]), int(window_size[1])
+    pl = pv.Plotter(off_screen=True, window_size=(W, H), border=False)
+    pl.set_background("white")
+    mesh = to_polydata(V, F)
+    mesh["rgb"] = C
+    pl.add_mesh(mesh, scalars="rgb", rgb=True, smooth_shading=True, specular=0.2, ambient=0.15)
+    n_cols = max(len(r) for r in verts)
+    for r in range(R):  # the floors
+        y = (R - 1 - r) * height - 0.005
+        pl.add_mesh(pv.Line((label_room - width / 2, y, 0), (label_room + (n_cols - 0.5) * width, y, 0)), color="#9a9a9a",
+                    line_width=2)
+    # frame the meshes and the labels' room on the left
+    _frame_camera(pl, np.vstack([V, [[0.0, V[:, 1].min(), 0.0]]]) if row_labels else V, W, H, view, pad=1.03)
+    if row_labels:  # at the height of each row's middle, projected to pixels through the camera
+        import vtk
+        coord = vtk.vtkCoordinate()
+        coord.SetCoordinateSystemToWorld()
+        for r, text in enumerate(row_labels):
+            coord.SetValue(0.0, (R - 1 - r) * height + 0.5 * (height - row_gap), 0.0)
+            py = coord.GetComputedDisplayValue(pl.renderer)[1]
+            actor = pl.add_text(str(text), position=(6, int(py)), font_size=max(8, H // (40 * max(R, 1)) + 6), color="black")
+            _use_font(actor.GetTextProperty())
+    img = pl.screenshot(return_img=True)
+    pl.close()
+    pic = Picture(Image.fromarray(img))
+    if path is not None:
+        pic.save(path)
+    return pic
+
+
+def render_frames(vertices, faces, rgb=None, window_size=(360, 480), view="front") -> list:
+    """Frames (T, N, 3) of one animated mesh rendered with one plotter and a fixed camera that
+    frames every frame: a list of T (H, W, 3) uint8 images (for a GIF/MP4). The mesh's points (and
+    colours) are assigned in place per frame."""
+    import pyvista as pv
+    V = _np(vertices).astype(np.float64)
+    W, H = int(window_size[0]), int(window_size[1])
+    pl = pv.Plotter(off_screen=True, window_size=(W, H), border=False)
+    pl.set_background("white")
+    mesh = to_polydata(V[0], faces)
+    if rgb is not None:
+        mesh["rgb"] = _np(rgb[0]).astype(np.uint8)
+        pl.add_mesh(mesh, scalars="rgb", rgb=True, smooth_shading=True, specular=0.2, ambient=0.15)
+    else:
+        pl.add_mesh(mesh, **NEUTRAL_MATERIAL)
+    _frame_camera(pl, V.reshape(-1, 3), W, H, view)
+    frames = []
+    for i in range(len(V)):
+        mesh.points[:] = V[i]
+        if rgb is not None:
+            mesh["rgb"][:] = _np(rgb[i]).astype(np.uint8)
+        pl.render()
+        frames.append(np.asarray(pl.screenshot(return_img=True)).copy())
+    pl.close()
+    return frames
+
+
+def render_neutral(meshes, faces, titles=None, view="front", window_size=(900, 600), path=None) -> Picture:
+    """:func:`render_meshes` in the neutral shaded material (one clay colour, so that folds read
+    from the shading)."""
+    return render_meshes(meshes, faces, titles=titles, view=view, window_size=window_size, color=NEUTRAL, path=path)
+
+
+def render_closeups(meshes, faces, centers, radius: float = 0.18, titles=None, view="front",
+                    window_size=(900, 450), path=None) -> Picture:
+    """Shaded close-ups in the neutral material (folds read from the shading; no colours):
+    each mesh (N, 3) cropped to the triangles within ``radius`` (m) of its centre (3,), one
+    panel each, the camera framing the crop. ``view``: one of ``VIEWS`` or one per panel.
+    Used by notebook 02 for elbows and knees."""
+    f = _np(faces).astype(np.int64)
+    crops = []
+    for v, c in zip(meshes, centers):
+        v = _np(v).astype(np.float64)
+        near = np.linalg.norm(v - _np(c).astype(np.float64).reshape(1, 3), axis=1) < radius
+        keep = near[f].all(1)
+        if not keep.any():
+            raise ValueError(f"render_closeups: no triangle within {radius} m of the centre {np.round(_np(c), 3)}")
+        used = np.unique(f[keep])
+        remap = np.full(len(v), -1, np.int64)
+        remap[used] = np.arange(len(used))
+        crops.append((v[used], remap[f[keep]]))
+    # panels share faces in render_meshes: render each crop alone and put them side by side
+    pics = [render_meshes([cv], cf, titles=[titles[i]] if titles else None,
+                          view=view[i] if isinstance(view, (list, tuple)) else view,
+                          window_size=(window_size[0] // len(crops), window_size[1]), color=NEUTRAL)
+            for i, (cv, cf) in enumerate(crops)]
+    pic = side_by_side(pics)
     if path is not None:
         pic.save(path)
     return pic

@@ -106,7 +106,9 @@ def test_raised_arms_lift_the_shirt_but_not_the_trousers(setup):
     assert rise > 0.015, f"front hem rose {100 * rise:.2f} cm"
     shins = (g.bottom >= 0.5) & (body.part_labels == 8)
     cuff_move = (cg[-1, shins] - cg[k - 1, shins]).norm(dim=-1)
-    assert cuff_move.max() < 1e-3, f"trouser cuffs moved by up to {1000 * cuff_move.max():.1f} mm"
+    # (the trouser legs sag under gravity since v3 and settle by about a millimetre over the frames;
+    # the shirt's pull, if it reached them, would move them by centimetres)
+    assert cuff_move.max() < 3e-3, f"trouser cuffs moved by up to {1000 * cuff_move.max():.1f} mm"
     from cape_lite.geometry import mesh_edges
     e = torch.as_tensor(mesh_edges(body.faces))
     A = body(torch.zeros(1, 10), torch.as_tensor(poses[-1:], dtype=torch.float32)).vertex_transforms_3x4[0]
@@ -116,3 +118,61 @@ def test_raised_arms_lift_the_shirt_but_not_the_trousers(setup):
     waist = torch.as_tensor(g.waistband)[e].any(1)
     over = (strain[waist].abs() > 0.5).double().mean().item()
     assert over < 0.02, f"{over:.0%} of the waist edges over-stretched by > 50 %"
+
+
+def test_unposing_floors_near_singular_blends():
+    """A vertex whose blended transform is a rotation is unposed exactly; one whose blend is
+    near-singular (two rotations ~opposite, as at the shoulder with the arm raised) gets a
+    bounded displacement instead of a spike."""
+    body = load_body("openbody-2k")
+    d = Draper(body, DrapeParams(min_singular=0.6))
+    from scipy.spatial.transform import Rotation
+    R = torch.as_tensor(Rotation.from_rotvec([0.3, -0.5, 0.9]).as_matrix(), dtype=torch.float32)
+    off = torch.tensor([[[0.01, 0.02, -0.015]]])
+    exact = d._unpose_offsets(R[None, None], off)
+    torch.testing.assert_close(R @ exact[0, 0], off[0, 0], atol=1e-6, rtol=0)
+    near = torch.diag(torch.tensor([1.0, 1.0, 0.05]))[None, None]  # squashed along z
+    spike = torch.linalg.solve(near, torch.tensor([[[0.0, 0.0, 0.02]]])[..., None])[..., 0]
+    bounded = d._unpose_offsets(near, torch.tensor([[[0.0, 0.0, 0.02]]]))
+    assert spike.norm() > 0.35 and bounded.norm() <= 0.02 / 0.6 + 1e-6
+
+
+def test_folds_come_from_compression(setup):
+    """The fold layer is zero on an uncompressed garment and rises where the drape compresses it:
+    a bent elbow folds the long sleeve's inner elbow, within the fabric's amplitude cap."""
+    body, garments, _ = setup
+    g = make_garment(body, np.zeros(10), sample_factors("longlong", np.random.default_rng(5)))
+    d = Draper(body)
+    rest = torch.as_tensor(g.rest, dtype=torch.float32)[None]
+    p = d.params
+    with torch.no_grad():
+        e = d.edges
+        r0 = rest.transpose(0, 1)
+        L = torch.linalg.vector_norm(r0[e[:, 1]] - r0[e[:, 0]], dim=-1, keepdim=True)
+        free = torch.as_tensor(g.covered & ~g.waistband)[None, :, None]
+        fold = d.fold_setup([g], r0, L, free, body.rest_joints(torch.zeros(1, 10)))
+        assert d.fold_heights(r0, fold).abs().max() == 0  # the rest shape is not compressed
+        # squash the garment by 10 % along its arms' axis: folds appear, capped at fold_max
+        squashed = r0.clone()
+        squashed[..., 0] *= 0.9
+        h = d.fold_heights(squashed, fold)[:, 0, 0]
+    arm = torch.as_tensor(np.isin(body.part_labels, [4, 5]) & g.covered)
+    assert h[arm].abs().max() > 0.004 and h.abs().max() <= p.fold_max + 1e-7
+    assert (h[~torch.as_tensor(g.covered)] == 0).all()
+    # the folds change sign along the arm (ridges and troughs), they are not a uniform puff
+    assert (h[arm] > 0.002).any() and (h[arm] < -0.002).any()
+
+
+def test_drape_with_folds_differs_by_fold_factors(setup):
+    """Two garments equal but for the fold phase give different displacements in the same pose
+    (stochastic detail), and the same garment twice gives the same ones."""
+    body, _, poses = setup
+    f = sample_factors("longlong", np.random.default_rng(9))
+    from dataclasses import replace
+    g1 = make_garment(body, np.zeros(10), f)
+    g2 = make_garment(body, np.zeros(10), replace(f, fold_phase=(f.fold_phase + 0.5) % 1.0))
+    P = np.repeat(motion_sequence("elbow_curl", 3, fps=4, cycles_per_second=1.0)[None], 3, 0)
+    r = Draper(body, DrapeParams(iterations=6)).drape([g1, g2, g1], np.zeros((3, 10)), P, progress=False)
+    diff = (r.disp[0, -1] - r.disp[1, -1]).norm(dim=-1)
+    assert diff.max() > 0.002
+    assert torch.equal(r.disp[0], r.disp[2])

@@ -55,3 +55,36 @@ def test_factor_sampling_and_validation():
         sample_factors("skirt", rng)
     with pytest.raises(ClothingTypeError, match="unknown clothing type"):
         clothing_index("tshirt")
+
+
+def test_fold_factors_are_drawn_and_make_different_phase_fields(body):
+    rng = np.random.default_rng(4)
+    a, b = sample_factors("longlong", rng), sample_factors("longlong", rng)
+    for name in ("softness", "fold_wavelength", "fold_phase", "fold_sharpness", "fold_wander", "rest_noise"):
+        lo, hi = FACTOR_RANGES[name]
+        assert lo <= getattr(a, name) <= hi
+    ga, gb = make_garment(body, np.zeros(10), a), make_garment(body, np.zeros(10), b)
+    assert ga.fold_warp.shape == (body.num_vertices,) and np.abs(ga.fold_warp - gb.fold_warp).max() > 0.5
+    a.fold_wavelength = 0.01
+    with pytest.raises(GarmentError, match="fold_wavelength"):
+        a.validate()
+
+
+def test_cloth_spans_concavities_and_tapers_at_hems(body):
+    """The rest offset is never below the plain looseness offset and rises where the body is
+    concave (the garment bridges it); towards the hem the offset tapers (anti-aliasing)."""
+    f = sample_factors("shortlong", np.random.default_rng(6))
+    plain = make_garment(body, np.zeros(10), f, span_iterations=0)
+    spans = make_garment(body, np.zeros(10), f)
+    c = spans.covered
+    assert (spans.offset[c] >= plain.offset[c] - 1e-12).all()
+    assert (spans.offset[c] - plain.offset[c]).max() > 0.002
+    # towards a cuff (no flare: the offset would otherwise grow there) the offset tapers
+    f.flare = 0.0
+    g = make_garment(body, np.zeros(10), f, span_iterations=0)
+    arm = np.isin(body.part_labels, [4, 5]) & g.covered & (body.v_template[:, 0].numpy() > 0)
+    x = body.v_template[:, 0].numpy()
+    cuff = arm & (x > x[arm].max() - 0.015)
+    mid = arm & (x > x[arm].min() + 0.03) & (x < x[arm].max() - 0.06)
+    assert cuff.any() and mid.any()
+    assert g.offset[cuff].mean() < 0.8 * g.offset[mid].mean()

@@ -98,3 +98,161 @@ def test_shipped_generator_loads_and_matches_its_table():
     d = dress(load_body("openbody-2k"), torch.zeros(10), named_pose("a-pose")[0], "longshort", n=2,
               generator=torch.Generator().manual_seed(0))
     assert d.disp.shape == (2, 1998, 3) and d.disp.abs().max() > 1e-3
+
+
+# ---- chapter 06: batched dressing, encoding, interpolation, animation, the figures ----
+
+def test_dress_grid_is_the_loop_of_dress_calls(setup):
+    from cape_lite.sample import dress_grid
+    body, model = setup
+    betas = torch.tensor([[0.0] * 10, [1.0, -0.5] + [0.0] * 8])
+    poses = torch.cat([named_pose("a-pose"), named_pose("walk")])
+    z = torch.randn(3, model.config.nz, generator=torch.Generator().manual_seed(2))
+    types = ["shortlong", "longlong"]
+    g = dress_grid(body, betas, poses, z, types, model=model)
+    assert g.vertices.shape == (2 * 2 * 2 * 3, body.num_vertices, 3)
+    v = g.vertices.view(2, 2, 2, 3, -1, 3)
+    one = dress(body, betas[1], poses[0], "longlong", z=z[2], model=model)
+    torch.testing.assert_close(v[1, 0, 1, 2], one.vertices[0], atol=1e-5, rtol=1e-5)
+    assert g.clothing[((1 * 2 + 0) * 2 + 1) * 3 + 2] == "longlong"
+    with pytest.raises(ValueError, match="unknown clothing type 'skirt'"):
+        dress_grid(body, betas, poses, z, ["shortlong", "skirt"], model=model)
+
+
+def test_encode_gives_mu_and_sigma_and_refuses_bad_frames(setup):
+    from cape_lite.sample import encode
+    from cape_lite.synthcape import load_sample
+    body, model = setup
+    data = load_sample()
+    mu, sigma = encode(model, data.disp[:4], data.pose[:4], data.clo_label[:4])
+    assert mu.shape == sigma.shape == (4, model.config.nz) and (sigma > 0).all()
+    mu2, _ = encode(model, data.disp[:4], data.pose[:4], [CLOTHING_TYPES[i] for i in data.clo_label[:4].argmax(1)])
+    torch.testing.assert_close(mu, mu2)
+    with pytest.raises(ValueError, match=r"disp must have shape \(M, 1998, 3\)"):
+        encode(model, torch.zeros(2, 100, 3), torch.zeros(2, 72), "shortlong")
+    with pytest.raises(ValueError, match="NaN"):
+        encode(model, torch.full((1, 1998, 3), float("nan")), torch.zeros(72), "shortlong")
+    with pytest.raises(ValueError, match="unknown clothing type"):
+        encode(model, data.disp[:1], data.pose[:1], "cape")
+
+
+def test_lerp_and_slerp():
+    from cape_lite.sample import interpolate, lerp, slerp
+    g = torch.Generator().manual_seed(0)
+    a, b = torch.randn(18, generator=g), torch.randn(18, generator=g)
+    for f in (lerp, slerp):
+        zs = f(a, b, [0.0, 0.5, 1.0])
+        torch.testing.assert_close(zs[0], a, atol=1e-5, rtol=0)
+        torch.testing.assert_close(zs[-1], b, atol=1e-5, rtol=0)
+    mid_l, mid_s = lerp(a, b, 0.5)[0], slerp(a, b, 0.5)[0]
+    torch.testing.assert_close(mid_l, (a + b) / 2)
+    # slerp keeps the norm between the ends' (a straight line sags towards 0)
+    assert abs(mid_s.norm() - (a.norm() + b.norm()) / 2) < 1e-4 and mid_l.norm() < mid_s.norm()
+    assert interpolate(a, b, 5, "lerp").shape == (5, 18)
+    torch.testing.assert_close(slerp(a, 2 * a, [0.5])[0], 1.5 * a)      # parallel: falls back to lerp
+    with pytest.raises(ValueError, match="method must be 'lerp' or 'slerp'"):
+        interpolate(a, b, 5, "cubic")
+    with pytest.raises(ValueError, match=r"z must have shape \(18,\)"):
+        lerp(a, torch.zeros(17), 0.5)
+    with pytest.raises(ValueError, match="NaN"):
+        slerp(a, torch.full((18,), float("nan")), 0.5)
+
+
+def test_switch_type_and_retarget(setup):
+    from cape_lite.sample import retarget, switch_type, unseen_betas
+    body, model = setup
+    z = torch.randn(model.config.nz, generator=torch.Generator().manual_seed(4))
+    s = switch_type(body, torch.zeros(10), named_pose("a-pose"), z, model=model)
+    assert s.clothing == list(CLOTHING_TYPES) and torch.equal(s.z[0], s.z[3])
+    assert not torch.equal(s.disp[0], s.disp[3])
+    betas = unseen_betas(3)
+    assert torch.equal(betas, unseen_betas(3)) and betas[:, 3:].abs().max() == 0
+    r = retarget(body, betas, named_pose("a-pose"), z, "longlong", model=model)
+    torch.testing.assert_close(r.disp[0], r.disp[2])        # one outfit: the same canonical D
+    assert (r.vertices[0] - r.vertices[2]).abs().max() > 1e-3   # on different bodies
+    with pytest.raises(ValueError, match="z must have shape"):
+        switch_type(body, torch.zeros(10), named_pose("a-pose"), torch.zeros(model.config.nz + 1), model=model)
+
+
+def test_dress_refuses_pose_outside_the_joint_limits(setup):
+    from cape_lite.poses import PoseError
+    body, model = setup
+    pose = torch.zeros(72)
+    pose[3 * 4] = -1.5                                     # left knee bent backwards
+    with pytest.raises(PoseError, match="left_knee"):
+        dress(body, torch.zeros(10), pose, "shortlong", model=model)
+    assert dress(body, torch.zeros(10), pose, "shortlong", model=model, check_limits=False).vertices.shape[0] == 1
+
+
+def test_checkpoint_for_another_body_is_refused(tmp_path, setup):
+    from cape_lite.checkpoint import CheckpointError, load_checkpoint
+    from cape_lite.sample import PRETRAINED_PATH
+    with pytest.raises(CheckpointError, match="trained on body 'openbody-2k'"):
+        load_checkpoint(PRETRAINED_PATH, body=load_body("openbody-7k"))
+
+
+def test_animate_writes_objs_and_a_gif(tmp_path, setup):
+    from PIL import Image
+    from cape_lite.sample import animate
+    body, model = setup
+    z = torch.zeros(model.config.nz)
+    r = animate(body, "arm_raise", z, "shortlong", tmp_path, n_frames=3, model=model, window_size=(96, 128))
+    assert [p.name for p in r["objs"]] == ["frame_000.obj", "frame_001.obj", "frame_002.obj"]
+    lines = r["objs"][1].read_text().splitlines()
+    assert sum(line.startswith("v ") for line in lines) == body.num_vertices
+    assert sum(line.startswith("f ") for line in lines) == len(body.faces)
+    im = Image.open(r["video"])
+    assert im.n_frames == 3 and im.size == (96, 128)
+    with pytest.raises(KeyError, match="unknown motion 'moonwalk'"):
+        animate(body, "moonwalk", z, "shortlong", tmp_path, model=model)
+    with pytest.raises(ValueError, match="video must be"):
+        animate(body, "walk", z, "shortlong", tmp_path, model=model, video="avi")
+
+
+def test_fig6_difference_vanishes_for_one_pose(setup):
+    from cape_lite.sample import fig6_pose_dependence
+    body, model = setup
+    z = torch.randn(model.config.nz, generator=torch.Generator().manual_seed(0))
+    pic, diff, d = fig6_pose_dependence(body, z, "shortlong", poses=("a-pose", "a-pose"), model=model, window_size=(300, 120))
+    assert diff.shape == (body.num_vertices,) and diff.max() < 1e-6 and pic.size == (300, 120)
+    _, diff2, _ = fig6_pose_dependence(body, z, "shortlong", poses=("a-pose", "arms-up"), model=model, window_size=(300, 120))
+    assert diff2.max() > 1e-3
+    with pytest.raises(ValueError, match="two poses"):
+        fig6_pose_dependence(body, z, "shortlong", poses=("a-pose",), model=model)
+
+
+def test_fig5_grid_has_every_type_and_shape(setup):
+    from cape_lite.sample import fig5_samples
+    body, model = setup
+    pic, d = fig5_samples(body, n_shapes=2, n_z=1, types=("shortlong", "longlong"), model=model, window_size=(200, 160))
+    assert pic.size == (200, 160) and len(d.clothing) == 4
+    assert d.clothing == ["shortlong", "longlong"] * 2
+    px = np.asarray(pic.pil)
+    assert (px < 250).any(axis=-1).mean() > 0.02                # something is drawn
+
+
+def test_posterior_axes_and_factor_r2():
+    from cape_lite.sample import factor_r2, posterior_axes
+    rng = np.random.default_rng(0)
+    mu = rng.normal(size=(400, 6)) * [3, 2, 1, 0.5, 0.2, 0.1]
+    ax = posterior_axes(mu)
+    assert np.abs(np.abs(ax["axes"][0]) - [1, 0, 0, 0, 0, 0]).max() < 0.1 and ax["std"][0] > ax["std"][1] > ax["std"][5]
+    assert abs(ax["explained"].sum() - 1) < 1e-5
+    f = {"lin": mu[:, 0] * 2 + 1, "sq": mu[:, 1] ** 2, "noise": rng.normal(size=400)}
+    r = factor_r2(mu[:300], {k: v[:300] for k, v in f.items()}, mu[300:], {k: v[300:] for k, v in f.items()})
+    assert r["lin"]["linear"] > 0.99 and r["sq"]["nonlinear"] > 0.5 > r["sq"]["linear"] and r["noise"]["linear"] < 0.1
+    with pytest.raises(ValueError, match="posterior_axes needs codes"):
+        posterior_axes(np.zeros(5))
+
+
+def test_training_data_is_found_by_its_hash(tmp_path, monkeypatch):
+    import shutil
+    from cape_lite.sample import training_data
+    from cape_lite.synthcape import SAMPLE_PATH, load_sample
+    monkeypatch.setenv("CAPE_LITE_CACHE", str(tmp_path))
+    (tmp_path / "synthcape").mkdir()
+    shutil.copy(SAMPLE_PATH, tmp_path / "synthcape" / "synthcape-0123456789abcdef.npz")
+    (tmp_path / "synthcape" / "synthcape-fedcba9876543210.npz").write_bytes(b"truncated")   # skipped, not fatal
+    want = load_sample()
+    got = training_data({"dataset_sha256": want.meta["sha256"], "model_config": model_config("ci")}, "ci")
+    assert got.meta["sha256"] == want.meta["sha256"] and len(got.disp) == len(want.disp)

@@ -1,0 +1,186 @@
+"""cape_lite.explore.LatentExplorer in Python (no browser): in-place mesh updates, the cache that
+keeps pose-only and shape-only changes cheap, throttling of slider storms, widget wiring, error
+messages that keep the last good state, and the static PNG a saved notebook carries."""
+import asyncio
+import base64
+import io
+
+import numpy as np
+import pytest
+import torch
+
+from cape_lite import load_body
+from cape_lite.explore import ExplorerError, LatentExplorer, explorer
+from cape_lite.model import CAPE, model_config
+from cape_lite.sample import posterior_axes
+
+
+@pytest.fixture(scope="module")
+def ex():
+    torch.manual_seed(0)
+    model = CAPE(model_config("ci")).eval()
+    with torch.no_grad():
+        model.out_bias.normal_(0, 0.01)
+        for p in model.from_z.parameters():
+            p.mul_(50)   # an untrained decoder barely reacts to z: make z visible
+    mu = np.random.default_rng(0).normal(size=(50, model.config.nz)) * np.linspace(2, 0.1, model.config.nz)
+    e = LatentExplorer(model, load_body("openbody-2k"), posterior=mu, n_axes=4, n_frames=6, window_size=(240, 200))
+    yield e
+    e.close()
+
+
+def test_updates_are_in_place(ex):
+    mesh, plotter, actors = ex._mesh, ex._plotter, dict(ex._plotter.renderers[0].actors)
+    before = np.array(mesh.points)
+    t = ex.set(sliders=[2.0, 0, 0, 0])
+    assert ex._mesh is mesh and ex._plotter is plotter and dict(plotter.renderers[0].actors).keys() == actors.keys()
+    assert np.abs(np.array(mesh.points) - before).max() > 1e-4           # the same mesh, new points
+    assert set(t) == {"decode_ms", "pose_ms", "push_ms", "render_ms", "total_ms"} and t["total_ms"] > 0
+    d = np.array(ex._disp_mesh.point_data["|D| (mm)"])
+    assert d.max() > 0 and "decode" in ex._status_text()
+    np.testing.assert_allclose(ex.z, ex.posterior["mean"] + 2.0 * ex.posterior["std"][0] * ex.posterior["axes"][0], atol=1e-5)
+
+
+def test_pose_and_shape_changes_reuse_decodes(ex):
+    ex.set(z=np.zeros(ex.nz), clothing="shortlong", motion="arm_raise", frame=0)
+    n = ex.n_decodes
+    ex.set(frame=3)
+    assert ex.n_decodes == n + 1                # a new pose: the decoder is pose-conditioned
+    p3 = np.array(ex._mesh.points)
+    ex.set(frame=0)
+    ex.set(frame=3)
+    assert ex.n_decodes == n + 1                # back and forth through frames: cached
+    np.testing.assert_allclose(np.array(ex._mesh.points), p3)
+    ex.set(betas=[1.5, -1.0])
+    assert ex.n_decodes == n + 1                # β: skinning only
+    assert np.abs(np.array(ex._mesh.points) - p3).max() > 1e-3
+    ex.set(betas=[0.0, 0.0], pose="arms-up")
+    assert ex.pose_name == "arms-up" and ex.n_decodes == n + 2
+
+
+def test_bad_input_is_refused_and_keeps_the_state(ex):
+    ex.set(z=np.zeros(ex.nz), clothing="longlong", frame=1)
+    good = np.array(ex._mesh.points)
+    cases = [(dict(z=np.zeros(ex.nz + 1)), r"z must have shape \(%d,\)" % ex.nz),
+             (dict(z=np.full(ex.nz, np.nan)), "NaN"),
+             (dict(clothing="skirt"), "unknown clothing type 'skirt'"),
+             (dict(motion="moonwalk"), "unknown motion 'moonwalk'"),
+             (dict(pose="yoga"), "unknown pose 'yoga'"),
+             (dict(frame=99), r"frame must be an integer in \[0, 5\]"),
+             (dict(sliders=[1.0]), "sliders must be 4 finite numbers"),
+             (dict(betas=[np.inf]), "betas must be"),
+             (dict(temperature=-1), "temperature must be")]
+    for kw, msg in cases:
+        with pytest.raises(ExplorerError, match=msg):
+            ex.set(**kw)
+        assert ex.clothing == "longlong" and ex.frame == 1
+    np.testing.assert_array_equal(np.array(ex._mesh.points), good)
+
+
+def test_model_for_another_body_is_refused(ex):
+    with pytest.raises(ExplorerError, match=r"trained on a body of 1998 vertices .* has 6889"):
+        LatentExplorer(ex.model, load_body("openbody-7k"))
+    with pytest.raises(ExplorerError, match=r"posterior axes must be"):
+        LatentExplorer(ex.model, ex.body, posterior={"mean": np.zeros(3), "axes": np.eye(3), "std": np.ones(3),
+                                                      "explained": np.ones(3)})
+
+
+def test_widgets_drive_the_explorer_and_show_errors(ex):
+    c = ex.controls()
+    n = ex.n_updates
+    before = np.array(ex._mesh.points)
+    c["z0"].value = -2.5                               # no running event loop: flushed at once
+    assert ex.n_updates == n + 1 and np.abs(np.array(ex._mesh.points) - before).max() > 1e-4
+    c["clothing"].value = "shortshort"
+    assert ex.clothing == "shortshort" and ex.n_updates == n + 2
+    c["pose"].value = "squat"
+    assert ex.pose_name == "squat" and c["motion"].value == "(named pose)"
+    c["frame"].value = 2
+    assert ex.pose_name is None and ex.frame == 2
+    c["random"].click()
+    assert c["z0"].value == 0.0 and ex.n_updates > n + 3
+    ex.pose_name = "not-a-pose"                        # a broken state: a message, not a dead widget
+    ex.request()
+    assert "not applied" in c["status"].value and "not-a-pose" in c["status"].value
+    ex.pose_name = None
+    c["reset"].click()
+    np.testing.assert_allclose(ex.z, ex.posterior["mean"])
+    assert "decode" in c["status"].value
+
+
+def test_slider_storms_collapse_in_a_live_loop(ex):
+    async def storm():
+        n = ex.n_updates
+        for i in range(30):                          # 30 slider events within a few ms
+            ex.sliders = np.array([0.1 * i, 0, 0, 0], np.float32)
+            ex.request()
+        await asyncio.sleep(3 * ex.min_interval + 0.5)
+        return ex.n_updates - n
+    ex._last_flush = 0.0
+    n = asyncio.run(storm())
+    assert 1 <= n <= 3 and not ex._dirty
+    np.testing.assert_allclose(ex.sliders[0], 2.9, atol=1e-6)   # the last state won
+
+
+def test_static_png_for_saved_notebooks(ex):
+    from PIL import Image
+    pic = ex.snapshot()
+    assert pic.size == (240, 200)
+    im = np.asarray(pic.pil)
+    assert (im.min(axis=-1) < 200).mean() > 0.02               # the body is drawn on white
+    bundle = ex._repr_mimebundle_()
+    png = Image.open(io.BytesIO(base64.b64decode(bundle["image/png"])))
+    assert png.size == (240, 200) and "text/plain" in bundle
+
+
+def test_one_explorer_reused_across_cell_reruns(ex):
+    a = explorer(ex.model, ex.body, n_axes=2, n_frames=3, window_size=(120, 100), show_disp=False)
+    b = explorer(ex.model, ex.body)
+    assert a is b
+    a.close()
+    c = explorer(ex.model, ex.body, n_axes=2, n_frames=3, window_size=(120, 100), show_disp=False)
+    assert c is not a
+    c.close()
+
+
+def test_posterior_axes_units(ex):
+    ax = posterior_axes(np.random.default_rng(1).normal(size=(30, ex.nz)))
+    assert ax["axes"].shape == (ex.nz, ex.nz) and (np.diff(ax["std"]) <= 1e-6).all()
+
+
+def test_cli_explore_refuses_a_missing_or_foreign_checkpoint(tmp_path, capsys):
+    from cape_lite.cli import main
+    assert main(["explore", "--checkpoint", str(tmp_path / "nope.pt")]) == 2
+    assert "no pretrained model at" in capsys.readouterr().err
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    assert main(["explore", "--checkpoint", str(bad)]) == 2
+    assert "not a readable cape_lite checkpoint" in capsys.readouterr().err
+
+
+def test_state_set_from_python_shows_in_the_widgets(ex):
+    c = ex.controls()
+    n = ex.n_updates
+    ex.set(sliders=[1.5, 0, 0, -1.0], clothing=2, betas=[0.5], frame=4)
+    assert c["z0"].value == 1.5 and c["z3"].value == -1.0 and c["clothing"].value == "longshort"
+    assert c["beta0"].value == 0.5 and c["frame"].value == 4
+    assert ex.n_updates == n + 1             # syncing the widgets did not fire them
+
+
+def test_random_draws_from_the_latent_mixture(ex):
+    from cape_lite.latent import GaussianMixtureArrays, LatentDensity
+    nz = ex.nz
+    far = GaussianMixtureArrays(np.ones(1), np.full((1, nz), 5.0), np.eye(nz)[None] * 1e-6)
+    e = LatentExplorer(ex.model, ex.body, gmm=LatentDensity(far), n_axes=2, n_frames=3, window_size=(120, 100),
+                       show_disp=False)
+    e.random()
+    np.testing.assert_allclose(e.z, 5.0, atol=0.05)            # from the mixture, not N(0, I)
+    e.close()
+    plain = LatentExplorer(ex.model, ex.body, gmm=False, n_axes=2, n_frames=3, window_size=(120, 100), show_disp=False,
+                           temperature=0.0)
+    plain.random()
+    assert np.abs(plain.z).max() == 0                          # N(0, T² I) with T = 0
+    plain.close()
+    with pytest.raises(ExplorerError, match="mixture is 3-dimensional"):
+        LatentExplorer(ex.model, ex.body, gmm=LatentDensity(GaussianMixtureArrays(np.ones(1), np.zeros((1, 3)),
+                                                                                 np.eye(3)[None])))
