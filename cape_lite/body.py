@@ -29,6 +29,7 @@ __all__ = [
     "PARENTS",
     "CLOTHING_JOINTS",
     "PART_NAMES",
+    "parts_of",
     "BodyModel",
     "BodyOutput",
     "load_body",
@@ -57,6 +58,15 @@ PARENTS = (-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18,
 CLOTHING_JOINTS = (1, 2, 3, 4, 5, 6, 9, 12, 13, 14, 16, 17, 18, 19)
 #: Body part labels carried per vertex by the open bodies (``part_labels`` indexes this).
 PART_NAMES = ("head", "neck", "torso", "pelvis", "upper_arm", "forearm", "hand", "thigh", "shin", "foot")
+
+
+def parts_of(*names: str) -> list[int]:
+    """The part labels (indices into :data:`PART_NAMES`) of body parts named, e.g.
+    ``np.isin(body.part_labels, parts_of("thigh", "shin"))``: parts by name, never by number."""
+    bad = [n for n in names if n not in PART_NAMES]
+    if bad:
+        raise ValueError(f"unknown body parts {bad}: expected names from {list(PART_NAMES)}")
+    return [PART_NAMES.index(n) for n in names]
 
 
 # --------------------------------------------------------------------------------------
@@ -99,14 +109,24 @@ def rigid_transforms(rotmats: torch.Tensor, joints: torch.Tensor, parents) -> tu
 
 def blend_transforms(weights: torch.Tensor, joint_transforms: torch.Tensor) -> torch.Tensor:
     """Linear blend skinning's per-vertex transforms: weights (N, J), joint_transforms
-    (B, J, 3, 4) → (B, N, 3, 4), T_i = Σ_j w_ij A_j (one matrix product over the 12 numbers)."""
+    (B, J, 3, 4) → (B, N, 3, 4), T_i = Σ_j w_ij A_j (one matrix product over the 12 numbers).
+
+    The product is taken column-major (the 12 numbers ordered as the 4 columns of A_j), so the
+    result is a transposed view of a (B, N, 4, 3) tensor whose columns ``[..., k]`` are
+    contiguous (B, N, 3) blocks: :func:`skin` then needs only three fused multiply-adds."""
     B, J = joint_transforms.shape[:2]
-    return (weights @ joint_transforms.reshape(B, J, 12)).reshape(B, weights.shape[0], 3, 4)
+    cols = joint_transforms.transpose(-1, -2).reshape(B, J, 12)      # (B, J, 4·3): column-major A_j
+    return (weights @ cols).view(B, weights.shape[0], 4, 3).transpose(-1, -2)
 
 
 def skin(points: torch.Tensor, vertex_transforms: torch.Tensor) -> torch.Tensor:
-    """Apply per-vertex blended transforms (B, N, 3, 4) to canonical points (B, N, 3)."""
-    return (vertex_transforms[..., :3] @ points[..., None])[..., 0] + vertex_transforms[..., 3]
+    """Apply per-vertex blended transforms (B, N, 3, 4) to canonical points (B, N, 3):
+    T[:, :, :, 3] + Σ_l T[:, :, :, l] · x_l — three fused multiply-adds on (B, N, 3) blocks
+    instead of B·N tiny 3 × 3 matrix products (several times faster on a CPU)."""
+    T = vertex_transforms
+    v = torch.addcmul(T[..., 3], T[..., 0], points[..., 0:1])
+    v = torch.addcmul(v, T[..., 1], points[..., 1:2])
+    return torch.addcmul(v, T[..., 2], points[..., 2:3])
 
 
 def unskin(points: torch.Tensor, vertex_transforms: torch.Tensor) -> torch.Tensor:
@@ -129,7 +149,9 @@ class BodyOutput:
     canonical_vertices: (B, N, 3) T̄ + B_S + B_P (+ D): the canonical-pose mesh that is skinned.
     rest_joints: (B, 24, 3) J(β), the joints of the shaped body in the zero pose.
     vertex_transforms_3x4: (B, N, 3, 4) each vertex's blended skinning transform Σ_j w_ij A_j
-        (without transl); ``vertex_transforms`` gives the 4 × 4 homogeneous form.
+        (without transl; a transposed view of the (B, N, 4, 3) tensor the skinning used, so it
+        costs nothing extra — use ``.reshape``/``.contiguous()`` rather than ``.view`` on it);
+        ``vertex_transforms`` gives the 4 × 4 homogeneous form, built on demand.
     """
 
     vertices: torch.Tensor
@@ -218,6 +240,13 @@ class BodyModel(torch.nn.Module):
     def device(self) -> torch.device:
         return self.v_template.device
 
+    @property
+    def topology(self):
+        """The mesh's connectivity (edges, adjacency, neighbourhoods), computed once:
+        :class:`cape_lite.topology.MeshTopology`."""
+        from .topology import topology
+        return topology(self.faces, self.num_vertices)
+
     def extra_repr(self) -> str:
         return f"name={self.name!r}, vertices={self.num_vertices}, faces={self.faces.shape[0]}, betas={self.num_betas}"
 
@@ -285,19 +314,28 @@ class BodyModel(torch.nn.Module):
         betas, pose, transl, displacements = self._check_inputs(betas, pose, transl, displacements)
         B, N = pose.shape[0], self.num_vertices
         rotmats = rodrigues(pose)
-        # Shape and pose blend shapes in one matrix product: [β, f(θ)] · [B_S; B_P]
+        # Everything per vertex is computed "planar" — x, y, z (and the 12 numbers of each blended
+        # transform) as separate contiguous rows of N — so that skinning is nine fused
+        # multiply-adds over (B, N) rows instead of B·N tiny 3 × 3 matrix products.
+        template, dirs, weights_t = _planar_buffers(self)
+        # shape and pose blend shapes in one matrix product: [β, f(θ)] · [B_S; B_P], → (B, 3, N)
         coeffs = torch.cat([betas, pose_features(rotmats)], dim=1)
-        canonical = torch.addmm(self.v_template.reshape(1, -1), coeffs, self.blend_dirs).reshape(B, N, 3)
+        canonical = torch.addmm(template, coeffs, dirs).view(B, 3, N)
         if displacements is not None:
-            canonical = canonical + displacements
+            canonical = canonical + displacements.transpose(1, 2)
         rest_joints = self.rest_joints(betas)
         joints, A = rigid_transforms(rotmats, rest_joints, self.parents)
-        T = blend_transforms(self.weights, A)
-        vertices = skin(canonical, T)
+        # T_i = Σ_j w_ij A_j as one matrix product (B·12, J) · (J, N) → (B, 3, 4, N)
+        T = (A.reshape(B, -1, 12).transpose(1, 2) @ weights_t).view(B, 3, 4, N)
+        v = torch.addcmul(T[:, :, 3], T[:, :, 0], canonical[:, 0:1])
+        v = torch.addcmul(v, T[:, :, 1], canonical[:, 1:2])
+        v = torch.addcmul(v, T[:, :, 2], canonical[:, 2:3])
+        vertices = v.transpose(1, 2)
         if transl is not None:
             vertices = vertices + transl[:, None]
             joints = joints + transl[:, None]
-        return BodyOutput(vertices, joints, canonical, rest_joints, T)
+        # (B, N, 3) contiguous vertices; the canonical mesh and the transforms as views of the planar tensors
+        return BodyOutput(vertices.contiguous(), joints, canonical.transpose(1, 2), rest_joints, T.permute(0, 3, 1, 2))
 
     def unpose(self, posed_vertices, pose, betas, transl=None) -> torch.Tensor:
         """Bring posed vertices (B, N, 3), on this body's topology, back to the canonical pose.
@@ -357,6 +395,25 @@ class BodyModel(torch.nn.Module):
         if self.part_labels is not None:
             extra["part_labels"] = self.part_labels.astype(np.uint8)
         return atomic_savez(path, **d, **extra)
+
+
+def _planar_buffers(body: "BodyModel"):
+    """The template (1, 3N), the stacked blend directions (S + 207, 3N) with x, y, z as separate
+    blocks of N, and the transposed skinning weights (J, N): the layouts ``BodyModel.forward``
+    computes in. Made once per body, dtype and device (a cheap key check per call), so that
+    ``.to()`` / ``.double()`` keep working."""
+    key = (body.blend_dirs.data_ptr(), body.blend_dirs.dtype, body.blend_dirs.device,
+           body.weights.data_ptr(), body.v_template.data_ptr())
+    cache = body.__dict__.get("_planar")
+    if cache is None or cache[0] != key:
+        N = body.num_vertices
+        with torch.inference_mode(False), torch.no_grad():   # normal tensors even when first made under inference_mode
+            dirs = body.blend_dirs.reshape(-1, N, 3).permute(0, 2, 1).reshape(-1, 3 * N).contiguous()
+            template = body.v_template.T.reshape(1, 3 * N).contiguous()
+            weights_t = body.weights.T.contiguous()
+        cache = (key, (template, dirs, weights_t))
+        body.__dict__["_planar"] = cache
+    return cache[1]
 
 
 HASHED_KEYS = ("v_template", "f", "shapedirs", "posedirs", "J_regressor", "weights")

@@ -15,7 +15,8 @@ def _cmd_build_body(a) -> int:
     except ImportError:
         print("build-body needs the 'assets' extra: pip install -e '.[assets]'", file=sys.stderr)
         return 2
-    from .openbody import BuildParams, build_open_body
+    from .openbody import BuildParams
+    from .openbody_build import build_open_body
     params = BuildParams(n_shapes=a.shapes, n_poses=a.poses, seed=a.seed)
     stats = build_open_body(a.out, params)
     if a.stats_json:

@@ -2,8 +2,7 @@
 position-based dynamics in the posed frame, batched over many sequences at once, then brought
 back to the canonical pose as per-vertex displacements D — CAPE's representation.
 
-Taught in ``notebooks/02_clothing_as_displacements.ipynb``. The recipe (``../shared/DESIGN.md``,
-"Physics-lite garments"):
+Taught in ``notebooks/02_clothing_as_displacements.ipynb``, which measures each step. The recipe:
 
 1. rest garment = canonical body + looseness · normal on the outfit mask (``cape_lite.garments``);
    skin it to the posed frame with the body's own transforms;
@@ -31,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .body import BodyModel
+from .body import BodyModel, parts_of
 from .geometry import vertex_normals
 from .garments import Garment
 
@@ -97,7 +96,7 @@ def _ring_neighbours(faces: np.ndarray, n: int, rings: int) -> list[np.ndarray]:
 
 def _top_panel(body: BodyModel, g: Garment) -> np.ndarray:
     """(N,) bool: the top's torso panel; the top is the outer layer wherever top and bottom overlap."""
-    return (g.top >= 0.5) & np.isin(body.part_labels, [2, 3])
+    return (g.top >= 0.5) & np.isin(body.part_labels, parts_of("torso", "pelvis"))
 
 
 class Draper:
@@ -174,7 +173,7 @@ class Draper:
             for side, sel in (("left", left), ("right", ~left)):
                 sh, wr = J[s, JOINT_NAMES.index(f"{side}_shoulder")], J[s, JOINT_NAMES.index(f"{side}_wrist")]
                 along[sel] = ((r[s, sel] - sh) @ (wr - sh)) / ((wr - sh) @ (wr - sh))
-            armhole = (g.top >= 0.5) & (parts == 4) & (along > 0.06) & (along < 0.15)
+            armhole = (g.top >= 0.5) & np.isin(parts, parts_of("upper_arm")) & (along > 0.06) & (along < 0.15)
             bottom_v = (g.bottom >= 0.5) & ~torso_top
             for k, side in enumerate((left, ~left)):
                 for members, anchors in ((torso_top, armhole & side), (bottom_v, g.waistband & side)):
@@ -210,7 +209,7 @@ class Draper:
         # hangs over it, pinning would hold the shirt to the waist and stop it rising
         pinned = g("waistband") & (g("top") < 0.5)
         free = (covered0 & ~pinned)[..., None]
-        on_limb = torch.as_tensor(np.isin(body.part_labels, [4, 5, 7, 8]), device=dev)  # arms, legs
+        on_limb = torch.as_tensor(np.isin(body.part_labels, parts_of("upper_arm", "forearm", "thigh", "shin")), device=dev)  # arms, legs
         k_tether = torch.where(on_limb, p.sleeve_tether_stiffness, p.tether_stiffness).to(dt).reshape(-1, 1, 1)
         fac = lambda name: torch.as_tensor([getattr(x.factors, name) for x in garments], dtype=dt, device=dev)
         k_s, k_c, k_b = (fac(n).reshape(1, S, 1) for n in ("stretch_stiffness", "compression_stiffness", "bending_stiffness"))
@@ -333,8 +332,8 @@ class Draper:
         ref = torch.zeros(N, 3, dtype=dt, device=dev)
         ref[:, 1] = 1.0
         x0 = body.v_template[:, 0]
-        arm = torch.as_tensor(np.isin(parts, [4, 5, 6]), device=dev)
-        leg = torch.as_tensor(np.isin(parts, [7, 8, 9]), device=dev)
+        arm = torch.as_tensor(np.isin(parts, parts_of("upper_arm", "forearm", "hand")), device=dev)
+        leg = torch.as_tensor(np.isin(parts, parts_of("thigh", "shin", "foot")), device=dev)
         ref[arm] = torch.stack([torch.sign(x0[arm]), torch.zeros_like(x0[arm]), torch.zeros_like(x0[arm])], 1).to(dt)
         ref[leg, 1] = -1.0
         fac = lambda n: torch.as_tensor([getattr(g.factors, n) for g in garments], dtype=dt, device=dev).reshape(1, S, 1)

@@ -2,8 +2,8 @@
 import numpy as np
 import trimesh
 
-from cape_lite.openbody import (barycentric_transfer, collapse_flipped_faces, flipped_faces, mesh_report,
-                                repair_flipped_faces, smooth_labels)
+from cape_lite.openbody import barycentric_transfer, smooth_labels
+from cape_lite.remesh import collapse_flipped_faces, flipped_faces, mesh_report, repair_flipped_faces
 
 
 def test_barycentric_transfer_reproduces_linear_fields():
@@ -49,3 +49,37 @@ def test_mesh_report_of_a_good_and_a_broken_mesh():
     assert rep["flipped_faces"] == 0 and rep["degenerate_faces"] == 0
     holed = mesh_report(s.vertices, s.faces[1:])
     assert not holed["watertight"] and not holed["edge_manifold"]
+
+
+def test_shape_space_stage_recovers_a_planted_basis():
+    """Stage 3 on synthetic shapes: templates = mean + Σ β_i d_i exactly → the PCA explains all,
+    betas come out standardised (std 1), and the signs follow the phenotypes."""
+    import torch
+    from cape_lite.openbody_build import Shapes, shape_space
+    rng = np.random.default_rng(0)
+    S, N = 200, 30
+    mean = rng.normal(size=(N, 3))
+    basis = np.linalg.qr(rng.normal(size=(N * 3, 4)))[0].T * np.array([[3.0], [2.0], [1.0], [0.5]])
+    beta = rng.normal(size=(S, 4))
+    T = mean + (beta @ basis).reshape(S, N, 3)
+    phen = {"height": torch.as_tensor(beta[:, 0]), "gender": torch.as_tensor(-beta[:, 1]),
+            "weight": torch.as_tensor(beta[:, 2])}
+    sp_ = shape_space(Shapes(T, None, None, None, phen), n_betas=4)
+    assert sp_.explained > 1 - 1e-9 and sp_.reconstruction_mm < 1e-6
+    np.testing.assert_allclose(sp_.betas.std(0, ddof=1), 1, atol=1e-9)
+    assert sp_.shapedirs.shape == (N, 3, 4)
+    # β1 correlates positively with height, β2 with the phenotype's 'gender' (planted with a minus sign)
+    assert np.corrcoef(sp_.betas[:, 0], phen["height"])[0, 1] > 0.99
+    assert np.corrcoef(sp_.betas[:, 1], phen["gender"])[0, 1] > 0.99
+
+
+def test_held_out_plan_is_deterministic_and_disjoint():
+    from cape_lite.openbody import BuildParams
+    from cape_lite.openbody_build import held_out_plan
+    p = BuildParams(n_shapes=50, n_poses=200)
+    a = held_out_plan(p, np.random.default_rng(3))
+    b = held_out_plan(p, np.random.default_rng(3))
+    train, test, poses, shapes = a
+    assert not set(train) & set(test) and len(train) + len(test) == 50 and len(test) == 10
+    assert poses.shape == (300, 24, 3) and shapes.max() < 50
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
