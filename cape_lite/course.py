@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["Checker", "as_array"]
+__all__ = ["Checker", "as_array", "bootstrap_mean_ci", "with_floor", "fitted_range", "show_widget", "epoch_printer"]
 
 
 def as_array(x) -> np.ndarray:
@@ -35,3 +35,155 @@ class Checker:
         self.errors[what] = err
         # returns nothing, so that a check on a cell's last line adds no output for nbval to compare
         print(f"{what}: max |ours − library| < {tol:.0e}:", err < tol)
+
+    def answer(self, what: str, value, expected, tol: float = 1e-6):
+        """An exercise's check: ``value`` is the student's answer (``None`` = not answered yet,
+        which only prints a note, so a notebook run top to bottom passes), ``expected`` the
+        reference. Numbers and arrays must agree to ``tol`` (absolute), anything else exactly.
+        A wrong answer raises AssertionError naming the exercise."""
+        if value is None:
+            print(f"{what}: not answered yet (set the variable in the cell above; the solution is hidden above it)")
+            return None
+        try:
+            a, b = as_array(value), as_array(expected)
+            ok = a.shape == b.shape and bool(np.all(np.abs(a - b) <= tol))
+        except (TypeError, ValueError):
+            ok = value == expected
+        if not ok:
+            raise AssertionError(f"{what}: {value!r} is not the expected answer (tolerance {tol:g}); "
+                                 "look again, or open the solution")
+        print(f"{what}: correct")
+        return True
+
+
+# ----------------------------------------------------------------------------------------------
+# statistics for figures: a confidence interval of a mean over sequences
+# ----------------------------------------------------------------------------------------------
+def bootstrap_mean_ci(values, groups, n_boot: int = 2000, level: float = 0.95, seed: int = 0):
+    """A percentile-bootstrap confidence interval of the mean of ``values`` (one per frame, e.g.
+    a frame's mean per-vertex error) that resamples whole **groups** (sequences) with
+    replacement: frames of one sequence are nearly the same mesh, so resampling frames would
+    pretend there are many more independent measurements than there are.
+
+    values (M,), groups (M,) → (mean, low, high), the mean over all frames (frame-weighted, as
+    Table 2 averages) and the ``level`` interval of the resampled means. Paired comparisons:
+    pass the per-frame differences of two methods. Seeded, so the same inputs give the same
+    interval."""
+    v = np.asarray(values, dtype=np.float64).ravel()
+    g = np.asarray(groups).ravel()
+    if v.shape != g.shape:
+        raise ValueError(f"values and groups must have one entry per frame: got {v.shape} and {g.shape}")
+    if v.size == 0:
+        raise ValueError("bootstrap_mean_ci needs at least one value")
+    if not np.isfinite(v).all():
+        raise ValueError("bootstrap_mean_ci: values contain NaN or inf")
+    if not 0 < level < 1:
+        raise ValueError(f"level must lie in (0, 1), got {level}")
+    _, inv = np.unique(g, return_inverse=True)
+    sums = np.bincount(inv, weights=v)                 # per-group sums and sizes
+    sizes = np.bincount(inv).astype(np.float64)
+    rng = np.random.default_rng(seed)
+    pick = rng.integers(0, len(sums), size=(n_boot, len(sums)))
+    boot = sums[pick].sum(1) / sizes[pick].sum(1)
+    a = (1 - level) / 2
+    lo, hi = np.quantile(boot, [a, 1 - a])
+    return float(v.mean()), float(lo), float(hi)
+
+
+# ----------------------------------------------------------------------------------------------
+# pictures: a floor under posed bodies, colour ranges fitted to the data, widgets + static PNG
+# ----------------------------------------------------------------------------------------------
+FLOOR_RGB = (214, 214, 214)
+
+
+def with_floor(meshes, faces, rgb=None, scalars=None, pad: float = 0.2):
+    """Stand every mesh on a floor: each (N, 3) mesh is lifted so that its lowest point is at
+    y = 0, and a square floor (2 triangles, light grey) is added under it, ``pad`` metres wider
+    than the body's footprint on every side. Returns (meshes, faces, rgb, scalars) to pass on
+    to ``viz.render_meshes``: the meshes get 4 more vertices each, ``faces`` the floor's two
+    triangles, ``rgb`` (if given) the floor's colour and ``scalars`` (if given) NaN on the floor
+    (drawn in the NaN colour, outside the colour bar). Use a view from above the horizon
+    (``"three-quarter"``) to see the floor; seen exactly from the front it is a line."""
+    faces_np = as_array(faces).astype(np.int64)
+    if faces_np.ndim != 2 or faces_np.shape[1] != 3:
+        raise ValueError(f"faces must be (F, 3), got {faces_np.shape}")
+    if not isinstance(meshes, (list, tuple)):
+        meshes = [meshes]
+    out = []
+    for m in meshes:
+        v = as_array(m)
+        if v.ndim != 2 or v.shape[1] != 3:
+            raise ValueError(f"each mesh must be (N, 3), got {v.shape}")
+        v = v - [0.0, v[:, 1].min(), 0.0]
+        lo, hi = v.min(0) - pad, v.max(0) + pad
+        y = -1e-3                                         # a millimetre below the soles
+        floor = np.array([[lo[0], y, lo[2]], [hi[0], y, lo[2]], [hi[0], y, hi[2]], [lo[0], y, hi[2]]])
+        out.append(np.concatenate([v, floor]))
+    n = out[0].shape[0] - 4
+    if any(o.shape[0] - 4 != n for o in out):
+        raise ValueError("with_floor: all meshes must share one vertex count (they share faces)")
+    floor_faces = np.array([[n, n + 2, n + 1], [n, n + 3, n + 2]])
+    faces_out = np.concatenate([faces_np, floor_faces])
+    rgb_out = None
+    if rgb is not None:
+        rgb_out = [None if c is None else np.concatenate([np.asarray(c, np.uint8).reshape(n, 3),
+                                                           np.tile(np.array(FLOOR_RGB, np.uint8), (4, 1))])
+                   for c in rgb]
+    scal_out = None
+    if scalars is not None:
+        scal_out = [None if s is None else np.concatenate([as_array(s).reshape(n), np.full(4, np.nan)]) for s in scalars]
+    if rgb_out is None and scal_out is None:   # plain skin on a grey floor
+        from .viz import SKIN
+        skin = np.array([int(SKIN[i:i + 2], 16) for i in (1, 3, 5)], np.uint8)
+        rgb_out = [np.concatenate([np.tile(skin, (n, 1)), np.tile(np.array(FLOOR_RGB, np.uint8), (4, 1))]) for _ in out]
+    return out, faces_out, rgb_out, scal_out
+
+
+def fitted_range(values, low: float = 0.0, high: float = 99.0, symmetric: bool = False, name: str = "values",
+                 unit: str = "", show: bool = True, from_zero: bool = False):
+    """A colour range fitted to the data it will show: the ``low``–``high`` percentiles of all
+    finite ``values`` (arrays or a list of them); ``symmetric`` → ±max(|low|, |high|) around 0,
+    for signed fields; ``from_zero`` → [0, high percentile], for sizes and errors. Prints the range it chose and the data's full range, so that the reader
+    knows what the colours mean and what was clipped. Returns [lo, hi]."""
+    arrs = values if isinstance(values, (list, tuple)) else [values]
+    flat = np.concatenate([as_array(a).ravel() for a in arrs if a is not None])
+    flat = flat[np.isfinite(flat)]
+    if flat.size == 0:
+        raise ValueError(f"fitted_range: no finite {name} to fit a colour range to")
+    lo, hi = np.percentile(flat, [low, high])
+    if symmetric:
+        m = max(abs(lo), abs(hi))
+        lo, hi = -m, m
+    elif from_zero:
+        lo = 0.0
+    if hi <= lo:
+        hi = lo + 1e-12
+    if show:
+        print(f"colour range of {name}: [{lo:.3g}, {hi:.3g}]{' ' + unit if unit else ''} "
+              f"(data {flat.min():.3g} … {flat.max():.3g}; percentiles {low:g}–{high:g})")
+    return [float(lo), float(hi)]
+
+
+def show_widget(widget, picture, caption: str = "static picture of the widget's first state (for saved outputs)"):
+    """Display an interactive widget AND a static picture of it in the same cell, so that the
+    saved notebook shows a PNG where no widget can run (GitHub, VS Code, nbconvert)."""
+    from IPython.display import Markdown, display
+    display(widget)
+    display(Markdown(f"*{caption}:*"))
+    display(picture)
+
+
+def epoch_printer(total_epochs: int):
+    """A ``Trainer`` callback that prints one line per finished epoch. Printed text is what a saved
+    notebook keeps; a progress-bar widget would be saved showing its first state ("0 %")."""
+    import time
+    t0 = [time.perf_counter()]
+
+    def callback(trainer, row):
+        val = row.get("val_recon_mm")
+        val_s = f" | held-out {val:.2f} mm" if val is not None else ""
+        total = row.get("total")
+        loss_s = f" | loss {total:.4f}" if total is not None else ""
+        print(f"epoch {int(row['epoch']):>3d}/{total_epochs} | step {int(row.get('step', trainer.step)):>5d}{loss_s}{val_s}"
+              f" | {time.perf_counter() - t0[0]:.0f} s", flush=True)
+    return callback

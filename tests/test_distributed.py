@@ -26,6 +26,16 @@ ARGS = ["--profile", "ci", "--data", str(synthcape.SAMPLE_PATH), "--epochs", str
         "--checkpoint-every-steps", str(EVERY), "--checkpoint-every", "100"]
 
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """The subprocesses run single-threaded (_env); so do this process's runs that are compared
+    with them bit for bit (a float sum's order depends on the thread count)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def _env(**kw):
     env = {k: v for k, v in os.environ.items() if k not in ("WORLD_SIZE", "RANK", "LOCAL_RANK")}
     env = {**env, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "CAPE_LITE_DIST_TIMEOUT": "60", **kw}
