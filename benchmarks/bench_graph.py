@@ -49,7 +49,8 @@ from bench_body import machine_line, print_table, time_calls  # noqa: E402
 
 from cape_lite import load_body  # noqa: E402
 from cape_lite.config import get_profile  # noqa: E402
-from cape_lite.graph import (ChebConv, adjacency, check_mesh, mesh_sampling, scaled_laplacian,  # noqa: E402
+from cape_lite.mesh_sampling import mesh_sampling  # noqa: E402
+from cape_lite.graph import (ChebConv, adjacency, check_mesh, scaled_laplacian,  # noqa: E402
                              sparse_matmul, to_torch_sparse)
 
 RTOL = 1e-4      # max |Δ| / max |reference| for outputs and every gradient (float32)

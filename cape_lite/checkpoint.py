@@ -22,7 +22,7 @@ import torch
 from ._io import atomic_write, content_hash
 from .body import body_hash, load_body_cached
 from .config import ModelConfig, TrainConfig
-from .graph import MeshSampling
+from .mesh_sampling import MeshSampling
 from .model import CAPE
 
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "READABLE_VERSIONS", "CHECKPOINT_NAME", "RESUMABLE_FIELDS",

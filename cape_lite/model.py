@@ -21,7 +21,8 @@ import torch
 from torch import nn
 
 from .config import ModelConfig, model_config
-from .graph import ChebConv, MeshSampling, Pool, ResBlock, Unpool, mesh_sampling
+from .graph import ChebConv, Pool, ResBlock, Unpool
+from .mesh_sampling import MeshSampling, mesh_sampling
 
 __all__ = ["ModelConfig", "model_config", "CAPE", "PatchDiscriminator", "ConditionNets",
            "clothed_region_mask", "POSE_DIM", "N_CLOTHING"]
@@ -120,7 +121,7 @@ class CAPE(nn.Module):
     """The conditional Mesh-VAE generator (encoder + decoder + condition networks).
 
     ``CAPE(config, sampling=None)``: ``sampling`` is the body template's
-    :class:`~cape_lite.graph.MeshSampling` (built and cached from the config's body when None).
+    :class:`~cape_lite.mesh_sampling.MeshSampling` (built and cached from the config's body when None).
     """
 
     def __init__(self, config: ModelConfig, sampling: MeshSampling | None = None):

@@ -23,18 +23,14 @@ from ``data_samples/body/``. Taught (as a reading) in ``notebooks/00_welcome.ipy
 """
 from __future__ import annotations
 
-import json
-import platform
-import time
-from dataclasses import asdict, dataclass, field
-from pathlib import Path
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
 import torch
 from tqdm.auto import tqdm
 
-from .body import CLOTHING_JOINTS, JOINT_NAMES, PARENTS, PART_NAMES, BodyModel, body_content_hash, pose_features, rigid_transforms
+from .body import JOINT_NAMES, pose_features, rigid_transforms
 from .geometry import barycentric_closest_points, rodrigues
 from .topology import topology
 

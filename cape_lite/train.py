@@ -598,7 +598,6 @@ class Trainer:
         a checkpoint it starts afresh. ``resume=False`` starts afresh and overwrites the
         checkpoint and log."""
         from tqdm.auto import tqdm
-        tc = self.train_config
         self._saved_step = None
         if resume and self.checkpoint_path.exists():
             ck = read_checkpoint(self.checkpoint_path)

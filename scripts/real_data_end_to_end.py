@@ -141,7 +141,7 @@ def run(smpl, cape, out, profile="ci", max_steps=4, progress=False, log=print) -
     from cape_lite.body import load_body_cached
     from cape_lite.cape_raw import pack_cape_raw
     from cape_lite.checkpoint import load_checkpoint
-    from cape_lite.graph import mesh_sampling
+    from cape_lite.mesh_sampling import mesh_sampling
     from cape_lite.model import clothed_region_mask
     from cape_lite.poses import named_pose
     from cape_lite.train import Trainer

@@ -5,8 +5,8 @@ import torch
 import trimesh
 
 from cape_lite import load_body
-from cape_lite.graph import (ChebConv, MeshGraphError, Pool, ResBlock, Unpool, adjacency, check_mesh, laplacian,
-                             mesh_sampling, scaled_laplacian)
+from cape_lite.graph import (ChebConv, MeshGraphError, Pool, ResBlock, Unpool, adjacency, check_mesh, laplacian, scaled_laplacian)
+from cape_lite.mesh_sampling import mesh_sampling
 from conftest import require
 
 
@@ -210,15 +210,15 @@ def test_feature_size_mismatch():
 
 
 def test_sampling_round_trips_through_arrays_without_decimating(body2k, tmp_path, monkeypatch):
-    from cape_lite import graph
-    from cape_lite.graph import MeshSampling
+    import cape_lite.mesh_sampling as sampling_mod
+    from cape_lite.mesh_sampling import MeshSampling
     v, f = body2k
     a = mesh_sampling(v, f, cache=False)
     arrays = a.to_arrays()
 
     def no_decimation(*args, **kw):
         raise AssertionError("the decimation must not run")
-    monkeypatch.setattr(graph, "_decimate_subset", no_decimation)
+    monkeypatch.setattr(sampling_mod, "_decimate_subset", no_decimation)
     b = MeshSampling.from_arrays(arrays, vertices=v, faces=f)
     assert b.sizes == a.sizes and all((x != y).nnz == 0 for x, y in zip(a.up, b.up))
     assert all(np.array_equal(x, y) for x, y in zip(a.faces, b.faces))

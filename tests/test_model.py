@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from cape_lite import model
-from cape_lite.graph import ChebConv, ResBlock, mesh_sampling
+from cape_lite.graph import ChebConv, ResBlock
+from cape_lite.mesh_sampling import mesh_sampling
 from cape_lite.model import CAPE, N_CLOTHING, POSE_DIM, ModelConfig, PatchDiscriminator, model_config
 from cape_lite import cape_raw, checkpoint, config, splits, synthcape  # noqa: F401
 from cape_lite.body import body_hash, load_body_cached  # noqa: F401

@@ -372,7 +372,7 @@ def test_release_switches_train_and_report_the_discriminator(data, tmp_path):
 def test_checkpoints_load_without_the_decimation(reference, data, tmp_path, monkeypatch):
     """A checkpoint holds its coarse meshes: with the decimation unavailable and no sampling cache,
     the shipped generator and a trained one load and reconstruct exactly as before."""
-    from cape_lite import graph
+    import cape_lite.mesh_sampling as sampling_mod
     from cape_lite.sample import PRETRAINED_PATH
     idx = np.arange(6)
     batch = [torch.from_numpy(np.ascontiguousarray(a[idx], np.float32)) for a in (data.disp, data.rot, data.clo_label)]
@@ -380,7 +380,7 @@ def test_checkpoints_load_without_the_decimation(reference, data, tmp_path, monk
 
     def unavailable(*a, **k):
         raise ImportError("fast_simplification is not installed")
-    monkeypatch.setattr(graph, "_decimate_subset", unavailable)
+    monkeypatch.setattr(sampling_mod, "_decimate_subset", unavailable)
     monkeypatch.setenv("CAPE_LITE_CACHE", str(tmp_path))
     for p, want in normal.items():
         m, info = checkpoint.load_checkpoint(p)

@@ -107,7 +107,6 @@ def generator_data(info=None, profile=None, progress: bool = False):
     ``load_pretrained()``), so that "real" and "fake" differ by the model and not by a change of
     the data generator since it was trained; else the profile's SynthCAPE (``ci``: the shipped
     sample). Returns (data, note) with a note saying which."""
-    from ..body import load_body_cached
     from ..config import cache_dir, get_profile
     from ..datasets import load
     from ..synthcape import SynthSpec, load_sample, make_synthcape
