@@ -128,7 +128,6 @@ def render_meshes(meshes, faces, titles=None, scalars=None, cmap="coolwarm", cli
     Writes a PNG to ``path`` if given.
     """
     import pyvista as pv
-    from PIL import Image
 
     if not isinstance(meshes, (list, tuple)):
         meshes = [meshes]
@@ -194,12 +193,7 @@ def render_meshes(meshes, faces, titles=None, scalars=None, cmap="coolwarm", cli
         pl.camera.view_angle = 30
         if has_bar and i == n - 1:  # leave the colour bar its own strip on the right
             pl.camera.SetWindowCenter(0.2, 0.0)  # shifts the view right: the mesh moves left
-    img = pl.screenshot(return_img=True)
-    pl.close()
-    pic = Picture(Image.fromarray(img))
-    if path is not None:
-        pic.save(path)
-    return pic
+    return _picture(pl, path)
 
 
 # --------------------------------------------------------------------------------------
@@ -209,6 +203,17 @@ def render_meshes(meshes, faces, titles=None, scalars=None, cmap="coolwarm", cli
 NEUTRAL = "#c9c4bd"
 # a matte clay with a little specular: folds read from the shading, not from colours
 NEUTRAL_MATERIAL = dict(color=NEUTRAL, smooth_shading=True, ambient=0.18, diffuse=0.85, specular=0.25, specular_power=18)
+
+
+def _picture(pl, path=None) -> "Picture":
+    """The plotter's screenshot as a Picture (saved to ``path`` when given); closes the plotter."""
+    from PIL import Image
+    img = pl.screenshot(return_img=True)
+    pl.close()
+    pic = Picture(Image.fromarray(img))
+    if path is not None:
+        pic.save(path)
+    return pic
 
 
 def _frame_camera(pl, pts, W, H, view="front", pad=1.06):
@@ -233,7 +238,6 @@ def render_grid(rows, faces, rgb=None, row_labels=None, gap: float = 0.15, row_g
     (a grey line), columns spaced by the widest mesh + ``gap`` (m). ``rgb``: per-vertex uint8
     colours, nested like ``rows``; ``row_labels``: one text per row at its left."""
     import pyvista as pv
-    from PIL import Image
     f = _np(faces).astype(np.int64)
     R = len(rows)
     verts = [[_np(v).astype(np.float64) for v in row] for row in rows]
@@ -274,12 +278,7 @@ def render_grid(rows, faces, rgb=None, row_labels=None, gap: float = 0.15, row_g
             py = coord.GetComputedDisplayValue(pl.renderer)[1]
             actor = pl.add_text(str(text), position=(6, int(py)), font_size=max(8, H // (40 * max(R, 1)) + 6), color="black")
             _use_font(actor.GetTextProperty())
-    img = pl.screenshot(return_img=True)
-    pl.close()
-    pic = Picture(Image.fromarray(img))
-    if path is not None:
-        pic.save(path)
-    return pic
+    return _picture(pl, path)
 
 
 def render_frames(vertices, faces, rgb=None, window_size=(360, 480), view="front") -> list:
