@@ -1,5 +1,5 @@
-"""Command line: ``python -m cape_lite demo | build-body | synth | train | evaluate | fit``. Later
-chapters add explore, fit and study; each command only calls library functions."""
+"""Command line: ``python -m cape_lite demo | build-body | synth | train | evaluate | explore |
+study | fit``; each command only calls library functions (no logic lives only here)."""
 from __future__ import annotations
 
 import argparse

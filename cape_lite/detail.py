@@ -3,8 +3,10 @@ blocks keep — next to the mean per-vertex error, which rewards smooth averages
 
 A displacement field on the mesh splits into graph frequencies: the eigenvectors of the
 normalised graph Laplacian L = I − D^−½ W D^−½ (eigenvalues λ in [0, 2]); small λ are smooth
-modes (looseness, length), large λ vary from vertex to vertex (folds, creases). Notebook 02
-measures the data with it, notebook 05 the models.
+modes (looseness, length), large λ vary from vertex to vertex (folds, creases).
+``notebooks/02_clothing_as_displacements.ipynb`` measures the data with it
+(:func:`cape_lite.synthcape.detail_measures`); measuring the models with it is the next step of
+the model-fidelity work.
 
 * :class:`SpectralBasis` — the eigenbasis of a mesh (dense ``eigh``: ~1–2 s at 2k vertices,
   cached per mesh), the projection of fields onto it, and the split at a cut-off λ;

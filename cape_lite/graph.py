@@ -1,5 +1,6 @@
 """Graph convolutions on meshes: the mesh graph, its normalised Laplacian, Chebyshev
-convolution, CoMA's mesh down/up-sampling and CAPE's residual blocks.
+convolution, the layers that apply CoMA's down/up-sampling matrices (built by
+:mod:`cape_lite.mesh_sampling`) and CAPE's residual blocks.
 
 Taught in ``notebooks/03_graph_convolutions.ipynb``.
 

@@ -8,7 +8,8 @@ and sampling z from it keeps samples where the decoder has seen data. The offici
 ships such a mixture (``data/pretrained_gmm.pkl``: scikit-learn, 10 full-covariance
 components on the 18-D z) that none of its code uses; here it is fitted, shipped with a
 checkpoint as plain arrays (``torch.load(weights_only=True)`` reads them; a pickled sklearn
-object would not load that way), and used by sampling.
+object would not load that way), and used by sampling: the explorer of
+``notebooks/06_sampling_and_latent_space.ipynb`` draws its random codes from it.
 """
 from __future__ import annotations
 

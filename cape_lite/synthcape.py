@@ -195,29 +195,12 @@ def load_sample() -> ClothingData:
 # --------------------------------------------------------------------------------------
 # detail measures: is there anything in the data a linear basis cannot hold?
 # --------------------------------------------------------------------------------------
-def _normalised_laplacian(faces: np.ndarray, n: int):
-    """L = I − D^−½ W D^−½ of the mesh graph (the operator of notebook 03), dense (n, n)."""
-    import scipy.sparse as sp
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    W = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
-    W = ((W + W.T) > 0).astype(np.float64)
-    d = np.asarray(W.sum(1)).ravel()
-    dm = sp.diags(1 / np.sqrt(np.maximum(d, 1)))
-    return (sp.eye(n) - dm @ W @ dm).toarray(), W
-
-
-_EIG_CACHE: dict = {}
-
-
 def _laplacian_basis(body: BodyModel):
-    key = body_hash(body)
-    if key not in _EIG_CACHE:
-        f = body.faces.cpu().numpy()
-        L, W = _normalised_laplacian(f, body.num_vertices)
-        lam, U = np.linalg.eigh(L)
-        _EIG_CACHE.clear()
-        _EIG_CACHE[key] = (lam, U, W)
-    return _EIG_CACHE[key]
+    """(λ, U, W): the normalised graph Laplacian's spectrum and eigenvectors of the body mesh
+    (:func:`cape_lite.detail.spectral_basis`, computed once per mesh) and its adjacency."""
+    from .detail import spectral_basis
+    basis = spectral_basis(body.faces, body.num_vertices)
+    return basis.eigenvalues, basis.eigenvectors, body.topology.adjacency
 
 
 def detail_measures(data: ClothingData, body: BodyModel | None = None, n_components: int = 18,

@@ -1,5 +1,6 @@
 """Pictures: static renders of body meshes with pyvista (off-screen), for notebooks, the demo
-and saved outputs. Chapter 06 adds the interactive latent-space explorer here.
+and saved outputs, including the neutral shaded material that shows folds. The interactive
+latent-space explorer is :mod:`cape_lite.explore`.
 
 Off-screen rendering without X: VTK's OSMesa window (``libosmesa6``), selected by
 ``VTK_DEFAULT_OPENGL_WINDOW=vtkOSOpenGLRenderWindow`` (set here when there is no display).
