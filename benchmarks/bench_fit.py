@@ -4,7 +4,7 @@ profile's fitting sizes, and what the 120-example Table 3 would take at that rat
     python benchmarks/bench_fit.py            # the profile's batch (CAPE_LITE_PROFILE, default 'course')
     python benchmarks/bench_fit.py --batch 4
 
-Examples are frames of the shipped SynthCAPE sample rendered by ``fit.make_examples``; the
+Examples are frames of the shipped SynthCAPE sample rendered by ``table3.make_examples``; the
 silhouette fit without clothing (the Table 3 ablation) is timed too.
 """
 from __future__ import annotations
@@ -20,7 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_body import cpu_busy, machine_line, print_table  # noqa: E402
-from cape_lite import fit  # noqa: E402
+from cape_lite import fit, table3  # noqa: E402
 from cape_lite.body import load_body_cached  # noqa: E402
 from cape_lite.config import get_profile  # noqa: E402
 from cape_lite.sample import load_pretrained  # noqa: E402
@@ -41,7 +41,7 @@ def main(argv=None) -> int:
           f"steps + {cfg.camera_steps} camera steps, {cfg.cape_steps} SMPLify + CAPE steps, batch {B}\n")
     body = load_body_cached(prof.model_body)
     data = load_sample()
-    ex = fit.make_examples(body, data, fit.select_examples(data, B, split_name=("train", "test", "unseen_pose")), cfg)
+    ex = table3.make_examples(body, data, table3.select_examples(data, B, split_name=("train", "test", "unseen_pose")), cfg)
     prior, model = fit.load_pose_prior(), load_pretrained()[0]
     t0 = time.perf_counter()
     r0 = fit.smplify(body, ex.keypoints, ex.camera, cfg, prior)

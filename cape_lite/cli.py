@@ -241,7 +241,8 @@ def _study(a, study) -> int:
 
 def _cmd_fit(a) -> int:
     def run():
-        from .fit import FitError, run_table3
+        from .fit import FitError
+        from .table3 import run_table3
         if a.n is not None and a.n < 1:
             print(f"error: --n must be ≥ 1, got {a.n}", file=sys.stderr)
             return 2

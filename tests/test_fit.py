@@ -11,7 +11,8 @@ from cape_lite.body import JOINT_NAMES, load_body_cached
 from cape_lite.config import get_profile
 from cape_lite.fit import (BODY25_TO_SMPL, OPENPOSE_BODY25, FitError, PosePrior, aligned_vertex_error, angle_prior,
                            body_joints, check_keypoints, fit_pose_prior, gmof, load_openpose_json, load_pose_prior,
-                           make_examples, openpose_to_smpl, prior_poses, select_examples, smplify, smplify_cape)
+                           openpose_to_smpl, prior_poses, smplify, smplify_cape)
+from cape_lite.table3 import make_examples, select_examples
 from cape_lite.model import clothed_region_mask
 from cape_lite.render import Camera
 from cape_lite.synthcape import load_sample
