@@ -171,7 +171,8 @@ def _cmd_evaluate(a) -> int:
 def _cmd_explore(a) -> int:
     """explore: the latent-space explorer as a trame web page on localhost (chapter 06)."""
     def run():
-        from .explore import ExplorerError, serve
+        from .explore import ExplorerError
+        from .explore_app import serve
         try:
             return serve(a.checkpoint, port=a.port, host=a.host, open_browser=a.open)
         except ExplorerError as e:

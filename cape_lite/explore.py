@@ -6,7 +6,7 @@ rotatable, zoomable 3D view. Taught in ``notebooks/06_sampling_and_latent_space.
   controls beside pyvista's trame view (server rendering through OSMesa); a saved notebook
   carries a static PNG of the explorer's state next to the widget.
 - Outside Jupyter: ``python -m cape_lite explore [--checkpoint PATH] [--port N]`` serves the same
-  explorer as a trame web page on localhost (:func:`serve`).
+  explorer as a trame web page on localhost (:func:`cape_lite.explore_app.serve`).
 
 How it stays fast (the habits of viser's and aitviewer's SMPL viewers): widget callbacks only
 record the new state and mark it dirty; a flush at most every ``min_interval`` seconds decodes
@@ -22,7 +22,6 @@ shipped generator carries one) when there is one, else from N(0, T² I) with the
 """
 from __future__ import annotations
 
-import base64
 import time
 from collections import OrderedDict
 
@@ -34,9 +33,10 @@ from .clothing import CLOTHING_TYPES, clothing_one_hot
 from .model import clothed_region_mask
 from .poses import MOTIONS, NAMED_POSES, check_poses, motion_sequence, named_pose, pose_condition
 from .sample import check_z, load_pretrained, posterior_axes
+from .explore_widgets import ExplorerWidgets
 from .viz import NEUTRAL_MATERIAL, Picture, _frame_camera, _use_font, to_polydata
 
-__all__ = ["LatentExplorer", "ExplorerError", "explorer", "serve", "build_app"]
+__all__ = ["LatentExplorer", "ExplorerError", "explorer"]
 
 
 class ExplorerError(ValueError):
@@ -52,7 +52,7 @@ def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
 
 
-class LatentExplorer:
+class LatentExplorer(ExplorerWidgets):
     """An explorer of one generator's latent space (``model``; the shipped one when None) on its
     body. ``posterior``: a :func:`~cape_lite.sample.posterior_axes` dict (or codes μ (M, nz) to
     compute it from); without it the sliders move along z's own coordinates with std 1.
@@ -403,178 +403,6 @@ class LatentExplorer:
             self._plotter.close()
         self._plotter = self._view = self._widget = None
 
-    # ---- ipywidgets ------------------------------------------------------------------
-    def _status_text(self):
-        t = self.timings
-        if self.message:
-            return f"<span style='color:#b00020'><b>not applied:</b> {self.message}</span>"
-        return (f"decode {t.get('decode_ms', 0):.0f} ms · pose {t.get('pose_ms', 0):.0f} ms · "
-                f"push {t.get('push_ms', 0):.0f} ms · render {t.get('render_ms', 0):.0f} ms · total {t.get('total_ms', 0):.0f} ms "
-                f"(update {self.n_updates}, decodes {self.n_decodes})")
-
-    def _show_status(self):
-        if self._controls is not None:
-            self._controls["status"].value = self._status_text()
-            self._sync_controls()
-
-    def _sync_controls(self):
-        """Show the state set from Python (set/reset/random) in the widgets, without firing them."""
-        c = self._controls
-        if getattr(self, "_guard", False):
-            return
-        self._guard = True
-        try:
-            for k in range(self.n_axes):
-                c[f"z{k}"].value = float(self.sliders[k])
-            for k in range(3):
-                c[f"beta{k}"].value = float(self.betas[k])
-            c["clothing"].value = self.clothing
-            c["temperature"].value = self.temperature
-            c["frame"].value = self.frame
-            c["motion"].value = self.motion if self.pose_name is None else "(named pose)"
-            if self.pose_name in NAMED_POSES:
-                c["pose"].value = self.pose_name
-        finally:
-            self._guard = False
-
-    def controls(self):
-        """The ipywidgets controls (built once): a dict of name → widget."""
-        if self._controls is not None:
-            return self._controls
-        import ipywidgets as w
-        lay = w.Layout(width="330px")
-        c = {}
-        ex = self.posterior["explained"]
-        for k in range(self.n_axes):
-            c[f"z{k}"] = w.FloatSlider(value=0.0, min=-3, max=3, step=0.05, description=f"axis {k + 1}",
-                                       tooltip=f"{100 * ex[k]:.0f} % of the posterior variance", layout=lay,
-                                       continuous_update=True, readout_format=".2f")
-        c["clothing"] = w.Dropdown(options=list(CLOTHING_TYPES), value=self.clothing, description="clothing", layout=lay)
-        c["motion"] = w.Dropdown(options=["(named pose)"] + sorted(MOTIONS), value=self.motion if self.pose_name is None
-                                 else "(named pose)", description="motion", layout=lay)
-        c["frame"] = w.IntSlider(value=self.frame, min=0, max=self.n_frames - 1, description="frame", layout=lay)
-        c["pose"] = w.Dropdown(options=sorted(NAMED_POSES), value=self.pose_name or "a-pose", description="pose", layout=lay)
-        for k in range(3):
-            c[f"beta{k}"] = w.FloatSlider(value=float(self.betas[k]), min=-2.5, max=2.5, step=0.05,
-                                          description=f"β{k + 1}", layout=lay)
-        c["temperature"] = w.FloatSlider(value=self.temperature, min=0, max=2, step=0.05, description="T", layout=lay)
-        c["reset"] = w.Button(description="reset", layout=w.Layout(width="110px"))
-        c["random"] = w.Button(description="random z", layout=w.Layout(width="110px"))
-        c["status"] = w.HTML(self._status_text(), layout=w.Layout(width="340px"))
-        self._controls = c
-        self._guard = False
-
-        def guarded(fn):
-            def cb(change=None):
-                if self._guard:
-                    return
-                try:
-                    fn(change)
-                except ExplorerError as e:
-                    self.message = str(e)
-                    self._show_status()
-            return cb
-
-        def on_slider(_):
-            self.sliders = np.array([c[f"z{k}"].value for k in range(self.n_axes)], np.float32)
-            self.request()
-
-        def on_beta(_):
-            self.set(betas=[c[f"beta{k}"].value for k in range(3)], now=False)
-            self.request()
-
-        def on_motion(_):
-            if c["motion"].value == "(named pose)":
-                self.set(pose=c["pose"].value, now=False)
-            else:
-                self.set(motion=c["motion"].value, now=False)
-            self.request()
-
-        def on_pose(_):
-            c["motion"].value = "(named pose)"
-            self.set(pose=c["pose"].value, now=False)
-            self.request()
-
-        def on_frame(_):
-            if self.pose_name is not None:
-                self._guard = True
-                c["motion"].value = self.motion
-                self._guard = False
-            self.set(frame=c["frame"].value, pose=None, now=False)
-            self.request()
-
-        def zero_sliders():
-            self._guard = True
-            for k in range(self.n_axes):
-                c[f"z{k}"].value = 0.0
-            self._guard = False
-
-        def on_reset(_):
-            zero_sliders()
-            self.reset()
-
-        def on_random(_):
-            zero_sliders()
-            self.random()
-
-        for k in range(self.n_axes):
-            c[f"z{k}"].observe(guarded(on_slider), "value")
-        for k in range(3):
-            c[f"beta{k}"].observe(guarded(on_beta), "value")
-        c["clothing"].observe(guarded(lambda _: (self.set(clothing=c["clothing"].value, now=False), self.request())), "value")
-        c["motion"].observe(guarded(on_motion), "value")
-        c["pose"].observe(guarded(on_pose), "value")
-        c["frame"].observe(guarded(on_frame), "value")
-        c["temperature"].observe(guarded(lambda _: self.set(temperature=c["temperature"].value, now=False)), "value")
-        c["reset"].on_click(guarded(on_reset))
-        c["random"].on_click(guarded(on_random))
-        return c
-
-    def widget(self):
-        """The app (built once per explorer): controls on the left, pyvista's trame view on the right."""
-        if self._widget is not None:
-            return self._widget
-        import ipywidgets as w
-        try:
-            from IPython import get_ipython
-            kernel = getattr(get_ipython(), "kernel", None)
-        except ImportError:
-            kernel = None
-        if kernel is None:
-            raise ExplorerError("the interactive explorer needs a Jupyter kernel (JupyterLab); outside Jupyter use "
-                                "`python -m cape_lite explore` or .snapshot()")
-        try:
-            import trame_pyvista  # noqa: F401  (registers the trame backends)
-        except ImportError:
-            pass
-        c = self.controls()
-        W, H = self.window_size
-        view = self._plotter.show(jupyter_backend="trame", return_viewer=True, auto_close=False, jupyter_kwargs=dict(
-            mode="server", collapse_menu=True, add_menu=False, width=f"{W + 20}px", height=f"{H + 20}px"))
-        self._view = getattr(view, "viewer", None)
-        if hasattr(view, "layout"):  # a fixed size: the iframe would otherwise shrink to fit the HBox
-            view.layout.width = view.layout.min_width = f"{W + 24}px"
-            view.layout.height = f"{H + 24}px"
-        left = w.VBox([w.HTML("<b>CAPE latent explorer</b> — sliders: principal axes of the posterior (in stds)")] +
-                      [c[f"z{k}"] for k in range(self.n_axes)] + [w.HBox([c["reset"], c["random"]]), c["temperature"],
-                      c["clothing"], c["motion"], c["frame"], c["pose"], c["beta0"], c["beta1"], c["beta2"], c["status"]])
-        self._widget = w.HBox([left, view])
-        self._widget.add_class("cape-latent-explorer")
-        return self._widget
-
-    def _repr_mimebundle_(self, include=None, exclude=None):
-        png = base64.b64encode(self.snapshot()._repr_png_()).decode()
-        try:
-            bundle = self.widget()._repr_mimebundle_(include=include, exclude=exclude) or {}
-        except Exception as e:  # no trame/jupyter frontend: the picture alone
-            self.message = f"interactive view unavailable: {e}"
-            bundle = {"text/plain": repr(self)}
-        if isinstance(bundle, tuple):
-            bundle = bundle[0]
-        bundle = dict(bundle)
-        bundle["image/png"] = png
-        return bundle
-
     def __repr__(self):
         return (f"LatentExplorer({self.model.config.body}, nz={self.nz}, {self._label()}, "
                 f"|z|={np.linalg.norm(self.z):.2f})")
@@ -595,114 +423,3 @@ def explorer(model=None, body=None, posterior=None, **kw) -> LatentExplorer:
         _SHARED.clear()
         ex = _SHARED[key] = LatentExplorer(model, body, posterior, **kw)
     return ex
-
-
-# --------------------------------------------------------------------------------------
-# the same explorer as a trame web app (python -m cape_lite explore)
-# --------------------------------------------------------------------------------------
-
-def build_app(ex: LatentExplorer, server=None):
-    """A trame (Vue 3 / Vuetify 3) page: the controls in a drawer, the explorer's plotter as a
-    server-rendered view. Returns the trame server."""
-    from trame.app import get_server
-    from trame.ui.vuetify3 import SinglePageWithDrawerLayout
-    from trame.widgets import html
-    from trame.widgets import vuetify3 as v3
-    from trame_pyvista import PyVistaRemoteView
-
-    server = server or get_server("cape-explore", client_type="vue3")
-    state = server.state
-    names = [f"z{k}" for k in range(ex.n_axes)]
-    for n in names:
-        state[n] = 0.0
-    state.update(clothing=ex.clothing, clothing_types=list(CLOTHING_TYPES), motion=ex.motion, motions=sorted(MOTIONS),
-                 frame=0, n_frames=ex.n_frames, beta0=0.0, beta1=0.0, beta2=0.0, temperature=ex.temperature,
-                 status=ex._status_text(), n_updates=ex.n_updates)
-
-    def push_status():
-        state.status = ex._status_text()
-        state.n_updates = ex.n_updates
-
-    @state.change(*names)
-    def _on_z(**kw):
-        try:
-            ex.set(sliders=[float(kw.get(n, state[n])) for n in names])
-        except ExplorerError:
-            pass
-        push_status()
-
-    @state.change("clothing", "motion", "frame", "beta0", "beta1", "beta2", "temperature")
-    def _on_other(clothing, motion, frame, beta0, beta1, beta2, temperature, **_):
-        try:
-            ex.set(clothing=clothing, motion=motion, frame=int(frame), betas=[beta0, beta1, beta2],
-                   temperature=float(temperature))
-        except (ExplorerError, ValueError, TypeError):
-            pass
-        push_status()
-
-    def on_reset():
-        with state:
-            for n in names:
-                state[n] = 0.0
-        ex.reset()
-        push_status()
-
-    def on_random():
-        with state:
-            for n in names:
-                state[n] = 0.0
-        ex.random()
-        push_status()
-
-    with SinglePageWithDrawerLayout(server) as layout:
-        layout.title.set_text("CAPE-lite latent explorer")
-        with layout.drawer as drawer:
-            drawer.width = 340
-            with v3.VContainer(classes="pa-2"):
-                html.Div("z along the posterior's principal axes (in stds)", classes="text-caption")
-                for k, n in enumerate(names):
-                    v3.VSlider(v_model=(n, 0.0), min=-3, max=3, step=0.05, label=f"axis {k + 1}", hide_details=True,
-                               density="compact", classes=f"cape-z{k}", thumb_label=True)
-                with html.Div(classes="d-flex ga-2 my-2"):
-                    v3.VBtn("reset", click=on_reset, classes="cape-reset", size="small")
-                    v3.VBtn("random z", click=on_random, classes="cape-random", size="small")
-                v3.VSlider(v_model=("temperature", ex.temperature), min=0, max=2, step=0.05, label="T", hide_details=True,
-                           density="compact")
-                v3.VSelect(v_model=("clothing", ex.clothing), items=("clothing_types",), label="clothing", density="compact",
-                           classes="cape-clothing", hide_details=True)
-                v3.VSelect(v_model=("motion", ex.motion), items=("motions",), label="motion", density="compact",
-                           hide_details=True)
-                v3.VSlider(v_model=("frame", 0), min=0, max=("n_frames - 1",), step=1, label="frame", hide_details=True,
-                           density="compact")
-                for k in range(3):
-                    v3.VSlider(v_model=(f"beta{k}", 0.0), min=-2.5, max=2.5, step=0.05, label=f"β{k + 1}",
-                               hide_details=True, density="compact")
-                html.Div(v_html=("status",), classes="text-caption mt-2 cape-status")
-                html.Div("{{ n_updates }}", classes="cape-n-updates", style="display:none")
-        with layout.content:
-            with v3.VContainer(fluid=True, classes="pa-0 fill-height"):
-                view = PyVistaRemoteView(ex._plotter, interactive_ratio=1, still_ratio=1)
-    ex._view = view
-    return server
-
-
-def serve(checkpoint=None, port: int = 8080, host: str = "127.0.0.1", open_browser: bool = False, **kw):
-    """Serve the explorer of ``checkpoint`` (the shipped generator when None) on http://host:port/.
-    The sliders' axes come from the posterior of the shipped SynthCAPE sample (load_sample) when
-    its body fits the model's. Blocks until stopped (Ctrl-C)."""
-    from .sample import posterior_codes
-    model, info = load_pretrained(checkpoint) if checkpoint is not None else load_pretrained()
-    kw.setdefault("gmm", info.get("latent_density") or False)
-    posterior = None
-    try:
-        from .synthcape import load_sample
-        data = load_sample()
-        if data.num_vertices == model.num_vertices:
-            posterior = posterior_axes(posterior_codes(model, data))
-    except Exception:  # another body, or no sample shipped: z's own axes
-        posterior = None
-    ex = LatentExplorer(model, posterior=posterior, **kw)
-    server = build_app(ex)
-    print(f"CAPE-lite latent explorer on http://{host}:{port}/ (Ctrl-C to stop)", flush=True)
-    server.start(port=port, host=host, open_browser=open_browser, show_connection_info=False)
-    return 0
