@@ -1,6 +1,7 @@
 """Small file helpers: atomic writes and content hashes (no course idea lives here)."""
 from __future__ import annotations
 
+import csv
 import hashlib
 import io
 import os
@@ -57,3 +58,17 @@ def content_hash(arrays: dict, keys=None) -> str:
         h.update(str(a.shape).encode())
         h.update(a.tobytes())
     return h.hexdigest()
+
+
+def write_csv_rows(path, rows: list) -> Path:
+    """Rows (dicts; the columns in order of first appearance) as a CSV, rewritten atomically: an
+    interruption leaves the previous complete file."""
+    keys = []
+    for r in rows:
+        keys += [k for k in r if k not in keys]
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=keys, lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow(r)
+    return atomic_write_bytes(path, buf.getvalue().encode())

@@ -27,7 +27,8 @@ from .model import CAPE
 
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "READABLE_VERSIONS", "CHECKPOINT_NAME", "RESUMABLE_FIELDS",
            "CheckpointError", "dataset_hash", "index_hash", "body_record", "read_checkpoint", "check_body",
-           "check_resumable", "load_checkpoint", "export_generator", "sampling_state", "attach"]
+           "check_resumable", "load_checkpoint", "export_generator", "sampling_state", "attach", "new_epoch_acc",
+           "nets_state", "load_nets_state", "training_state", "restore_training"]
 
 CHECKPOINT_FORMAT = "cape_lite.checkpoint"
 CHECKPOINT_VERSION = 2
@@ -251,3 +252,69 @@ def attach(checkpoint, sampling: MeshSampling | None = None, latent_density=None
     if latent_density is not None:
         ck["latent_density"] = latent_density.to_state()
     return atomic_write(Path(checkpoint), lambda f: torch.save(ck, f))
+
+
+# --------------------------------------------------------------------------------------
+# a trainer's state
+# --------------------------------------------------------------------------------------
+
+def new_epoch_acc() -> dict:
+    """The running sums of the epoch in progress (its row of the log is their mean)."""
+    return {"n": 0, "seconds": 0.0, "terms": {}}
+
+
+def nets_state(tr) -> dict:
+    """A trainer's networks, optimisers and schedulers, as state dicts."""
+    D = tr.discriminator
+    return {"model": tr.model.state_dict(),
+            "discriminator": None if D is None else D.state_dict(),
+            "optimizer": tr.optimizer.state_dict(), "scheduler": tr.scheduler.state_dict(),
+            "disc_optimizer": None if D is None else tr.disc_optimizer.state_dict(),
+            "disc_scheduler": None if D is None else tr.disc_scheduler.state_dict()}
+
+def load_nets_state(tr, ck: dict):
+    """The inverse of :func:`nets_state`."""
+    tr.model.load_state_dict(ck["model"])
+    tr.optimizer.load_state_dict(ck["optimizer"])
+    tr.scheduler.load_state_dict(ck["scheduler"])
+    if tr.discriminator is not None:
+        tr.discriminator.load_state_dict(ck["discriminator"])
+        tr.disc_optimizer.load_state_dict(ck["disc_optimizer"])
+        tr.disc_scheduler.load_state_dict(ck["disc_scheduler"])
+
+
+def training_state(tr, rngs=None) -> dict:
+    """Everything a trainer's checkpoint holds (format 2): the configs, the data/frames/body
+    identity, the step, the history and the running sums of an epoch cut short, the networks'
+    states, the mesh sampling and every rank's RNG state (``rngs``: gathered already)."""
+    import cape_lite
+    return {"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION,
+            "cape_lite_version": cape_lite.__version__,
+            "model_config": tr.model_config.to_dict(), "train_config": tr.train_config.to_dict(),
+            "dataset_sha256": dataset_hash(tr.data), "train_idx_sha256": index_hash(tr.train_idx),
+            "body": body_record(tr.body), "world_size": tr.world_size,
+            "epoch": tr.epoch, "step": tr.step, "steps_per_epoch": tr.steps_per_epoch,
+            "history": [dict(r) for r in tr.history], "epoch_acc": tr._acc,
+            # the coarse meshes and sampling matrices: loading needs no decimation library
+            "sampling": sampling_state(tr.model.sampling),
+            **nets_state(tr), "rng": {"ranks": rngs if rngs is not None else tr._rng_states()}}
+
+
+def restore_training(tr, ck: dict):
+    """Load a checkpoint (format 1 or 2) into a trainer built with the same configs."""
+    try:
+        load_nets_state(tr, ck)
+    except (RuntimeError, KeyError, ValueError, TypeError) as e:
+        raise CheckpointError(f"{tr.checkpoint_path} does not fit this network: {e}") from e
+    tr.step = int(ck["step"])
+    tr.history = [dict(r) for r in ck["history"]]
+    rng = ck["rng"]
+    if "ranks" in rng:
+        tr.generator.set_state(rng["ranks"][tr.rank]["generator"])
+        tr._acc = ck.get("epoch_acc") or new_epoch_acc()
+    else:  # format 1: ε came from the global torch RNG, saved under 'torch'; the epoch's sums in 'partial'
+        tr.generator.set_state(rng["torch"])
+        tr._acc = ck.get("partial") or new_epoch_acc()
+    tr._acc = {"n": int(tr._acc["n"]), "seconds": float(tr._acc["seconds"]),
+                 "terms": {k: float(v) for k, v in tr._acc["terms"].items()}}
+    tr._saved_step = tr.step

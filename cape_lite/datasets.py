@@ -60,6 +60,7 @@ __all__ = [
     "ClothingData",
     "ClothingDataset",
     "frame_indices",
+    "check_data_body",
     "pack",
     "load",
 ]
@@ -451,3 +452,17 @@ class ClothingDataset(torch.utils.data.Dataset):
         return item
 
 
+def check_data_body(data, body, what: str = "the data") -> None:
+    """Refuse data made for another body than ``body`` (vertex count, recorded name or content
+    hash): a clear ValueError."""
+    if data.num_vertices != body.num_vertices:
+        raise ValueError(f"{what} has {data.num_vertices} vertices per frame but the model config's body "
+                         f"{body.name!r} has {body.num_vertices}: train on data packed for {body.name!r} "
+                         "(or choose model_config(..., body=...) to match the data)")
+    rec = (data.meta or {}).get("body") or {}
+    if rec.get("name") not in (None, body.name):
+        raise ValueError(f"{what} was made for body {rec['name']!r} but the model config's body is {body.name!r}")
+    if rec.get("content_hash"):
+        if rec["content_hash"] != body_hash(body):
+            raise ValueError(f"{what} was made for another version of body {body.name!r} (its body hash "
+                             f"{rec['content_hash'][:12]}… differs from the installed body's {body_hash(body)[:12]}…)")

@@ -38,24 +38,22 @@ its share of every global batch (see :class:`Trainer`).
 from __future__ import annotations
 
 import contextlib
-import csv
 import io
 import math
 import time
-import warnings
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
-from ._io import atomic_write, atomic_write_bytes
-from .body import body_hash, load_body_cached
-from .checkpoint import (CHECKPOINT_FORMAT, CHECKPOINT_NAME, CHECKPOINT_VERSION, CheckpointError, body_record,
-                         check_resumable, sampling_state, dataset_hash, index_hash, read_checkpoint)
+from ._io import atomic_write, write_csv_rows
+from .body import load_body_cached
+from .checkpoint import (CHECKPOINT_NAME, check_resumable, load_nets_state, nets_state, new_epoch_acc, read_checkpoint,
+                         restore_training, training_state)
 from .config import ModelConfig, TrainConfig
-from .datasets import frame_indices
-from .distributed import DistributedError, init_distributed, world  # noqa: F401 (re-exported)
+from .datasets import check_data_body, frame_indices
+from .distributed import DataParallel, DistributedError, init_distributed, world  # noqa: F401 (re-exported)
 from .geometry import mesh_edges
 from .losses import discriminator_gan_loss, generator_loss
 from .model import CAPE, PatchDiscriminator, clothed_region_mask
@@ -70,41 +68,8 @@ class TrainingDiverged(RuntimeError):
 
 
 # --------------------------------------------------------------------------------------
-# helpers
+# the step modules (what DDP wraps)
 # --------------------------------------------------------------------------------------
-
-def _check_data_body(data, body, what="the data"):
-    """Refuse data made for another body than the network's: a clear ValueError."""
-    if data.num_vertices != body.num_vertices:
-        raise ValueError(f"{what} has {data.num_vertices} vertices per frame but the model config's body "
-                         f"{body.name!r} has {body.num_vertices}: train on data packed for {body.name!r} "
-                         "(or choose model_config(..., body=...) to match the data)")
-    rec = (data.meta or {}).get("body") or {}
-    if rec.get("name") not in (None, body.name):
-        raise ValueError(f"{what} was made for body {rec['name']!r} but the model config's body is {body.name!r}")
-    if rec.get("content_hash"):
-        if rec["content_hash"] != body_hash(body):
-            raise ValueError(f"{what} was made for another version of body {body.name!r} (its body hash "
-                             f"{rec['content_hash'][:12]}… differs from the installed body's {body_hash(body)[:12]}…)")
-
-
-def _write_csv(path: Path, rows: list):
-    """The whole log, rewritten atomically: an interruption leaves the previous complete file."""
-    keys = []
-    for r in rows:
-        keys += [k for k in r if k not in keys]
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=keys, lineterminator="\n")
-    w.writeheader()
-    for r in rows:
-        w.writerow(r)
-    atomic_write_bytes(path, buf.getvalue().encode())
-
-
-def _new_acc() -> dict:
-    """The running sums of the epoch in progress (its row of the log is their mean)."""
-    return {"n": 0, "seconds": 0.0, "terms": {}}
-
 
 class _GeneratorStep(nn.Module):
     """The generator's training forward with ε given: z = μ + σ·ε, the reconstruction, μ, log σ².
@@ -137,7 +102,7 @@ class _DiscriminatorStep(nn.Module):
 # the trainer
 # --------------------------------------------------------------------------------------
 
-class Trainer:
+class Trainer(DataParallel):
     """Trains a :class:`~cape_lite.model.CAPE` (and its :class:`~cape_lite.model.PatchDiscriminator`
     when ``model_config.discriminator``) on the frames ``train_idx`` of ``data``. Taught in
     ``notebooks/05_training_and_evaluation.ipynb``.
@@ -190,7 +155,7 @@ class Trainer:
         self.device = torch.device(device) if device is not None else default_device()
         self.progress, self.callbacks = progress and self.rank == 0, tuple(callbacks)
         self.body = body = load_body_cached(model_config.body)
-        _check_data_body(data, body)
+        check_data_body(data, body)
         self.train_idx = self._indices(train_idx, "train_idx")
         if len(self.train_idx) == 0:
             raise ValueError("train_idx is empty: nothing to train on")
@@ -239,13 +204,13 @@ class Trainer:
         self._disp = torch.from_numpy(np.ascontiguousarray(data.disp, dtype=np.float32))
         self._rot = torch.from_numpy(np.ascontiguousarray(data.rot, dtype=np.float32))
         self._clo = torch.from_numpy(np.ascontiguousarray(data.clo_label, dtype=np.float32))
-        self.step, self.history, self._acc = 0, [], _new_acc()
+        self.step, self.history, self._acc = 0, [], new_epoch_acc()
         self._order = (None, None)
         self._saved_step, self._last_save = None, time.monotonic()  # the checkpoint's step, when written
         # a second fresh fit() must start from these, not from the weights the first one left
         # (serialised: deepcopy cannot copy the sparse CSR sampling matrices)
         self._initial = io.BytesIO()
-        torch.save(self._nets_state(), self._initial)
+        torch.save(nets_state(self), self._initial)
 
     # ---- set-up ----
     def _indices(self, idx, name) -> np.ndarray:
@@ -256,21 +221,6 @@ class Trainer:
         if tc.optimizer == "sgd":
             return torch.optim.SGD(params, lr=lr, momentum=tc.momentum, weight_decay=tc.weight_decay)
         return torch.optim.Adam(params, lr=lr, weight_decay=tc.weight_decay)
-
-    def _wrap(self, module: nn.Module):
-        """DDP around a step module when several processes train; ``torch.compile`` when asked."""
-        if self.world_size > 1:
-            from torch.nn.parallel import DistributedDataParallel as DDP
-            with warnings.catch_warnings():
-                # buffers (the data's normalisation, the sparse sampling matrices) are equal in every
-                # process by construction and never change: no broadcast (gloo has no sparse CSR one)
-                warnings.filterwarnings("ignore", category=FutureWarning, message=".*broadcast_buffers.*")
-                module = DDP(module, device_ids=[self.device.index] if self.device.type == "cuda" else None,
-                             broadcast_buffers=False)
-        c = self.train_config.compile
-        if c:
-            module = torch.compile(module, backend="inductor" if c is True else c)
-        return module
 
     @property
     def epoch(self) -> int:
@@ -307,11 +257,6 @@ class Trainer:
         epoch, b = divmod(int(step), self.steps_per_epoch)
         return self._epoch_batches(epoch)[b]
 
-    def _shard(self, idx) -> tuple:
-        """This process's contiguous share of a global batch and where it starts in it."""
-        parts = np.array_split(np.asarray(idx), self.world_size)
-        return parts[self.rank], sum(len(p) for p in parts[:self.rank])
-
     def _batch_tensors(self, idx):
         t = torch.from_numpy(np.asarray(idx))
         cuda = self.device.type == "cuda"
@@ -323,26 +268,6 @@ class Trainer:
         if self.train_config.amp and self.device.type == "cuda":
             return torch.autocast("cuda", dtype=torch.bfloat16)
         return contextlib.nullcontext()
-
-    # ---- collectives ----
-    def _all_reduce(self, t: torch.Tensor, what: str) -> torch.Tensor:
-        if self.world_size == 1:
-            return t
-        import torch.distributed as dist
-        t = t.to(self.device)
-        try:
-            dist.all_reduce(t)
-        except RuntimeError as e:
-            raise self._peer_lost(e, what) from e
-        return t.cpu()
-
-    def _peer_lost(self, e, what) -> DistributedError:
-        ck = f"{self.checkpoint_path} (step {self._saved_step})" if self._saved_step is not None else \
-            f"{self.checkpoint_path}, if one was written"
-        return DistributedError(
-            f"rank {self.rank} of {self.world_size}: {what} failed at step {self.step + 1}: another process of the "
-            f"run probably died or lost the network ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}). "
-            f"The last checkpoint is {ck}: relaunch the same {self.world_size} processes with --resume")
 
     # ---- one step ----
     def _guard(self, values: dict, epoch: int):
@@ -487,83 +412,21 @@ class Trainer:
                                             "the discriminator's accuracy").tolist()
         return right / count
 
-    # ---- checkpoints ----
-    def _nets_state(self) -> dict:
-        D = self.discriminator
-        return {"model": self.model.state_dict(),
-                "discriminator": None if D is None else D.state_dict(),
-                "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
-                "disc_optimizer": None if D is None else self.disc_optimizer.state_dict(),
-                "disc_scheduler": None if D is None else self.disc_scheduler.state_dict()}
-
-    def _load_nets_state(self, ck: dict):
-        self.model.load_state_dict(ck["model"])
-        self.optimizer.load_state_dict(ck["optimizer"])
-        self.scheduler.load_state_dict(ck["scheduler"])
-        if self.discriminator is not None:
-            self.discriminator.load_state_dict(ck["discriminator"])
-            self.disc_optimizer.load_state_dict(ck["disc_optimizer"])
-            self.disc_scheduler.load_state_dict(ck["disc_scheduler"])
-
-    def _rng_states(self) -> list:
-        """Every rank's RNG state (the trainer's generator), gathered to all ranks."""
-        mine = {"generator": self.generator.get_state()}
-        if self.world_size == 1:
-            return [mine]
-        import torch.distributed as dist
-        states = [None] * self.world_size
-        try:
-            dist.all_gather_object(states, mine)
-        except RuntimeError as e:
-            raise self._peer_lost(e, "gathering the RNG states for the checkpoint") from e
-        return states
-
-    def _state(self, rngs=None) -> dict:
-        import cape_lite
-        return {"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION,
-                "cape_lite_version": cape_lite.__version__,
-                "model_config": self.model_config.to_dict(), "train_config": self.train_config.to_dict(),
-                "dataset_sha256": dataset_hash(self.data), "train_idx_sha256": index_hash(self.train_idx),
-                "body": body_record(self.body), "world_size": self.world_size,
-                "epoch": self.epoch, "step": self.step, "steps_per_epoch": self.steps_per_epoch,
-                "history": [dict(r) for r in self.history], "epoch_acc": self._acc,
-                # the coarse meshes and sampling matrices: loading needs no decimation library
-                "sampling": sampling_state(self.model.sampling),
-                **self._nets_state(), "rng": {"ranks": rngs if rngs is not None else self._rng_states()}}
-
     def save_checkpoint(self) -> Path:
         """Write ``out_dir/checkpoint.pt`` atomically (the previous one survives an interruption);
         under several processes every rank must call it (the RNG states are gathered) and rank 0
         writes."""
-        state = self._state()
+        state = training_state(self)
         self._saved_step, self._last_save = self.step, time.monotonic()
         if self.rank != 0:
             return self.checkpoint_path
         return atomic_write(self.checkpoint_path, lambda f: torch.save(state, f))
 
-    def _restore(self, ck: dict):
-        try:
-            self._load_nets_state(ck)
-        except (RuntimeError, KeyError, ValueError, TypeError) as e:
-            raise CheckpointError(f"{self.checkpoint_path} does not fit this network: {e}") from e
-        self.step = int(ck["step"])
-        self.history = [dict(r) for r in ck["history"]]
-        rng = ck["rng"]
-        if "ranks" in rng:
-            self.generator.set_state(rng["ranks"][self.rank]["generator"])
-            self._acc = ck.get("epoch_acc") or _new_acc()
-        else:  # format 1: ε came from the global torch RNG, saved under 'torch'; the epoch's sums in 'partial'
-            self.generator.set_state(rng["torch"])
-            self._acc = ck.get("partial") or _new_acc()
-        self._acc = {"n": int(self._acc["n"]), "seconds": float(self._acc["seconds"]),
-                     "terms": {k: float(v) for k, v in self._acc["terms"].items()}}
-        self._saved_step = self.step
-
     def _fresh(self):
         self._initial.seek(0)
-        self._load_nets_state(torch.load(self._initial, map_location=self.device, weights_only=True))
+        load_nets_state(self, torch.load(self._initial, map_location=self.device, weights_only=True))
         self.generator.manual_seed(int(self.train_config.seed))
-        self.step, self.history, self._acc, self._saved_step = 0, [], _new_acc(), None
+        self.step, self.history, self._acc, self._saved_step = 0, [], new_epoch_acc(), None
 
     def _row(self, epoch: int, complete: bool) -> dict:
         acc = self._acc
@@ -603,7 +466,7 @@ class Trainer:
             ck = read_checkpoint(self.checkpoint_path)
             check_resumable(ck, self.checkpoint_path, self.model_config, self.train_config, self.data,
                             self.train_idx, self.body, world_size=self.world_size)
-            self._restore(ck)
+            restore_training(self, ck)
         else:
             self._fresh()
         self._last_save = time.monotonic()
@@ -619,7 +482,7 @@ class Trainer:
                 if self.history and not self.history[-1].get("complete", 1):
                     self.history.pop()  # the cut-short epoch's row is replaced once the epoch goes on
                 if b == 0:
-                    self._acc = _new_acc()
+                    self._acc = new_epoch_acc()
                 idx = self.batch_at(self.step)
                 t0 = time.perf_counter()
                 try:
@@ -646,7 +509,7 @@ class Trainer:
                     # cut short by max_steps: the log gets the epoch so far, the checkpoint where it stopped
                     self.history.append(self._row(epoch, complete=False))
                     if self.rank == 0:
-                        _write_csv(self.log_path, self.history)
+                        write_csv_rows(self.log_path, self.history)
                     self.save_checkpoint()
                 elif due:
                     self.save_checkpoint()
@@ -666,9 +529,9 @@ class Trainer:
         self.scheduler.step()
         if self.disc_scheduler is not None:
             self.disc_scheduler.step()
-        self._acc = _new_acc()
+        self._acc = new_epoch_acc()
         if self.rank == 0:
-            _write_csv(self.log_path, self.history)
+            write_csv_rows(self.log_path, self.history)
         if writer is not None:
             for k, v in row.items():
                 if k not in ("epoch", "step", "complete"):
