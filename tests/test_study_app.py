@@ -179,6 +179,11 @@ def test_notebook_rater_writes_to_the_same_store(app_study):
     r = NotebookRater(folder, tok)
     order = s.plan().raters[tok]
     assert r.current["trial_id"] == order[0][0] and len(r.left.value) > 0
+    pic = r.picture()   # the static copy a saved notebook keeps: both renders side by side
+    from PIL import Image
+    import io
+    w_left = Image.open(io.BytesIO(r.left.value)).width
+    assert pic.size[0] == w_left + Image.open(io.BytesIO(r.right.value)).width and pic._repr_png_()[:4] == b"\x89PNG"
     res = r.choose(order[0][1])
     assert res["feedback"] is True and r.current["trial_id"] == order[1][0]
     r.choose("left")

@@ -50,6 +50,14 @@ class NotebookRater:
         self.status.value = f"Pair {n['n_done'] + 1} of {n['n_total']}" + (" (practice)" if n["kind"] == "practice" else "")
         self._t0, self._shown = time.perf_counter(), datetime.now(timezone.utc).isoformat(timespec="milliseconds")
 
+    def picture(self):
+        """The pair on screen as one static picture (left | right): what a saved notebook shows,
+        since a widget's state does not survive saving."""
+        import io
+        from PIL import Image
+        from ..viz import side_by_side
+        return side_by_side([Image.open(io.BytesIO(im.value)).convert("RGB") for im in (self.left, self.right)])
+
     def choose(self, side: str) -> dict:
         """Record the choice for the pair on screen and show the next; returns the store's reply
         (with ``feedback`` on practice pairs)."""
