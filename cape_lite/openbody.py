@@ -203,14 +203,10 @@ def _lbs_np(V, W, A):
 # mesh helpers
 # ----------------------------------------------------------------------------------------
 
-def _adjacency(faces, n) -> sp.csr_matrix:
-    return topology(faces, n).adjacency
-
-
 def smooth_labels(onehot: np.ndarray, faces, iterations: int) -> np.ndarray:
     """Argmax of a label one-hot averaged over mesh neighbours: straight, not ragged, borders."""
     n = onehot.shape[0]
-    Adj = _adjacency(faces, n) + sp.eye(n)
+    Adj = topology(faces, n).adjacency + sp.eye(n)
     Pm = sp.diags(1.0 / np.asarray(Adj.sum(1)).ravel()) @ Adj
     x = onehot.astype(np.float64)
     for _ in range(iterations):
