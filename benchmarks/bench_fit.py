@@ -1,4 +1,4 @@
-"""Seconds per image of SMPLify and SMPLify + CAPE (``cape_lite.fit``) on this CPU, with the
+"""Seconds per image of SMPLify and SMPLify + CAPE (``cape_lite.fit.smplify``) on this CPU, with the
 profile's fitting sizes, and what the 120-example Table 3 would take at that rate.
 
     python benchmarks/bench_fit.py            # the profile's batch (CAPE_LITE_PROFILE, default 'course')
@@ -20,11 +20,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_body import cpu_busy, machine_line, print_table  # noqa: E402
-from cape_lite import fit, table3  # noqa: E402
-from cape_lite.body import load_body_cached  # noqa: E402
+from cape_lite.fit import smplify as fit
+from cape_lite.fit import table3  # noqa: E402
+from cape_lite.body.smpl import load_body_cached  # noqa: E402
 from cape_lite.config import get_profile  # noqa: E402
-from cape_lite.sample import load_pretrained  # noqa: E402
-from cape_lite.synthcape import load_sample  # noqa: E402
+from cape_lite.sample.generate import load_pretrained  # noqa: E402
+from cape_lite.data.synthcape import load_sample  # noqa: E402
 
 
 def main(argv=None) -> int:

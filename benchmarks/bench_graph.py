@@ -1,4 +1,4 @@
-"""Benchmark ``cape_lite.graph.ChebConv`` against ``torch_geometric.nn.ChebConv`` and a dense L̃.
+"""Benchmark ``cape_lite.mesh.graph.ChebConv`` against ``torch_geometric.nn.ChebConv`` and a dense L̃.
 
 All implementations run one Chebyshev convolution (64 → 64 channels, K = 2 and 6) on the
 mesh graph of ``openbody-7k`` (6889 vertices) at batch 16, float32, CPU, with the same
@@ -10,7 +10,7 @@ compare one computation.
     python benchmarks/bench_graph.py --quick    # 3 repeats
     python benchmarks/bench_graph.py --no-dense # leave out the dense-L̃ column (seconds a step at K = 6)
 
-Table 1: forward + backward of ``cape_lite.graph.ChebConv`` ("ours"), PyG's ``ChebConv``
+Table 1: forward + backward of ``cape_lite.mesh.graph.ChebConv`` ("ours"), PyG's ``ChebConv``
 (``normalization='sym'``, ``lambda_max=2``) and the same recurrence with L̃ as a dense (N, N)
 matrix. PyG is timed both ways it offers for a batch of copies of one graph: a disjoint
 (B·N)-vertex graph with B shifted copies of ``edge_index`` (what ``Batch.from_data_list``
@@ -49,8 +49,8 @@ from bench_body import machine_line, print_table, time_calls  # noqa: E402
 
 from cape_lite import load_body  # noqa: E402
 from cape_lite.config import get_profile  # noqa: E402
-from cape_lite.mesh_sampling import mesh_sampling  # noqa: E402
-from cape_lite.graph import (ChebConv, adjacency, check_mesh, scaled_laplacian,  # noqa: E402
+from cape_lite.mesh.mesh_sampling import mesh_sampling  # noqa: E402
+from cape_lite.mesh.graph import (ChebConv, adjacency, check_mesh, scaled_laplacian,  # noqa: E402
                              sparse_matmul, to_torch_sparse)
 
 RTOL = 1e-4      # max |Δ| / max |reference| for outputs and every gradient (float32)
@@ -175,7 +175,7 @@ def layout_variants(laplacian) -> dict:
 
     return {
         "csr + symmetric bwd": (lambda t: sparse_matmul(csr, t),
-                                "the library's ChebConv: cape_lite.graph.sparse_matmul, CSR L̃, backward = L̃ g (L̃ᵀ = L̃)"),
+                                "the library's ChebConv: cape_lite.mesh.graph.sparse_matmul, CSR L̃, backward = L̃ g (L̃ᵀ = L̃)"),
         "coo + symmetric bwd": (lambda t: sparse_matmul(coo, t), "the same custom autograd function with a coalesced COO L̃"),
         "csr + autograd bwd": (lambda t: torch.sparse.mm(csr, t), "torch.sparse.mm(CSR L̃, t); autograd's backward forms L̃ᵀ g"),
         "coo + autograd bwd": (lambda t: torch.sparse.mm(coo, t), "torch.sparse.mm(COO L̃, t); autograd's backward forms L̃ᵀ g"),
@@ -529,7 +529,7 @@ why csr + symmetric bwd (the library's choice) should win, and the numbers of th
     its own kernel (s_addmm_out_sparse_dense): zero the output, then walk the {nnz} non-zeros one by one, an axpy
     each, in one thread: {coo_scale:.1f}× from 1 to {threads} threads (only the zero-fill is parallel).
   * backward: d(L̃t)/dt applied to g is L̃ᵀg. L̃ is symmetric, so the custom autograd function
-    (cape_lite.graph.sparse_matmul) multiplies g by the same stored CSR matrix: the backward of a product costs one
+    (cape_lite.mesh.graph.sparse_matmul) multiplies g by the same stored CSR matrix: the backward of a product costs one
     more forward ({csr_f} ms → {csr_fb} ms forward + backward). Autograd's own backward of torch.sparse.mm builds L̃ᵀ
     on every call (for CSR: a transpose to CSC, a sort and a conversion back to CSR of the indices, extra copies):
     {csr_ag} ms forward + backward for CSR, {coo_ag} ms for COO. The saving is small next to a whole step, though:

@@ -1,4 +1,4 @@
-"""Benchmark ``cape_lite.render.soft_silhouette`` (screen-tile culling) against the dense
+"""Benchmark ``cape_lite.fit.render.soft_silhouette`` (screen-tile culling) against the dense
 version of the same code (every pixel × every triangle, ``soft_silhouette_dense``), the way
 pytorch3d's CPU rasteriser works.
 
@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_body import cpu_busy, machine_line, print_table  # noqa: E402
 from cape_lite import load_body  # noqa: E402
 from cape_lite.config import get_profile  # noqa: E402
-from cape_lite.render import Camera, soft_silhouette, soft_silhouette_dense  # noqa: E402
+from cape_lite.fit.render import Camera, soft_silhouette, soft_silhouette_dense  # noqa: E402
 
 
 def fwd_bwd(fn, uv, faces, size):

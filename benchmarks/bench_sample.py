@@ -37,10 +37,10 @@ def _time(fn, repeats):
 def bench_dress(bodies, batches, repeats):
     from cape_lite import load_body
     from cape_lite.config import model_config
-    from cape_lite.model import CAPE
-    from cape_lite.poses import motion_sequence
-    from cape_lite import sample as S
-    from cape_lite.sample import dress, load_pretrained
+    from cape_lite.nn.model import CAPE
+    from cape_lite.body.poses import motion_sequence
+    from cape_lite.sample import generate as S
+    from cape_lite.sample.generate import dress, load_pretrained
     rows, noisy = [], []
     for name in bodies:
         body = load_body(name)
@@ -61,9 +61,9 @@ def bench_dress(bodies, batches, repeats):
 
 def bench_chunks(repeats):
     """The decoder alone, cost per mesh by batch size (why dress() decodes in chunks)."""
-    from cape_lite.clothing import clothing_one_hot
-    from cape_lite.poses import named_pose, pose_condition
-    from cape_lite.sample import load_pretrained
+    from cape_lite.data.clothing import clothing_one_hot
+    from cape_lite.body.poses import named_pose, pose_condition
+    from cape_lite.sample.generate import load_pretrained
     model = load_pretrained()[0]
     rot, clo = pose_condition(named_pose("a-pose").double()).float(), clothing_one_hot("shortlong")
     rows = []
@@ -76,7 +76,7 @@ def bench_chunks(repeats):
 
 
 def bench_explorer(repeats):
-    from cape_lite.explore import LatentExplorer
+    from cape_lite.sample.explore import LatentExplorer
     ex = LatentExplorer(show_disp=False, window_size=(640, 560))
     ex2 = LatentExplorer(show_disp=True, window_size=(640, 560))
     cases = {

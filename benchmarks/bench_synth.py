@@ -41,10 +41,10 @@ def main():
     if a.body_choice:
         return body_choice()
     import cape_lite
-    from cape_lite.clothing import CLOTHING_TYPES
-    from cape_lite.garments import make_garment, sample_factors
-    from cape_lite.poses import MOTIONS, motion_sequence
-    from cape_lite.drape import Draper, DrapeParams
+    from cape_lite.data.clothing import CLOTHING_TYPES
+    from cape_lite.data.garments import make_garment, sample_factors
+    from cape_lite.body.poses import MOTIONS, motion_sequence
+    from cape_lite.data.drape import Draper, DrapeParams
     torch.set_grad_enabled(False)
     body = cape_lite.load_body(a.body)
     draper = Draper(body)
@@ -85,12 +85,12 @@ def body_choice(steps: int = 4):
     """Issue 11's model-body decision: how much of a fold field of wavelength λ survives being
     stored on openbody-2k (7k → 2k → 7k, barycentric), and the course network's training step
     (batch 16, discriminator + generator update) on openbody-2k against openbody-7k."""
-    from cape_lite.body import load_body_cached
+    from cape_lite.body.smpl import load_body_cached
     from cape_lite.config import LossWeights, model_config
-    from cape_lite.geometry import mesh_edges
-    from cape_lite.losses import discriminator_gan_loss, generator_loss
-    from cape_lite.model import CAPE, PatchDiscriminator, clothed_region_mask
-    from cape_lite.synthcape import _transfer_weights
+    from cape_lite.mesh.geometry import mesh_edges
+    from cape_lite.nn.losses import discriminator_gan_loss, generator_loss
+    from cape_lite.nn.model import CAPE, PatchDiscriminator, clothed_region_mask
+    from cape_lite.data.synthcape import _transfer_weights
     hi, lo = load_body_cached("openbody-7k"), load_body_cached("openbody-2k")
     di, dw = _transfer_weights(hi, lo)
     ui, uw = _transfer_weights(lo, hi)

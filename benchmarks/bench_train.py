@@ -13,7 +13,7 @@ and in 2 processes (``torchrun``, gloo), steps/s and the scaling efficiency (spe
 ``--compile`` adds a 1-process row with ``train_config(compile=True)`` (inductor; its compile
 time is printed apart).
 
-One step is what ``cape_lite.train.Trainer`` does per batch: a discriminator update on real and
+One step is what ``cape_lite.train.trainer.Trainer`` does per batch: a discriminator update on real and
 (detached) generated meshes, then a generator update with the full loss (L1 + edge + KL + GAN).
 Each (config, implementation) runs in its own process, so that its peak memory is its own.
 The shipped checkpoint's training time (time to its quality) is printed from its own log.
@@ -43,7 +43,7 @@ def _use_pyg(model):
     """Swap every cape_lite ChebConv's forward for PyG's ChebConv with the same weights."""
     import torch
     from torch_geometric.nn import ChebConv as PygChebConv
-    from cape_lite.graph import ChebConv
+    from cape_lite.mesh.graph import ChebConv
     for m in model.modules():
         if not isinstance(m, ChebConv):
             continue
@@ -66,11 +66,11 @@ def worker(config: str, impl: str, steps: int) -> dict:
     """One (config, impl): build, warm up, time ``steps`` training steps; print a JSON line."""
     import numpy as np
     import torch
-    from cape_lite.body import load_body_cached
-    from cape_lite.geometry import mesh_edges
+    from cape_lite.body.smpl import load_body_cached
+    from cape_lite.mesh.geometry import mesh_edges
     from cape_lite.config import LossWeights, model_config
-    from cape_lite.losses import discriminator_gan_loss, generator_loss
-    from cape_lite.model import CAPE, PatchDiscriminator, clothed_region_mask
+    from cape_lite.nn.losses import discriminator_gan_loss, generator_loss
+    from cape_lite.nn.model import CAPE, PatchDiscriminator, clothed_region_mask
     torch.manual_seed(0)
     cfg = model_config(config)
     body = load_body_cached(cfg.body)
@@ -119,8 +119,8 @@ def ddp_worker(config: str, steps: int, compile_: bool = False) -> dict | None:
     import tempfile
     import numpy as np
     from cape_lite.config import model_config, train_config
-    from cape_lite.synthcape import load_sample
-    from cape_lite.train import Trainer, init_distributed
+    from cape_lite.data.synthcape import load_sample
+    from cape_lite.train.trainer import Trainer, init_distributed
     rank, world, _ = init_distributed()
     data = load_sample()
     tc = train_config(config, epochs=1000, batch_size=BATCH, compile=compile_)
@@ -184,7 +184,7 @@ def _free_port() -> int:
 
 def shipped_training_time():
     try:
-        from cape_lite.sample import PRETRAINED_PATH, load_pretrained
+        from cape_lite.sample.generate import PRETRAINED_PATH, load_pretrained
         if not PRETRAINED_PATH.exists():
             return None
         _, info = load_pretrained()
@@ -206,10 +206,10 @@ def time_to_quality():
     report the wall time until its held-out error first reaches the shipped checkpoint's."""
     import tempfile
     from cape_lite.config import model_config, train_config
-    from cape_lite.splits import split
-    from cape_lite.synthcape import SynthSpec, make_synthcape
-    from cape_lite.sample import load_pretrained
-    from cape_lite.train import Trainer
+    from cape_lite.data.splits import split
+    from cape_lite.data.synthcape import SynthSpec, make_synthcape
+    from cape_lite.sample.generate import load_pretrained
+    from cape_lite.train.trainer import Trainer
     _, info = load_pretrained()
     target = info["history"][-1]["val_recon_mm"]
     _, data = make_synthcape(SynthSpec.from_profile("course"), progress=False)

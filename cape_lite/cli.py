@@ -15,8 +15,8 @@ def _cmd_build_body(a) -> int:
     except ImportError:
         print("build-body needs the 'assets' extra: pip install -e '.[assets]'", file=sys.stderr)
         return 2
-    from .openbody import BuildParams
-    from .openbody_build import build_open_body
+    from .body.openbody import BuildParams
+    from .body.openbody_build import build_open_body
     params = BuildParams(n_shapes=a.shapes, n_poses=a.poses, seed=a.seed)
     stats = build_open_body(a.out, params)
     if a.stats_json:
@@ -29,7 +29,7 @@ def _cmd_build_body(a) -> int:
 def _cmd_demo(a) -> int:
     from .demo import run_demo
     from pathlib import Path
-    from .body import BodyFileError
+    from .body.smpl import BodyFileError
     try:
         written = run_demo(a.out, body_name=a.body, seed=a.seed)
     except (FileNotFoundError, BodyFileError) as e:
@@ -44,8 +44,8 @@ def _cmd_demo(a) -> int:
 
 
 def _cmd_synth(a) -> int:
-    from .datasets import DatasetError
-    from .synthcape import SynthSpec, make_synthcape
+    from .data.datasets import DatasetError
+    from .data.synthcape import SynthSpec, make_synthcape
     spec = SynthSpec.from_profile(a.profile, seed=a.seed)
     for flag, v in (("--sequences", a.sequences), ("--frames", a.frames)):
         if v is not None and v < 1:
@@ -62,16 +62,16 @@ def _cmd_synth(a) -> int:
     q = q or data.meta.get("quality")
     if q is not None:
         print(json.dumps(q, indent=1))
-    from .synthcape import detail_measures, format_detail_measures
+    from .data.synthcape import detail_measures, format_detail_measures
     detail = (q or {}).get("detail") or detail_measures(data)  # measured now for a file that lacks them
     print("detail measures (issue 11's targets):\n" + format_detail_measures(detail))
     return 0
 
 
 def _training_data(profile, data_path, body_name=None):
-    from .body import load_body_cached
-    from .datasets import load
-    from .synthcape import SynthSpec, make_synthcape
+    from .body.smpl import load_body_cached
+    from .data.datasets import load
+    from .data.synthcape import SynthSpec, make_synthcape
     if data_path:
         from .config import get_profile
         return load(data_path, load_body_cached(body_name or get_profile(profile).model_body))
@@ -80,11 +80,11 @@ def _training_data(profile, data_path, body_name=None):
 
 def _guarded(run) -> int:
     """Run a command's work; bad data or checkpoints exit 2, a diverged training 3, with the message."""
-    from .checkpoint import CheckpointError
-    from .clothing import ClothingTypeError
-    from .datasets import DatasetError
-    from .smpl_files import BodyFileError
-    from .train import DistributedError, TrainingDiverged
+    from .train.checkpoint import CheckpointError
+    from .data.clothing import ClothingTypeError
+    from .data.datasets import DatasetError
+    from .body.smpl_files import BodyFileError
+    from .train.trainer import DistributedError, TrainingDiverged
     try:
         return run()
     except (DatasetError, CheckpointError, ClothingTypeError, BodyFileError, FileNotFoundError) as e:
@@ -101,9 +101,9 @@ def _guarded(run) -> int:
 def _cmd_train(a) -> int:
     from pathlib import Path
     from .config import cache_dir, get_profile
-    from .splits import split
+    from .data.splits import split
     from .config import model_config, train_config
-    from .train import Trainer, init_distributed
+    from .train.trainer import Trainer, init_distributed
     prof = get_profile(a.profile)
     overrides = {k: v for k, v in (("epochs", a.epochs), ("seed", a.seed), ("batch_size", a.batch_size),
                                    ("max_steps", a.max_steps), ("checkpoint_every_steps", a.checkpoint_every_steps),
@@ -150,7 +150,7 @@ def _report_training(trainer, export) -> int:
           f"held-out sequences: {last.get('val_recon_mm', float('nan')):.2f} mm mean per-vertex error")
     print(f"checkpoint: {trainer.checkpoint_path}\nlog: {trainer.log_path}")
     if export:
-        from .checkpoint import export_generator
+        from .train.checkpoint import export_generator
         print(f"generator: {export_generator(trainer.checkpoint_path, export)}")
     return 0
 
@@ -162,7 +162,7 @@ def _default_table2_dir(profile: str, nz: int):
 
 def _cmd_evaluate(a) -> int:
     from .config import get_profile
-    from .table2 import load_table2, run_table2, table2_markdown
+    from .train.table2 import load_table2, run_table2, table2_markdown
     prof = get_profile(a.profile)
     def run():
         data = _training_data(prof.name, a.data)
@@ -181,8 +181,8 @@ def _cmd_evaluate(a) -> int:
 def _cmd_explore(a) -> int:
     """explore: the latent-space explorer as a trame web page on localhost (chapter 06)."""
     def run():
-        from .explore import ExplorerError
-        from .explore_app import serve
+        from .sample.explore import ExplorerError
+        from .sample.explore_app import serve
         try:
             return serve(a.checkpoint, port=a.port, host=a.host, open_browser=a.open)
         except ExplorerError as e:
@@ -211,7 +211,7 @@ def _study(a, study) -> int:
         from .study import make_study
         data = None
         if a.data:
-            from .datasets import load
+            from .data.datasets import load
             data = load(a.data, None)
         s = make_study(study, a.profile, data=data, seed=a.seed, n_raters=a.raters, overwrite=a.overwrite)
         print(f"study in {study}: {len(s.tokens())} raters, {s.plan().n_answers()} answers expected")
@@ -252,8 +252,8 @@ def _study(a, study) -> int:
 
 def _cmd_fit(a) -> int:
     def run():
-        from .fit import FitError
-        from .table3 import run_table3
+        from .fit.smplify import FitError
+        from .fit.table3 import run_table3
         if a.n is not None and a.n < 1:
             print(f"error: --n must be ≥ 1, got {a.n}", file=sys.stderr)
             return 2

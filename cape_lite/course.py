@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .evaluate import bootstrap_mean_ci  # the notebooks' interval (it lives with the errors it bounds)
+from .train.evaluate import bootstrap_mean_ci  # the notebooks' interval (it lives with the errors it bounds)
 
 __all__ = ["Checker", "as_array", "bootstrap_mean_ci", "with_floor", "fitted_range", "show_widget", "epoch_printer"]
 

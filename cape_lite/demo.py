@@ -8,8 +8,8 @@ from pathlib import Path
 import torch
 
 from ._io import atomic_write_bytes
-from .body import load_body
-from .poses import named_pose
+from .body.smpl import load_body
+from .body.poses import named_pose
 
 SHAPES = {"average": [0.0], "tall": [2.0], "short-heavy": [-1.5, 0.0, 2.0], "slender": [0.5, 0.0, -1.5]}
 POSES = ["a-pose", "walk", "squat", "boxer", "arms-up"]
@@ -58,8 +58,8 @@ def run_dressing(out, seed=0, model=None, temperature: float = DRESS_TEMPERATURE
     """Dress the model's body (the shipped generator's is ``openbody-2k``) with DRESS_SAMPLES
     draws of z ~ N(0, temperature² I) for every clothing type, in each of DRESS_POSES: one picture
     per clothing type (rows of the same z across poses: the same outfit moving), one OBJ per mesh."""
-    from .clothing import CLOTHING_TYPES
-    from .sample import dress, load_pretrained
+    from .data.clothing import CLOTHING_TYPES
+    from .sample.generate import dress, load_pretrained
     from .viz import clothing_rgb, render_meshes
     out = Path(out)
     if model is None:

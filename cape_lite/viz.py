@@ -1,6 +1,6 @@
 """Pictures: static renders of body meshes with pyvista (off-screen), for notebooks, the demo
 and saved outputs, including the neutral shaded material that shows folds. The interactive
-latent-space explorer is :mod:`cape_lite.explore`.
+latent-space explorer is :mod:`cape_lite.sample.explore`.
 
 Off-screen rendering without X: VTK's OSMesa window (``libosmesa6``), selected by
 ``VTK_DEFAULT_OPENGL_WINDOW=vtkOSOpenGLRenderWindow`` (set here when there is no display).
@@ -53,7 +53,7 @@ def clothing_rgb(part_labels, disp, threshold: float = 0.0025) -> np.ndarray:
     are cloth (blue on the upper body, green below the waist), the rest skin. disp (N, 3). The
     default sits under SynthCAPE's 3 mm collision margin (real cloth is never closer) and above
     most of a trained decoder's residue on bare skin."""
-    from .body import PART_NAMES
+    from .body.smpl import PART_NAMES
     upper = np.isin(np.asarray(part_labels), [PART_NAMES.index(p) for p in
                                               ("head", "neck", "torso", "upper_arm", "forearm", "hand")])
     cloth = np.linalg.norm(_np(disp), axis=-1) > threshold

@@ -47,9 +47,9 @@ def main(argv=None) -> int:
                     help="then train a fresh discriminator this many steps on the frozen generator (evaluate.observer_accuracy)")
     a = ap.parse_args(argv)
     from cape_lite.config import model_config, train_config
-    from cape_lite.splits import split
-    from cape_lite.synthcape import SynthSpec, make_synthcape
-    from cape_lite.train import Trainer
+    from cape_lite.data.splits import split
+    from cape_lite.data.synthcape import SynthSpec, make_synthcape
+    from cape_lite.train.trainer import Trainer
     mo, to, lo = VARIANTS[a.variant]
     tc0 = train_config("course")
     tc = replace(tc0, seed=a.seed, max_steps=a.steps, loss_weights=replace(tc0.loss_weights, **lo), **to)
@@ -80,14 +80,14 @@ def main(argv=None) -> int:
                 row["disc_acc"] = round(tr.discriminator_accuracy(), 4)
             print(json.dumps(row), flush=True)
             acc = {}
-    from cape_lite.evaluate import frame_metrics, model_reconstructor
-    from cape_lite.model import clothed_region_mask
+    from cape_lite.train.evaluate import frame_metrics, model_reconstructor
+    from cape_lite.nn.model import clothed_region_mask
     fm = frame_metrics(model_reconstructor(tr.model), data, val, tr.body, clothed_region_mask(tr.body))
     print(json.dumps({"variant": a.variant, "final": True, **setup, "val_mm": round(float(fm["mean_mm"].mean()), 4),
                       "high_mm": round(float(fm["high_mm"].mean()), 4), "low_mm": round(float(fm["low_mm"].mean()), 4),
                       "normal_deg": round(float(fm["normal_deg"].mean()), 3)}), flush=True)
     if a.observer:
-        from cape_lite.evaluate import observer_accuracy
+        from cape_lite.train.evaluate import observer_accuracy
         t1 = time.time()
         for fake in a.fakes.split(","):
             r = observer_accuracy(tr.model, data, sp["train"], val, fake=fake, steps=a.observer,

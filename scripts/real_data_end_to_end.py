@@ -41,8 +41,8 @@ def part_labels_from_weights(body) -> np.ndarray:
     """(N,) labels indexing ``body.PART_NAMES`` from the skinning weights: each vertex takes the
     part of the joint that moves it most (a real SMPL file carries no part labels, and the
     losses need them to mask head, hands and feet)."""
-    from cape_lite.body import JOINT_NAMES, PART_NAMES
-    from cape_lite.openbody import JOINT_PART, _joint_key
+    from cape_lite.body.smpl import JOINT_NAMES, PART_NAMES
+    from cape_lite.body.openbody import JOINT_PART, _joint_key
     joint_part = np.array([PART_NAMES.index(JOINT_PART[_joint_key(n)]) for n in JOINT_NAMES])
     W = body.weights.detach().double().cpu().numpy()
     return (W @ np.eye(len(PART_NAMES))[joint_part]).argmax(1)
@@ -51,7 +51,7 @@ def part_labels_from_weights(body) -> np.ndarray:
 def prepare_body(smpl_path, out_dir) -> Path:
     """Read an SMPL .pkl (or .npz), add part labels when it has none, write it as the SMPL-key
     .npz the dataset and the network are built on. Returns that path."""
-    from cape_lite.body import load_body
+    from cape_lite.body.smpl import load_body
     body = load_body(smpl_path, dtype="float64")
     if body.part_labels is None:
         body.part_labels = part_labels_from_weights(body)
@@ -69,7 +69,7 @@ def fabricate_smpl_pickle(path, seed=0) -> Path:
     """An SMPL-format pickle of 6890 vertices made from openbody-7k (6889) by splitting one face
     at its centroid; the arrays of the new vertex are the means of its face's three. Plain
     numpy arrays, SMPL's keys, its (2, 24) kintree_table with the root's parent 2³²−1."""
-    from cape_lite.body import load_body
+    from cape_lite.body.smpl import load_body
     d = load_body("openbody-7k", dtype="float64").smpl_dict()
     f = np.asarray(d["f"], dtype=np.int64)
     n0 = len(d["v_template"])
@@ -96,8 +96,8 @@ def fabricate_cape_root(root, body, subjects=("00032", "00096"), motions=("hips"
                         seed=0) -> Path:
     """CAPE's raw layout with every outfit type: per subject a minimal body, per sequence frames
     with pose (72,), v_cano (release convention), v_posed and transl."""
-    from cape_lite.cape_raw import _pose_cano
-    from cape_lite.clothing import CLOTHING_TYPES
+    from cape_lite.data.cape_raw import _pose_cano
+    from cape_lite.data.clothing import CLOTHING_TYPES
     rng = np.random.default_rng(seed)
     root = Path(root)
     T = body.v_template.detach().double().numpy()
@@ -136,15 +136,20 @@ def run(smpl, cape, out, profile="ci", max_steps=4, progress=False, log=print) -
     """Every step in order; returns what each produced (paths, sizes, the Table 2 rows, the
     dressed meshes' shape)."""
     import torch
-    from cape_lite import config, datasets, evaluate, sample, splits, table2
-    from cape_lite.baselines import PCABaseline
-    from cape_lite.body import load_body_cached
-    from cape_lite.cape_raw import pack_cape_raw
-    from cape_lite.checkpoint import load_checkpoint
-    from cape_lite.mesh_sampling import mesh_sampling
-    from cape_lite.model import clothed_region_mask
-    from cape_lite.poses import named_pose
-    from cape_lite.train import Trainer
+    from cape_lite import config
+    from cape_lite.data import datasets
+    from cape_lite.train import evaluate
+    from cape_lite.sample import generate as sample
+    from cape_lite.data import splits
+    from cape_lite.train import table2
+    from cape_lite.nn.baselines import PCABaseline
+    from cape_lite.body.smpl import load_body_cached
+    from cape_lite.data.cape_raw import pack_cape_raw
+    from cape_lite.train.checkpoint import load_checkpoint
+    from cape_lite.mesh.mesh_sampling import mesh_sampling
+    from cape_lite.nn.model import clothed_region_mask
+    from cape_lite.body.poses import named_pose
+    from cape_lite.train.trainer import Trainer
     out = Path(out)
     res, t0 = {}, time.perf_counter()
 
@@ -191,7 +196,7 @@ def main(argv=None) -> int:
     out = Path(a.out)
     if a.fabricate:
         smpl = fabricate_smpl_pickle(out / "fabricated" / "SMPL_FAKE.pkl")
-        from cape_lite.body import load_body
+        from cape_lite.body.smpl import load_body
         ref = load_body(prepare_body(smpl, out / "fabricated"), dtype="float64")
         cape = fabricate_cape_root(out / "fabricated" / "cape", ref)
     elif a.smpl and a.cape:

@@ -33,18 +33,18 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=256, help="held-out frames measured")
     ap.add_argument("--profile", default="course", help="the data and observer of this profile ('ci': the shipped sample)")
     a = ap.parse_args(argv)
-    from cape_lite.baselines import slug
-    from cape_lite.checkpoint import load_checkpoint
+    from cape_lite.nn.baselines import slug
+    from cape_lite.train.checkpoint import load_checkpoint
     from cape_lite.config import cache_dir, data_path, model_config
-    from cape_lite.detail import highpass_share
-    from cape_lite.evaluate import generated_fields, observer_accuracy
-    from cape_lite.model import clothed_region_mask
-    from cape_lite.splits import split
-    from cape_lite.synthcape import SynthSpec, make_synthcape
+    from cape_lite.data.detail import highpass_share
+    from cape_lite.train.evaluate import generated_fields, observer_accuracy
+    from cape_lite.nn.model import clothed_region_mask
+    from cape_lite.data.splits import split
+    from cape_lite.data.synthcape import SynthSpec, make_synthcape
     src = Path(a.table2) if a.table2 else cache_dir() / "table2" / f"{a.profile}-nz18"
     out = Path(a.out) if a.out else data_path("checkpoints", "course-measurements.jsonl")
     if a.profile == "ci":
-        from cape_lite.synthcape import load_sample
+        from cape_lite.data.synthcape import load_sample
         data = load_sample()
     else:
         _, data = make_synthcape(SynthSpec.from_profile(a.profile), progress=False)
@@ -54,7 +54,7 @@ def main(argv=None) -> int:
     held = np.sort(rng.choice(pool, size=min(a.frames, len(pool)), replace=False))
     observer_cfg = model_config(a.profile)   # one observer architecture for every generator
     lines = []
-    from cape_lite.body import load_body_cached
+    from cape_lite.body.smpl import load_body_cached
     body = load_body_cached(observer_cfg.body)
     faces, mask = body.faces.numpy(), clothed_region_mask(body)
     lines.append({"measure": "highpass_share", "model": "data (held-out frames)",

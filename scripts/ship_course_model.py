@@ -25,11 +25,11 @@ def main(argv=None) -> int:
     ap.add_argument("--table2", default=None, help="the evaluate run's folder (default: the cache's course-nz18)")
     ap.add_argument("--out", default=None, help="where to write (default: the package's data_samples/checkpoints)")
     a = ap.parse_args(argv)
-    from cape_lite.checkpoint import attach, export_generator, load_checkpoint
+    from cape_lite.train.checkpoint import attach, export_generator, load_checkpoint
     from cape_lite.config import cache_dir, data_path
-    from cape_lite.latent import fit_latent_density
-    from cape_lite.splits import split
-    from cape_lite.synthcape import SynthSpec, make_synthcape
+    from cape_lite.nn.latent import fit_latent_density
+    from cape_lite.data.splits import split
+    from cape_lite.data.synthcape import SynthSpec, make_synthcape
     src = Path(a.table2) if a.table2 else cache_dir() / "table2" / "course-nz18"
     out = Path(a.out) if a.out else data_path("checkpoints")
     run = src / "cape" / "seed-0" / "checkpoint.pt"
@@ -50,7 +50,7 @@ def main(argv=None) -> int:
     # notebook's paired intervals need them and not the data
     import numpy as np
     from cape_lite._io import atomic_savez
-    from cape_lite.table2 import load_runs
+    from cape_lite.train.table2 import load_runs
     _, frames = load_runs(src)
     arrays = {}
     for (name, seed), fr in frames.items():

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from cape_lite import config, load_body
-from cape_lite.body import BodyFileError, shipped_bodies, body_content_hash
+from cape_lite.body.smpl import BodyFileError, shipped_bodies, body_content_hash
 from conftest import random_betas, random_pose
 
 

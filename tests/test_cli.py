@@ -1,9 +1,14 @@
 """The train and evaluate commands: a tiny run on the shipped sample, resumable, and clear exits."""
-from cape_lite import cli, train
-from cape_lite.synthcape import SAMPLE_PATH
-from cape_lite import cape_raw, checkpoint, config, splits, synthcape  # noqa: F401
-from cape_lite.body import body_hash, load_body_cached  # noqa: F401
-from cape_lite.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401
+from cape_lite import cli
+from cape_lite.train import trainer as train
+from cape_lite.data.synthcape import SAMPLE_PATH
+from cape_lite import config
+from cape_lite.data import cape_raw
+from cape_lite.train import checkpoint
+from cape_lite.data import splits
+from cape_lite.data import synthcape  # noqa: F401
+from cape_lite.body.smpl import body_hash, load_body_cached  # noqa: F401
+from cape_lite.data.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401
 
 
 def test_train_command_runs_resumes_and_exports(tmp_path, capsys):
@@ -31,7 +36,7 @@ def test_commands_exit_2_on_bad_input(tmp_path, capsys):
 
 
 def test_synth_command_sizes_the_dataset(tmp_path, capsys):
-    from cape_lite.datasets import load
+    from cape_lite.data.datasets import load
     out = tmp_path / "tiny.npz"
     assert cli.main(["synth", "--profile", "ci", "--sequences", "1", "--frames", "2", "--out", str(out)]) == 0
     data = load(out, load_body_cached("openbody-2k"))

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from cape_lite.clothing import (CLOTHING_TYPES, ClothingTypeError, clothing_index, clothing_indices, clothing_label,
+from cape_lite.data.clothing import (CLOTHING_TYPES, ClothingTypeError, clothing_index, clothing_indices, clothing_label,
                                 clothing_one_hot)
 
 

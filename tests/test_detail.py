@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 import torch
 
-from cape_lite.body import load_body_cached
-from cape_lite.detail import band_errors, highpass_share, normal_error_deg, spectral_basis
+from cape_lite.body.smpl import load_body_cached
+from cape_lite.data.detail import band_errors, highpass_share, normal_error_deg, spectral_basis
 
 
 @pytest.fixture(scope="module")

@@ -17,9 +17,11 @@ import pytest
 import torch
 
 from _browser import free_port
-from cape_lite import config, splits, synthcape
-from cape_lite.checkpoint import CheckpointError
-from cape_lite.train import Trainer
+from cape_lite import config
+from cape_lite.data import splits
+from cape_lite.data import synthcape
+from cape_lite.train.checkpoint import CheckpointError
+from cape_lite.train.trainer import Trainer
 
 EPOCHS, BATCH, EVERY = 4, 8, 2
 ARGS = ["--profile", "ci", "--data", str(synthcape.SAMPLE_PATH), "--epochs", str(EPOCHS), "--batch-size", str(BATCH),
@@ -155,8 +157,10 @@ def test_two_processes_match_one_at_the_same_global_batch(two_process_run, data,
 
 _SGD_RUN = """
 import sys
-from cape_lite import config, splits, synthcape
-from cape_lite.train import Trainer, init_distributed
+from cape_lite import config
+from cape_lite.data import splits
+from cape_lite.data import synthcape
+from cape_lite.train.trainer import Trainer, init_distributed
 init_distributed()
 data = synthcape.load_sample()
 tc = config.train_config("ci", epochs=1, batch_size=8, optimizer="sgd", lr=1e-2, max_steps=3)
@@ -220,7 +224,7 @@ def test_resuming_with_another_number_of_processes_is_refused(two_process_run, d
 
 
 def test_batch_too_small_for_the_processes_is_refused(data, tmp_path, monkeypatch):
-    import cape_lite.train as train
+    import cape_lite.train.trainer as train
     monkeypatch.setattr(train, "world", lambda: (0, 4))
     mc, tc = _configs()
     with pytest.raises(ValueError, match="4 processes cannot share a batch of 3 frames"):
@@ -229,8 +233,9 @@ def test_batch_too_small_for_the_processes_is_refused(data, tmp_path, monkeypatc
 
 _SLOW_RUN = """
 import sys, time, numpy as np
-from cape_lite import config, synthcape
-from cape_lite.train import Trainer
+from cape_lite import config
+from cape_lite.data import synthcape
+from cape_lite.train.trainer import Trainer
 data = synthcape.load_sample()
 tc = config.train_config("ci", epochs=4, batch_size=4, seed=3, checkpoint_every_steps=3, checkpoint_every=100)
 # 16 frames: 4 steps per epoch; checkpoints at steps 3, 6 and 9 fall mid-epoch

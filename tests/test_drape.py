@@ -4,12 +4,17 @@ import pytest
 import torch
 
 from cape_lite import load_body
-from cape_lite.garments import make_garment, sample_factors
-from cape_lite.poses import motion_sequence
-from cape_lite.drape import Draper, DrapeParams
-from cape_lite import cape_raw, checkpoint, config, splits, synthcape  # noqa: F401
-from cape_lite.body import body_hash, load_body_cached  # noqa: F401
-from cape_lite.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401
+from cape_lite.data.garments import make_garment, sample_factors
+from cape_lite.body.poses import motion_sequence
+from cape_lite.data.drape import Draper, DrapeParams
+from cape_lite import config
+from cape_lite.data import cape_raw
+from cape_lite.train import checkpoint
+from cape_lite.data import splits
+from cape_lite.data import synthcape  # noqa: F401
+from cape_lite.body.smpl import body_hash, load_body_cached  # noqa: F401
+from cape_lite.data.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401
+from _rounding import assert_equal_up_to_rounding
 
 
 @pytest.fixture(scope="module")
@@ -53,7 +58,7 @@ def test_drape_refuses_mismatched_poses(setup):
 
 
 def test_same_seed_same_dataset_bytes(tmp_path):
-    from cape_lite.synthcape import SynthSpec, make_synthcape
+    from cape_lite.data.synthcape import SynthSpec, make_synthcape
     spec = SynthSpec(sequences_per_outfit=1, frames=3, batch=4, seed=7, sim_body="openbody-2k", out_body="openbody-2k")
     pa, a = make_synthcape(spec, path=tmp_path / "a.npz", progress=False)
     pb, b = make_synthcape(spec, path=tmp_path / "b.npz", progress=False)
@@ -69,8 +74,8 @@ def test_same_seed_same_dataset_bytes(tmp_path):
 
 
 def test_a_dataset_for_another_body_is_refused(tmp_path):
-    from cape_lite.datasets import DatasetError, load
-    from cape_lite.synthcape import SynthSpec, make_synthcape
+    from cape_lite.data.datasets import DatasetError, load
+    from cape_lite.data.synthcape import SynthSpec, make_synthcape
     spec = SynthSpec(sequences_per_outfit=1, frames=2, batch=4, sim_body="openbody-2k", out_body="openbody-2k")
     p, _ = make_synthcape(spec, path=tmp_path / "d.npz", progress=False)
     with pytest.raises(DatasetError, match="another body"):
@@ -78,7 +83,7 @@ def test_a_dataset_for_another_body_is_refused(tmp_path):
 
 
 def test_drape_refuses_poses_out_of_range(setup):
-    from cape_lite.poses import PoseError
+    from cape_lite.body.poses import PoseError
     body, garments, poses = setup
     bad = poses.copy()
     bad[1, 2, 4 * 3] = -1.5  # left knee bent backwards
@@ -109,7 +114,7 @@ def test_raised_arms_lift_the_shirt_but_not_the_trousers(setup):
     # (the trouser legs sag under gravity since v3 and settle by about a millimetre over the frames;
     # the shirt's pull, if it reached them, would move them by centimetres)
     assert cuff_move.max() < 3e-3, f"trouser cuffs moved by up to {1000 * cuff_move.max():.1f} mm"
-    from cape_lite.geometry import mesh_edges
+    from cape_lite.mesh.geometry import mesh_edges
     e = torch.as_tensor(mesh_edges(body.faces))
     A = body(torch.zeros(1, 10), torch.as_tensor(poses[-1:], dtype=torch.float32)).vertex_transforms_3x4[0]
     x = (A[..., :3] @ cg[-1][..., None])[..., 0] + A[..., 3]
@@ -175,4 +180,5 @@ def test_drape_with_folds_differs_by_fold_factors(setup):
     r = Draper(body, DrapeParams(iterations=6)).drape([g1, g2, g1], np.zeros((3, 10)), P, progress=False)
     diff = (r.disp[0, -1] - r.disp[1, -1]).norm(dim=-1)
     assert diff.max() > 0.002
-    assert torch.equal(r.disp[0], r.disp[2])
+    # rows 0 and 2 are the same garment and poses: equal up to float32 rounding across batch rows
+    assert_equal_up_to_rounding(r.disp[0], r.disp[2], "one garment draped in two batch rows")

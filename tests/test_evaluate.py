@@ -6,15 +6,19 @@ import numpy as np
 import pytest
 import torch
 
-from cape_lite.baselines import TABLE2_MODELS, PCABaseline, PCAFileError, coma_config, slug, table2_variants
-from cape_lite.synthcape import load_sample
-from cape_lite.splits import split
-from cape_lite.evaluate import evaluate_models, model_reconstructor, pca_reconstructor, per_vertex_errors, summarize
-from cape_lite.table2 import load_table2, save_table2, table2_markdown
-from cape_lite.model import CAPE, clothed_region_mask, model_config
-from cape_lite import cape_raw, checkpoint, config, splits, synthcape  # noqa: F401
-from cape_lite.body import body_hash, load_body_cached  # noqa: F401
-from cape_lite.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401
+from cape_lite.nn.baselines import TABLE2_MODELS, PCABaseline, PCAFileError, coma_config, slug, table2_variants
+from cape_lite.data.synthcape import load_sample
+from cape_lite.data.splits import split
+from cape_lite.train.evaluate import evaluate_models, model_reconstructor, pca_reconstructor, per_vertex_errors, summarize
+from cape_lite.train.table2 import load_table2, save_table2, table2_markdown
+from cape_lite.nn.model import CAPE, clothed_region_mask, model_config
+from cape_lite import config
+from cape_lite.data import cape_raw
+from cape_lite.train import checkpoint
+from cape_lite.data import splits
+from cape_lite.data import synthcape  # noqa: F401
+from cape_lite.body.smpl import body_hash, load_body_cached  # noqa: F401
+from cape_lite.data.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401
 
 
 @pytest.fixture(scope="module")
@@ -207,7 +211,7 @@ def test_table2_variants():
     assert v["CAPE w/o edge loss"][1]["loss_weights"].edge == 0.0 and "loss_weights" not in v["CAPE"][1]
     assert v["CoMA-4"][0].pool_after == (0, 1, 2, 3) and v["CoMA-1"][0].pool_after == ()
     # CoMA-4 keeps the paper's bottleneck (~27 vertices of 6890), not its ×4, on the 2k body
-    from cape_lite.baselines import coma4_factor
+    from cape_lite.nn.baselines import coma4_factor
     n = load_body_cached("openbody-2k").num_vertices
     f = v["CoMA-4"][0].ds_factor
     assert f == pytest.approx(coma4_factor(n), abs=1e-3) and 2.5 < f < 3.5 and coma4_factor(6890) == pytest.approx(4.0)
@@ -221,7 +225,7 @@ def test_table2_variants():
 # --------------------------------------------------------------------------------------
 
 def test_run_table2_tiny(sample, mask, tmp_path):
-    from cape_lite.table2 import REFERENCE_ROWS, load_runs, run_table2
+    from cape_lite.train.table2 import REFERENCE_ROWS, load_runs, run_table2
     data, s = sample
     out = tmp_path / "t2"
     over = {"max_steps": 2, "epochs": 1}
@@ -262,7 +266,7 @@ def test_run_table2_tiny(sample, mask, tmp_path):
     per_seed, frames = load_runs(out)
     assert ("CAPE", 1) in frames and len(frames["CAPE", 1]["test/mean_mm"]) == len(s["test"])
     # a longer run of the same configuration continues that run (and is measured again)
-    from cape_lite.checkpoint import load_checkpoint
+    from cape_lite.train.checkpoint import load_checkpoint
     assert load_checkpoint(ckpts["CoMA-4"])[1]["step"] == 2
     longer = run_table2("ci", out, nz=8, data=data, progress=False, train_overrides={**over, "max_steps": 3},
                         methods=["CoMA-4"], references=False)
@@ -286,9 +290,9 @@ def test_run_table2_tiny(sample, mask, tmp_path):
 def test_a_baselines_run_ignores_the_discriminators_settings(sample, tmp_path):
     """CoMA and CAPE w/o discriminator have no discriminator: changing its learning rate or update
     ratio must not invalidate their checkpoints (so tuning D never retrains the baselines)."""
-    from cape_lite.checkpoint import CheckpointError, check_resumable, read_checkpoint
+    from cape_lite.train.checkpoint import CheckpointError, check_resumable, read_checkpoint
     from cape_lite.config import model_config, train_config
-    from cape_lite.train import Trainer
+    from cape_lite.train.trainer import Trainer
     data, s = sample
     mc = model_config("ci", discriminator=False)
     tc = train_config("ci", max_steps=1)
@@ -299,7 +303,7 @@ def test_a_baselines_run_ignores_the_discriminators_settings(sample, tmp_path):
                     s["train"][:16], tr.body)
     with pytest.raises(CheckpointError, match="lr"):
         check_resumable(ck, tr.checkpoint_path, mc, train_config(tc, lr=5e-3), data, s["train"][:16], tr.body)
-    from cape_lite.checkpoint import relevant_train_dict
+    from cape_lite.train.checkpoint import relevant_train_dict
     d = train_config(tc, disc_updates=3).to_dict()
     assert relevant_train_dict(d, True)["disc_updates"] == 3          # with a discriminator they count
     assert "disc_updates" not in relevant_train_dict(d, False) and "gan" not in relevant_train_dict(d, False)["loss_weights"]
@@ -326,7 +330,7 @@ class _TypeMeans(torch.nn.Module):
 
 
 def test_sample_type_accuracy_counts_what_the_judge_says(sample):
-    from cape_lite.evaluate import ClothingTypeJudge, sample_type_accuracy
+    from cape_lite.train.evaluate import ClothingTypeJudge, sample_type_accuracy
     data, s = sample
     judge = ClothingTypeJudge(data, s["train"], nz=4)
     assert judge.accuracy(data, s["test"]) >= 0.9          # it tells the real types apart
@@ -351,8 +355,8 @@ def test_sample_type_accuracy_counts_what_the_judge_says(sample):
 def test_sample_type_accuracy_draws_from_a_latent_density(sample):
     """With the ex-post mixture the codes come from the density (seeded); a density of another
     dimension is refused."""
-    from cape_lite.evaluate import ClothingTypeJudge, sample_type_accuracy
-    from cape_lite.latent import fit_latent_density
+    from cape_lite.train.evaluate import ClothingTypeJudge, sample_type_accuracy
+    from cape_lite.nn.latent import fit_latent_density
     data, s = sample
     judge = ClothingTypeJudge(data, s["train"], nz=4)
     torch.manual_seed(0)
@@ -372,7 +376,7 @@ def test_sample_type_accuracy_draws_from_a_latent_density(sample):
 def test_frame_metrics_of_a_known_offset_and_a_rough_error(sample, mask):
     """A constant 2 mm offset is all low band (no detail lost) and leaves the normals alone; a
     vertex-to-vertex alternating error of the same size is mostly high band and tilts them."""
-    from cape_lite.evaluate import frame_metrics
+    from cape_lite.train.evaluate import frame_metrics
     data, s = sample
     body = load_body_cached("openbody-2k")
     idx = s["test"][:4]
@@ -400,7 +404,7 @@ def test_frame_metrics_of_a_known_offset_and_a_rough_error(sample, mask):
 def test_an_observer_tells_a_blurred_generator_from_real_frames(sample):
     """The after-the-fact discriminator: against a 'generator' that returns each frame's own
     truth it stays near chance; against one that returns each frame plus loud noise it learns."""
-    from cape_lite.evaluate import observer_accuracy
+    from cape_lite.train.evaluate import observer_accuracy
     data, s = sample
 
     class Echo(torch.nn.Module):
@@ -429,7 +433,7 @@ def test_an_observer_tells_a_blurred_generator_from_real_frames(sample):
 
 
 def test_generated_fields_reconstructs_as_the_reconstructor_and_samples_seeded(sample):
-    from cape_lite.evaluate import generated_fields
+    from cape_lite.train.evaluate import generated_fields
     data, s = sample
     j = s["test"][:4]
     batch = {k: torch.as_tensor(getattr(data, a)[j], dtype=torch.float32)

@@ -1,4 +1,4 @@
-"""cape_lite.explore.LatentExplorer in Python (no browser): in-place mesh updates, the cache that
+"""cape_lite.sample.explore.LatentExplorer in Python (no browser): in-place mesh updates, the cache that
 keeps pose-only and shape-only changes cheap, throttling of slider storms, widget wiring, error
 messages that keep the last good state, and the static PNG a saved notebook carries."""
 import asyncio
@@ -10,9 +10,9 @@ import pytest
 import torch
 
 from cape_lite import load_body
-from cape_lite.explore import ExplorerError, LatentExplorer, explorer
-from cape_lite.model import CAPE, model_config
-from cape_lite.sample import posterior_axes
+from cape_lite.sample.explore import ExplorerError, LatentExplorer, explorer
+from cape_lite.nn.model import CAPE, model_config
+from cape_lite.sample.generate import posterior_axes
 
 
 @pytest.fixture(scope="module")
@@ -168,7 +168,7 @@ def test_state_set_from_python_shows_in_the_widgets(ex):
 
 
 def test_random_draws_from_the_latent_mixture(ex):
-    from cape_lite.latent import GaussianMixtureArrays, LatentDensity
+    from cape_lite.nn.latent import GaussianMixtureArrays, LatentDensity
     nz = ex.nz
     far = GaussianMixtureArrays(np.ones(1), np.full((1, nz), 5.0), np.eye(nz)[None] * 1e-6)
     e = LatentExplorer(ex.model, ex.body, gmm=LatentDensity(far), n_axes=2, n_frames=3, window_size=(120, 100),

@@ -1,4 +1,4 @@
-"""cape_lite.fit: SMPLify on keypoints, SMPLify + CAPE on silhouettes, the paper's evaluation."""
+"""cape_lite.fit.smplify: SMPLify on keypoints, SMPLify + CAPE on silhouettes, the paper's evaluation."""
 import json
 import math
 from dataclasses import replace
@@ -7,15 +7,15 @@ import numpy as np
 import pytest
 import torch
 
-from cape_lite.body import JOINT_NAMES, load_body_cached
+from cape_lite.body.smpl import JOINT_NAMES, load_body_cached
 from cape_lite.config import get_profile
-from cape_lite.fit import (BODY25_TO_SMPL, OPENPOSE_BODY25, FitError, PosePrior, aligned_vertex_error, angle_prior,
+from cape_lite.fit.smplify import (BODY25_TO_SMPL, OPENPOSE_BODY25, FitError, PosePrior, aligned_vertex_error, angle_prior,
                            body_joints, check_keypoints, fit_pose_prior, gmof, load_openpose_json, load_pose_prior,
                            openpose_to_smpl, prior_poses, smplify, smplify_cape)
-from cape_lite.table3 import make_examples, select_examples
-from cape_lite.model import clothed_region_mask
-from cape_lite.render import Camera
-from cape_lite.synthcape import load_sample
+from cape_lite.fit.table3 import make_examples, select_examples
+from cape_lite.nn.model import clothed_region_mask
+from cape_lite.fit.render import Camera
+from cape_lite.data.synthcape import load_sample
 
 CFG = replace(get_profile("ci").fit, camera_steps=30, smplify_steps=25, cape_steps=6)
 
@@ -127,7 +127,7 @@ def test_smplify_recovers_pose_and_shape(body, examples, fitted):
 def test_every_parameter_moves(body, examples, fitted):
     assert (fitted.betas.abs().sum(1) > 1e-3).all()
     assert (fitted.pose[:, 3:].abs().sum(1) > 1e-2).all()
-    from cape_lite.fit import _facing, init_translation
+    from cape_lite.fit.smplify import _facing, init_translation
     start_orient = _facing(examples.camera)
     assert ((fitted.pose[:, :3] - start_orient).abs().sum(1) > 1e-3).all()
     start_t = init_translation(body, examples.keypoints, examples.camera, start_orient)

@@ -3,7 +3,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from cape_lite.geometry import mesh_edges, rodrigues, rotation_to_axis_angle, vertex_normals
+from cape_lite.mesh.geometry import mesh_edges, rodrigues, rotation_to_axis_angle, vertex_normals
 
 
 def _aa(n, seed=0):

@@ -5,8 +5,8 @@ import torch
 import trimesh
 
 from cape_lite import load_body
-from cape_lite.graph import (ChebConv, MeshGraphError, Pool, ResBlock, Unpool, adjacency, check_mesh, laplacian, scaled_laplacian)
-from cape_lite.mesh_sampling import mesh_sampling
+from cape_lite.mesh.graph import (ChebConv, MeshGraphError, Pool, ResBlock, Unpool, adjacency, check_mesh, laplacian, scaled_laplacian)
+from cape_lite.mesh.mesh_sampling import mesh_sampling
 from conftest import require
 
 
@@ -210,8 +210,8 @@ def test_feature_size_mismatch():
 
 
 def test_sampling_round_trips_through_arrays_without_decimating(body2k, tmp_path, monkeypatch):
-    import cape_lite.mesh_sampling as sampling_mod
-    from cape_lite.mesh_sampling import MeshSampling
+    import cape_lite.mesh.mesh_sampling as sampling_mod
+    from cape_lite.mesh.mesh_sampling import MeshSampling
     v, f = body2k
     a = mesh_sampling(v, f, cache=False)
     arrays = a.to_arrays()

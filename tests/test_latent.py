@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from cape_lite.latent import GaussianMixtureArrays, LatentDensity, encode_means, fit_latent_density
+from cape_lite.nn.latent import GaussianMixtureArrays, LatentDensity, encode_means, fit_latent_density
 
 
 def _two_blobs(rng, n=400):
@@ -46,9 +46,9 @@ def test_density_state_round_trip_and_per_type_fallback():
 
 
 def test_fit_on_a_trained_generator_lands_on_its_codes():
-    from cape_lite.sample import load_pretrained
-    from cape_lite.splits import split
-    from cape_lite.synthcape import load_sample
+    from cape_lite.sample.generate import load_pretrained
+    from cape_lite.data.splits import split
+    from cape_lite.data.synthcape import load_sample
     model, _ = load_pretrained()
     data = load_sample()
     idx = split(data, heldout_motions=())["train"]

@@ -1,4 +1,4 @@
-"""The Mesh-VAE-GAN (cape_lite.model): shapes through every module, conditioning, input checks,
+"""The Mesh-VAE-GAN (cape_lite.nn.model): shapes through every module, conditioning, input checks,
 configs, the discriminator's locality and the paper configuration."""
 import re
 
@@ -6,13 +6,17 @@ import numpy as np
 import pytest
 import torch
 
-from cape_lite import model
-from cape_lite.graph import ChebConv, ResBlock
-from cape_lite.mesh_sampling import mesh_sampling
-from cape_lite.model import CAPE, N_CLOTHING, POSE_DIM, ModelConfig, PatchDiscriminator, model_config
-from cape_lite import cape_raw, checkpoint, config, splits, synthcape  # noqa: F401
-from cape_lite.body import body_hash, load_body_cached  # noqa: F401
-from cape_lite.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401
+from cape_lite.nn import model
+from cape_lite.mesh.graph import ChebConv, ResBlock
+from cape_lite.mesh.mesh_sampling import mesh_sampling
+from cape_lite.nn.model import CAPE, N_CLOTHING, POSE_DIM, ModelConfig, PatchDiscriminator, model_config
+from cape_lite import config
+from cape_lite.data import cape_raw
+from cape_lite.train import checkpoint
+from cape_lite.data import splits
+from cape_lite.data import synthcape  # noqa: F401
+from cape_lite.body.smpl import body_hash, load_body_cached  # noqa: F401
+from cape_lite.data.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401
 
 B = 3
 

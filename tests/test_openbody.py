@@ -2,8 +2,8 @@
 import numpy as np
 import trimesh
 
-from cape_lite.openbody import barycentric_transfer, smooth_labels
-from cape_lite.remesh import collapse_flipped_faces, flipped_faces, mesh_report, repair_flipped_faces
+from cape_lite.body.openbody import barycentric_transfer, smooth_labels
+from cape_lite.mesh.remesh import collapse_flipped_faces, flipped_faces, mesh_report, repair_flipped_faces
 
 
 def test_barycentric_transfer_reproduces_linear_fields():
@@ -55,7 +55,7 @@ def test_shape_space_stage_recovers_a_planted_basis():
     """Stage 3 on synthetic shapes: templates = mean + Σ β_i d_i exactly → the PCA explains all,
     betas come out standardised (std 1), and the signs follow the phenotypes."""
     import torch
-    from cape_lite.openbody_build import Shapes, shape_space
+    from cape_lite.body.openbody_build import Shapes, shape_space
     rng = np.random.default_rng(0)
     S, N = 200, 30
     mean = rng.normal(size=(N, 3))
@@ -74,8 +74,8 @@ def test_shape_space_stage_recovers_a_planted_basis():
 
 
 def test_held_out_plan_is_deterministic_and_disjoint():
-    from cape_lite.openbody import BuildParams
-    from cape_lite.openbody_build import held_out_plan
+    from cape_lite.body.openbody import BuildParams
+    from cape_lite.body.openbody_build import held_out_plan
     p = BuildParams(n_shapes=50, n_poses=200)
     a = held_out_plan(p, np.random.default_rng(3))
     b = held_out_plan(p, np.random.default_rng(3))

@@ -14,8 +14,8 @@ require("pymeshlab", "assets")
 
 @pytest.fixture(scope="module")
 def tiny_build(tmp_path_factory):
-    from cape_lite.openbody import BuildParams
-    from cape_lite.openbody_build import build_open_body
+    from cape_lite.body.openbody import BuildParams
+    from cape_lite.body.openbody_build import build_open_body
     out = tmp_path_factory.mktemp("body")
     params = BuildParams(n_shapes=40, n_poses=300, levels={"tiny-2k": 2000})
     stats = build_open_body(out, params, log=lambda *a: None)
@@ -44,7 +44,7 @@ def test_small_build_gives_a_valid_smpl_format_body(tiny_build):
 
 
 def test_build_is_deterministic(tiny_build, tmp_path):
-    from cape_lite.openbody_build import build_open_body
+    from cape_lite.body.openbody_build import build_open_body
     out, _, params = tiny_build
     build_open_body(tmp_path, params, log=lambda *a: None)
     h = lambda p: json.loads(str(np.load(p)["meta"]))["content_hash"]

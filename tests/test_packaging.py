@@ -75,7 +75,7 @@ def test_installed_wheel_finds_the_shipped_data(tmp_path):
     wheel = next(wheels.glob("cape_lite-*.whl"))
     subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(site), str(wheel)],
                    check=True, capture_output=True)
-    probe = ("import cape_lite, torch; from cape_lite.synthcape import load_sample; "
+    probe = ("import cape_lite, torch; from cape_lite.data.synthcape import load_sample; "
              "b = cape_lite.load_body('openbody-2k'); d = load_sample(); m, info = cape_lite.load_pretrained(); "
              "print(cape_lite.__file__); print(cape_lite.shipped_bodies(), len(d), info['body_name'])")
     env = {k: v for k, v in __import__("os").environ.items() if k != "CAPE_LITE_DATA"}

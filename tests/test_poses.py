@@ -3,7 +3,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from cape_lite.poses import (JOINT_LIMITS, MOTIONS, NAMED_POSES, PoseError, check_poses, motion_sequence, named_pose,
+from cape_lite.body.poses import (JOINT_LIMITS, MOTIONS, NAMED_POSES, PoseError, check_poses, motion_sequence, named_pose,
                              pose_condition)
 
 
@@ -39,7 +39,7 @@ def test_pose_condition_is_14_rotation_matrices():
     c = pose_condition(torch.as_tensor(P))
     assert c.shape == (8, 126)
     R = c.reshape(8, 14, 3, 3).numpy()
-    from cape_lite.body import CLOTHING_JOINTS
+    from cape_lite.body.smpl import CLOTHING_JOINTS
     ref = Rotation.from_rotvec(P.reshape(8, 24, 3)[:, list(CLOTHING_JOINTS)].reshape(-1, 3)).as_matrix().reshape(8, 14, 3, 3)
     np.testing.assert_allclose(R, ref, atol=1e-10)
 

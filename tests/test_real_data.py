@@ -31,7 +31,7 @@ def test_fabricated_smpl_pickle_has_smpl_format(e2e, tmp_path):
 
 
 def test_real_data_path_end_to_end(e2e, tmp_path):
-    from cape_lite.body import PART_NAMES, load_body
+    from cape_lite.body.smpl import PART_NAMES, load_body
     smpl = e2e.fabricate_smpl_pickle(tmp_path / "fab" / "SMPL_FAKE.pkl")
     ref = load_body(e2e.prepare_body(smpl, tmp_path / "fab"), dtype="float64")
     # part labels from the skinning weights: every part present, hands and feet far from the torso
@@ -46,7 +46,7 @@ def test_real_data_path_end_to_end(e2e, tmp_path):
     assert all(np.isfinite(r["mean"]) and r["mean"] > 0 for r in res["rows"])
     assert res["dressed_shape"] == [2, 6890, 3] and res["dressed_finite"]
     # the packed displacements are what the frames were built from (release convention: no B_P)
-    from cape_lite import datasets
+    from cape_lite.data import datasets
     body = load_body(res["body"])
     d = datasets.load(res["packed"], body)
     f0 = sorted((cape / "sequences").rglob("*.npz"))[0]

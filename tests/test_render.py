@@ -1,11 +1,11 @@
-"""cape_lite.render: camera, hard rasteriser, soft silhouette (forward, gradients, culling)."""
+"""cape_lite.fit.render: camera, hard rasteriser, soft silhouette (forward, gradients, culling)."""
 import math
 
 import pytest
 import torch
 
 from cape_lite import load_body
-from cape_lite.render import (Camera, RenderError, mask_iou, rasterize, render_mask, render_silhouette,
+from cape_lite.fit.render import (Camera, RenderError, mask_iou, rasterize, render_mask, render_silhouette,
                               soft_silhouette, soft_silhouette_dense)
 
 

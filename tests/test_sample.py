@@ -1,17 +1,22 @@
-"""cape_lite.sample.dress: shapes, the two uses (several z for one pose; one z across poses),
+"""cape_lite.sample.generate.dress: shapes, the two uses (several z for one pose; one z across poses),
 and refusals of bad input. Uses an untrained tiny model so that it runs without a checkpoint."""
 import numpy as np
 import pytest
 import torch
 
 from cape_lite import load_body
-from cape_lite.model import CAPE, model_config
-from cape_lite.poses import named_pose
-from cape_lite.clothing import clothing_one_hot
-from cape_lite.sample import dress
-from cape_lite import cape_raw, checkpoint, config, splits, synthcape  # noqa: F401
-from cape_lite.body import body_hash, load_body_cached  # noqa: F401
-from cape_lite.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401
+from cape_lite.nn.model import CAPE, model_config
+from cape_lite.body.poses import named_pose
+from cape_lite.data.clothing import clothing_one_hot
+from cape_lite.sample.generate import dress
+from _rounding import assert_equal_up_to_rounding, row_tolerance
+from cape_lite import config
+from cape_lite.data import cape_raw
+from cape_lite.train import checkpoint
+from cape_lite.data import splits
+from cape_lite.data import synthcape  # noqa: F401
+from cape_lite.body.smpl import body_hash, load_body_cached  # noqa: F401
+from cape_lite.data.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +40,7 @@ def test_dress_several_outfits_for_one_pose(setup):
     again = body(torch.zeros(3, 10), d.pose, displacements=d.disp).vertices
     torch.testing.assert_close(again, d.vertices)
     assert (d.vertices - d.body_vertices).norm(dim=-1).max() > 0
-    from cape_lite.model import clothed_region_mask
+    from cape_lite.nn.model import clothed_region_mask
     outside = torch.as_tensor(~clothed_region_mask(body))
     assert d.disp[:, outside].abs().max() == 0            # no outfit covers head, hands or feet
 
@@ -49,7 +54,10 @@ def test_one_z_across_poses_and_types(setup):
     same = dress(body, torch.zeros(10), poses, "longlong", z=z, model=model)
     assert torch.equal(same.disp, d.disp)                    # deterministic for a given z
     other = dress(body, torch.zeros(10), poses, ["shortshort", "longlong", "longlong"], z=z, model=model)
-    assert not torch.equal(other.disp[0], d.disp[0]) and torch.equal(other.disp[1], d.disp[1])
+    assert (other.disp[0] - d.disp[0]).abs().max() > 1e3 * row_tolerance(d.disp)   # another type, another outfit
+    # row 1 has the same z, pose and type in both batches; its batch-mates differ, so BLAS may block
+    # it differently: equal up to float32 rounding, not bitwise
+    assert_equal_up_to_rounding(other.disp[1], d.disp[1], "one row decoded in two batches")
     np.testing.assert_array_equal(clothing_one_hot(["longshort", 0]).argmax(1).numpy(), [2, 0])
 
 
@@ -61,7 +69,8 @@ def test_temperature_scales_the_drawn_codes(setup):
               temperature=0.5)
     torch.testing.assert_close(b.z, 0.5 * a.z)
     cold = dress(body, torch.zeros(10), pose, "shortlong", n=2, model=model, temperature=0.0)
-    assert cold.z.abs().max() == 0 and torch.equal(cold.disp[0], cold.disp[1])   # the mean outfit
+    assert cold.z.abs().max() == 0                                           # z = 0: the mean outfit, twice
+    assert_equal_up_to_rounding(cold.disp[0], cold.disp[1], "two rows decoded from z = 0")
     for bad in (-0.1, float("nan")):
         with pytest.raises(ValueError, match="temperature"):
             dress(body, torch.zeros(10), pose, "shortlong", model=model, temperature=bad)
@@ -84,8 +93,8 @@ def test_dress_refuses_bad_input(setup):
 
 
 def test_shipped_generator_loads_and_matches_its_table():
-    from cape_lite.table2 import REFERENCE_ROWS, load_table2
-    from cape_lite.sample import PRETRAINED_PATH, load_pretrained
+    from cape_lite.train.table2 import REFERENCE_ROWS, load_table2
+    from cape_lite.sample.generate import PRETRAINED_PATH, load_pretrained
     from cape_lite.config import train_config
     cape, info = load_pretrained()
     assert cape.config == model_config("course") and not cape.training
@@ -110,7 +119,7 @@ def test_shipped_generator_loads_and_matches_its_table():
 # ---- chapter 06: batched dressing, encoding, interpolation, animation, the figures ----
 
 def test_dress_grid_is_the_loop_of_dress_calls(setup):
-    from cape_lite.sample import dress_grid
+    from cape_lite.sample.generate import dress_grid
     body, model = setup
     betas = torch.tensor([[0.0] * 10, [1.0, -0.5] + [0.0] * 8])
     poses = torch.cat([named_pose("a-pose"), named_pose("walk")])
@@ -127,8 +136,8 @@ def test_dress_grid_is_the_loop_of_dress_calls(setup):
 
 
 def test_encode_gives_mu_and_sigma_and_refuses_bad_frames(setup):
-    from cape_lite.sample import encode
-    from cape_lite.synthcape import load_sample
+    from cape_lite.sample.generate import encode
+    from cape_lite.data.synthcape import load_sample
     body, model = setup
     data = load_sample()
     mu, sigma = encode(model, data.disp[:4], data.pose[:4], data.clo_label[:4])
@@ -144,7 +153,7 @@ def test_encode_gives_mu_and_sigma_and_refuses_bad_frames(setup):
 
 
 def test_lerp_and_slerp():
-    from cape_lite.sample import interpolate, lerp, slerp
+    from cape_lite.sample.generate import interpolate, lerp, slerp
     g = torch.Generator().manual_seed(0)
     a, b = torch.randn(18, generator=g), torch.randn(18, generator=g)
     for f in (lerp, slerp):
@@ -166,7 +175,7 @@ def test_lerp_and_slerp():
 
 
 def test_switch_type_and_retarget(setup):
-    from cape_lite.sample import retarget, switch_type, unseen_betas
+    from cape_lite.sample.generate import retarget, switch_type, unseen_betas
     body, model = setup
     z = torch.randn(model.config.nz, generator=torch.Generator().manual_seed(4))
     s = switch_type(body, torch.zeros(10), named_pose("a-pose"), z, model=model)
@@ -182,7 +191,7 @@ def test_switch_type_and_retarget(setup):
 
 
 def test_dress_refuses_pose_outside_the_joint_limits(setup):
-    from cape_lite.poses import PoseError
+    from cape_lite.body.poses import PoseError
     body, model = setup
     pose = torch.zeros(72)
     pose[3 * 4] = -1.5                                     # left knee bent backwards
@@ -192,15 +201,15 @@ def test_dress_refuses_pose_outside_the_joint_limits(setup):
 
 
 def test_checkpoint_for_another_body_is_refused(tmp_path, setup):
-    from cape_lite.checkpoint import CheckpointError, load_checkpoint
-    from cape_lite.sample import PRETRAINED_PATH
+    from cape_lite.train.checkpoint import CheckpointError, load_checkpoint
+    from cape_lite.sample.generate import PRETRAINED_PATH
     with pytest.raises(CheckpointError, match="trained on body 'openbody-2k'"):
         load_checkpoint(PRETRAINED_PATH, body=load_body("openbody-7k"))
 
 
 def test_animate_writes_objs_and_a_gif(tmp_path, setup):
     from PIL import Image
-    from cape_lite.sample import animate
+    from cape_lite.sample.generate import animate
     body, model = setup
     z = torch.zeros(model.config.nz)
     r = animate(body, "arm_raise", z, "shortlong", tmp_path, n_frames=3, model=model, window_size=(96, 128))
@@ -217,19 +226,21 @@ def test_animate_writes_objs_and_a_gif(tmp_path, setup):
 
 
 def test_fig6_difference_vanishes_for_one_pose(setup):
-    from cape_lite.sample import fig6_pose_dependence
+    from cape_lite.sample.generate import fig6_pose_dependence
     body, model = setup
     z = torch.randn(model.config.nz, generator=torch.Generator().manual_seed(0))
     pic, diff, d = fig6_pose_dependence(body, z, "shortlong", poses=("a-pose", "a-pose"), model=model, window_size=(300, 120))
-    assert diff.shape == (body.num_vertices,) and diff.max() < 1e-6 and pic.size == (300, 120)
+    # one pose twice: the two rows are equal in exact arithmetic, so only float32 rounding is left
+    bound_mm = 1000 * row_tolerance(d.disp)
+    assert diff.shape == (body.num_vertices,) and diff.max() <= bound_mm and pic.size == (300, 120)
     _, diff2, _ = fig6_pose_dependence(body, z, "shortlong", poses=("a-pose", "arms-up"), model=model, window_size=(300, 120))
-    assert diff2.max() > 1e-3
+    assert diff2.max() > 10 * bound_mm                           # a second pose moves the clothing beyond rounding
     with pytest.raises(ValueError, match="two poses"):
         fig6_pose_dependence(body, z, "shortlong", poses=("a-pose",), model=model)
 
 
 def test_fig5_grid_has_every_type_and_shape(setup):
-    from cape_lite.sample import fig5_samples
+    from cape_lite.sample.generate import fig5_samples
     body, model = setup
     pic, d = fig5_samples(body, n_shapes=2, n_z=1, types=("shortlong", "longlong"), model=model, window_size=(200, 160))
     assert pic.size == (200, 160) and len(d.clothing) == 4
@@ -239,7 +250,7 @@ def test_fig5_grid_has_every_type_and_shape(setup):
 
 
 def test_posterior_axes_and_factor_r2():
-    from cape_lite.sample import factor_r2, posterior_axes
+    from cape_lite.sample.generate import factor_r2, posterior_axes
     rng = np.random.default_rng(0)
     mu = rng.normal(size=(400, 6)) * [3, 2, 1, 0.5, 0.2, 0.1]
     ax = posterior_axes(mu)
@@ -254,8 +265,8 @@ def test_posterior_axes_and_factor_r2():
 
 def test_training_data_is_found_by_its_hash(tmp_path, monkeypatch):
     import shutil
-    from cape_lite.sample import training_data
-    from cape_lite.synthcape import SAMPLE_PATH, load_sample
+    from cape_lite.sample.generate import training_data
+    from cape_lite.data.synthcape import SAMPLE_PATH, load_sample
     monkeypatch.setenv("CAPE_LITE_CACHE", str(tmp_path))
     (tmp_path / "synthcape").mkdir()
     shutil.copy(SAMPLE_PATH, tmp_path / "synthcape" / "synthcape-0123456789abcdef.npz")

@@ -270,10 +270,10 @@ def test_two_afc_counts_ties_half():
 
 # ---------------------------------------------------------------------------- judge + simulation
 def test_judge_tells_noise_from_real_and_not_real_from_real():
-    from cape_lite.body import load_body_cached
-    from cape_lite.model import clothed_region_mask
+    from cape_lite.body.smpl import load_body_cached
+    from cape_lite.nn.model import clothed_region_mask
     from cape_lite.study import DisplacementJudge, catch_field
-    from cape_lite.synthcape import load_sample
+    from cape_lite.data.synthcape import load_sample
     d = load_sample()
     body = load_body_cached("openbody-2k")
     mask = clothed_region_mask(body) > 0
@@ -303,11 +303,11 @@ def test_simulated_raters_through_the_store(tmp_path):
 def test_judge_models_auto_uses_finished_table2_runs_else_short_ones(tmp_path, monkeypatch):
     """steps='auto': with no finished Table 2 runs in the cache the profile's short runs are
     trained; once Table 2's seed-0 runs are finished, they are used."""
-    from cape_lite.splits import split
+    from cape_lite.data.splits import split
     from cape_lite.study import judge_models
     from cape_lite.study.judge import _finished_table2_runs
-    from cape_lite.synthcape import load_sample
-    from cape_lite.table2 import run_table2
+    from cape_lite.data.synthcape import load_sample
+    from cape_lite.train.table2 import run_table2
     monkeypatch.setenv("CAPE_LITE_CACHE", str(tmp_path))
     d = load_sample()
     sp = split(d)
@@ -352,7 +352,7 @@ def test_make_study_ci_and_cli(tmp_path):
 
 
 def test_study_render_is_cached_and_identical_for_identical_input(tmp_path):
-    from cape_lite.body import load_body_cached
+    from cape_lite.body.smpl import load_body_cached
     from cape_lite.study import RenderSettings, render_study_image, study_camera
     body = load_body_cached("openbody-2k")
     v = body.template.numpy() if hasattr(body, "template") else body(np.zeros((1, 10)), np.zeros((1, 72))).vertices[0].numpy()
@@ -369,10 +369,10 @@ def test_study_render_is_cached_and_identical_for_identical_input(tmp_path):
 
 
 def test_judge_table_catches_noise_and_not_real_data():
-    from cape_lite.body import load_body_cached
-    from cape_lite.model import clothed_region_mask
+    from cape_lite.body.smpl import load_body_cached
+    from cape_lite.nn.model import clothed_region_mask
     from cape_lite.study import catch_field, judge_table, sample_generator
-    from cape_lite.synthcape import load_sample
+    from cape_lite.data.synthcape import load_sample
     d = load_sample()
     body = load_body_cached("openbody-2k")
     disp = np.asarray(d.disp, dtype=np.float64)
@@ -397,9 +397,9 @@ def test_judge_table_catches_noise_and_not_real_data():
 
 
 def test_pair_fields_a_pose_and_bad_case():
-    from cape_lite.poses import named_pose
+    from cape_lite.body.poses import named_pose
     from cape_lite.study import pair_fields
-    from cape_lite.synthcape import load_sample
+    from cape_lite.data.synthcape import load_sample
     d = load_sample()
     f = pair_fields(d, [0, 30], "a_pose", seed=0)
     assert np.allclose(f.pose, named_pose("a-pose", 2).numpy()) and f.fake.shape == f.real.shape == (2, d.disp.shape[1], 3)
@@ -413,7 +413,7 @@ def test_pair_fields_a_pose_and_bad_case():
 def test_generator_data_finds_the_generators_own_training_set(tmp_path, monkeypatch):
     import shutil
     from cape_lite.study import generator_data
-    from cape_lite.synthcape import SAMPLE_PATH, load_sample
+    from cape_lite.data.synthcape import SAMPLE_PATH, load_sample
     monkeypatch.setenv("CAPE_LITE_CACHE", str(tmp_path))
     (tmp_path / "synthcape").mkdir()
     shutil.copy(SAMPLE_PATH, tmp_path / "synthcape" / "synthcape-0123456789abcdef.npz")

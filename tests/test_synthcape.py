@@ -3,9 +3,9 @@ sample's version and report."""
 import numpy as np
 import pytest
 
-from cape_lite.body import load_body_cached
-from cape_lite.datasets import load, pack
-from cape_lite.synthcape import (DETAIL_TARGETS, SYNTH_VERSION, detail_measures, format_detail_measures, load_sample)
+from cape_lite.body.smpl import load_body_cached
+from cape_lite.data.datasets import load, pack
+from cape_lite.data.synthcape import (DETAIL_TARGETS, SYNTH_VERSION, detail_measures, format_detail_measures, load_sample)
 
 MOTIONS = ["walk", "squat", "arm_raise", "elbow_curl", "punch", "lunge"]
 
@@ -28,7 +28,7 @@ def test_a_pose_blind_dataset_has_no_pose_share(tmp_path):
     """D constant within each sequence: pose share 0, the first frame predicts every frame, and
     smooth random garments (a few low Laplacian modes) have almost no high-pass energy."""
     import torch
-    from cape_lite.geometry import vertex_normals
+    from cape_lite.mesh.geometry import vertex_normals
     body = load_body_cached("openbody-2k")
     smooth = body.v_template.numpy().astype(np.float64)
     nrm = vertex_normals(body.v_template[None].double(), body.faces)[0].numpy()
@@ -87,7 +87,7 @@ def test_spikes_and_boundary_energy_are_found(tmp_path):
 
 def test_measures_refuse_another_body(tmp_path):
     d, _ = _data(tmp_path, lambda s, t, rng, N: np.zeros((N, 3)), S=4, T=2)
-    from cape_lite.datasets import DatasetError
+    from cape_lite.data.datasets import DatasetError
     with pytest.raises(DatasetError, match="vertices"):
         detail_measures(d, load_body_cached("openbody-7k"))
 

@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 
 from cape_lite import load_body
-from cape_lite.geometry import mesh_edges
-from cape_lite.graph import adjacency
-from cape_lite.topology import MeshTopology, topology
+from cape_lite.mesh.geometry import mesh_edges
+from cape_lite.mesh.graph import adjacency
+from cape_lite.mesh.topology import MeshTopology, topology
 
 TETRA = np.array([[0, 1, 2], [0, 3, 1], [1, 3, 2], [0, 2, 3]])
 

@@ -9,12 +9,18 @@ import numpy as np
 import pytest
 import torch
 
-from cape_lite import datasets, model, train
-from cape_lite.checkpoint import CheckpointError
-from cape_lite.train import Trainer, TrainingDiverged
-from cape_lite import cape_raw, checkpoint, config, splits, synthcape  # noqa: F401
-from cape_lite.body import body_hash, load_body_cached  # noqa: F401
-from cape_lite.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401
+from cape_lite.data import datasets
+from cape_lite.nn import model
+from cape_lite.train import trainer as train
+from cape_lite.train.checkpoint import CheckpointError
+from cape_lite.train.trainer import Trainer, TrainingDiverged
+from cape_lite import config
+from cape_lite.data import cape_raw
+from cape_lite.train import checkpoint
+from cape_lite.data import splits
+from cape_lite.data import synthcape  # noqa: F401
+from cape_lite.body.smpl import body_hash, load_body_cached  # noqa: F401
+from cape_lite.data.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401
 
 FRAMES = np.array([0, 5, 10, 15, 20, 25, 30, 35])   # 8 frames over all four outfits
 VAL = np.array([2, 13, 40])
@@ -384,8 +390,8 @@ def test_discriminator_update_ratio(data, tmp_path):
 def test_checkpoints_load_without_the_decimation(reference, data, tmp_path, monkeypatch):
     """A checkpoint holds its coarse meshes: with the decimation unavailable and no sampling cache,
     the shipped generator and a trained one load and reconstruct exactly as before."""
-    import cape_lite.mesh_sampling as sampling_mod
-    from cape_lite.sample import PRETRAINED_PATH
+    import cape_lite.mesh.mesh_sampling as sampling_mod
+    from cape_lite.sample.generate import PRETRAINED_PATH
     idx = np.arange(6)
     batch = [torch.from_numpy(np.ascontiguousarray(a[idx], np.float32)) for a in (data.disp, data.rot, data.clo_label)]
     normal = {p: checkpoint.load_checkpoint(p)[0](*batch)[0] for p in (PRETRAINED_PATH, reference[0].checkpoint_path)}

@@ -1,0 +1,482 @@
+"""SynthCAPE's physics-lite drape: garments that share the body's topology, relaxed by
+position-based dynamics in the posed frame, batched over many sequences at once, then brought
+back to the canonical pose as per-vertex displacements D — CAPE's representation.
+
+Taught in ``notebooks/02_clothing_as_displacements.ipynb``, which measures each step. The recipe:
+
+1. rest garment = canonical body + looseness · normal on the outfit mask (``cape_lite.data.garments``);
+   skin it to the posed frame with the body's own transforms;
+2. relax it by position-based dynamics: edge constraints stiff in stretch and nearly as stiff
+   in compression, weak bending (distance constraints across each edge's two triangles) so that
+   compression buckles into folds, gravity along −y, collision keeping each garment vertex a few
+   mm outside the posed body (the plane of its own body vertex), a pinned waistband, and tethers
+   of a few cm to the skinned rest position; each frame starts from the previous frame's result
+   (warm start), carried to the new pose by the skinning;
+3. re-sample the relaxed surface on the ray along each body vertex's skinned normal (plain index
+   correspondence would add centimetres of tangential sliding, and could not show a hem rising:
+   a body vertex whose ray no longer meets the garment is bare skin);
+4. a fold layer: the relaxed garment's principal compressive strain (from its edges against
+   their rest lengths, smoothed over the surface) raises folds across the compression direction,
+   of the garment's wavelength and phase, with the amplitude a buckled strip of that wavelength
+   needs to absorb the compression — a = softness · (λ/π) · √ε — capped at ``fold_max``;
+5. unpose with the inverse of each vertex's blended transform, its singular values floored at
+   ``min_singular`` (near-singular blends at shoulders and hip creases gave spikes of 6–7 cm),
+   and count what still exceeds ``spike`` (clipped at ``clip`` as a last guard).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..body.smpl import BodyModel, parts_of
+from ..mesh.geometry import vertex_normals
+from .garments import Garment
+
+__all__ = ["DrapeParams", "Draper", "DrapeResult"]
+
+
+@dataclass(frozen=True)
+class DrapeParams:
+    iterations: int = 12            # PBD iterations per frame (warm starts carry the rest)
+    relax: float = 1.5              # over-relaxation of the Jacobi-averaged corrections
+    gravity_step: float = 0.00012   # downward displacement per iteration (m): quasi-static sag
+    collision_margin: float = 0.003 # garment stays this far outside the body (m)
+    tether: float = 0.03            # max distance from the skinned rest position (m)
+    tether_stiffness: float = 0.005 # soft pull back to the skinned rest position per iteration:
+                                    # gravity sags the cloth by about gravity_step / tether_stiffness
+    sleeve_tether_stiffness: float = 0.006 # sleeves and trouser legs sag too (about 2 cm, in the posed
+                                          # frame: which side of the limb hangs depends on the pose)
+    long_range: bool = True         # long-range attachments: no garment vertex gets farther from its
+                                    # anchors (armholes for the top, waistband for the bottom) than
+                                    # at rest, so raised arms lift the whole shirt at once
+    folds: bool = True              # the fold layer (see Draper.fold_heights)
+    fold_gain: float = 4.0          # fold amplitude = gain · softness · (λ/π) · √(compression)
+    fold_max: float = 0.015         # largest fold amplitude (m)
+    fold_smoothing: int = 2         # neighbour-averaging passes over the strain tensor field
+    fold_threshold: float = 0.006   # compressive strain below this makes no fold (taut cloth)
+    min_singular: float = 0.6       # unposing: singular values of a vertex's blended transform are
+                                    # floored here (a near-singular blend at shoulders and hip creases
+                                    # would otherwise amplify a 2 cm offset into a 6 cm spike)
+    clip: float = 0.08              # |D| above this is clipped (m)
+    spike: float = 0.02             # a garment-interior vertex whose D is farther than this from the
+                                    # mean D of its ring neighbours is counted as a spike (m)
+    sample_rings: int = 2           # neighbourhood searched when re-sampling the surface on rays
+    sample_radius: float = 1.0      # ray-to-garment-vertex distance (× local edge length) that still counts
+
+
+@dataclass
+class DrapeResult:
+    """Per frame (S sequences × T frames): disp (S, T, N, 3) canonical displacements, covered
+    (S, T, N) bool (the ray of the body vertex met the garment), spikes (S, T) garment-interior
+    vertices more than ``spike`` from their neighbours' mean D, clipped (S, T) vertices clipped, posed (S, T, N, 3) the clothed posed meshes (if kept), canonical_garment
+    (S, T, N, 3) the relaxed garment's own vertices brought back to the canonical pose (if kept:
+    this is where a hem that slid up shows)."""
+
+    disp: torch.Tensor
+    covered: torch.Tensor
+    spikes: torch.Tensor
+    posed: torch.Tensor | None = None
+    clipped: torch.Tensor | None = None  # (S, T) vertices whose |D| reached ``clip`` (the last guard)
+    canonical_garment: torch.Tensor | None = None  # (S, T, N, 3) relaxed garment vertices, unposed
+
+
+def _ring_neighbours(faces: np.ndarray, n: int, rings: int) -> list[np.ndarray]:
+    import scipy.sparse as sp
+    i = np.concatenate([faces[:, 0], faces[:, 1], faces[:, 2], faces[:, 1], faces[:, 2], faces[:, 0]])
+    j = np.concatenate([faces[:, 1], faces[:, 2], faces[:, 0], faces[:, 0], faces[:, 1], faces[:, 2]])
+    A = (sp.coo_matrix((np.ones(len(i)), (i, j)), shape=(n, n)).tocsr() + sp.eye(n)) > 0
+    R = A.copy()
+    for _ in range(rings - 1):
+        R = (R @ A) > 0
+    R = R.tocsr()
+    return [R.indices[R.indptr[k]:R.indptr[k + 1]] for k in range(n)]
+
+
+def _top_panel(body: BodyModel, g: Garment) -> np.ndarray:
+    """(N,) bool: the top's torso panel; the top is the outer layer wherever top and bottom overlap."""
+    return (g.top >= 0.5) & np.isin(body.part_labels, parts_of("torso", "pelvis"))
+
+
+class Draper:
+    """Drapes garments on one body model, batched over sequences (all of one length).
+
+    The topology work (edges, bending pairs, ray neighbourhoods) is done once here."""
+
+    def __init__(self, body: BodyModel, params: DrapeParams | None = None):
+        self.body = body
+        self.params = params or DrapeParams()
+        f = body.faces.cpu().numpy()
+        N = body.num_vertices
+        e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+        opp = np.concatenate([f[:, 2], f[:, 0], f[:, 1]])
+        key = np.sort(e, axis=1)
+        order = np.lexsort((key[:, 1], key[:, 0]))
+        key, opp = key[order], opp[order]
+        same = (key[1:] == key[:-1]).all(1)
+        edges = np.unique(key, axis=0)
+        # bending pairs: the two vertices opposite each interior edge
+        bend = np.stack([opp[:-1][same], opp[1:][same]], 1)
+        dev = body.device
+        self.edges = torch.as_tensor(edges, device=dev)
+        self.bend = torch.as_tensor(bend, device=dev)
+        deg = np.bincount(edges.ravel(), minlength=N) + np.bincount(bend.ravel(), minlength=N)
+        self.inv_deg = torch.as_tensor(1.0 / np.maximum(deg, 1), dtype=body.dtype, device=dev)
+        nb = _ring_neighbours(f, N, self.params.sample_rings)
+        K = max(len(x) for x in nb)
+        cand = np.full((N, K), -1, np.int64)
+        for k, x in enumerate(nb):
+            cand[k, :len(x)] = x
+        self.cand = torch.as_tensor(cand, device=dev)
+        tv = body.v_template.detach().cpu().numpy()
+        el = np.linalg.norm(tv[edges[:, 0]] - tv[edges[:, 1]], axis=1)
+        local = np.zeros(N)
+        np.maximum.at(local, edges[:, 0], el)
+        np.maximum.at(local, edges[:, 1], el)
+        self.local_edge = torch.as_tensor(local, dtype=body.dtype, device=dev)
+
+    # ---- one PBD solve ------------------------------------------------------------------
+    @staticmethod
+    def _distance_constraints(x, delta, i, j, rest, k_stretch, k_compress):
+        """Jacobi step of distance constraints on vertex-first positions x (N, S, 3): adds each
+        pair's half-corrections to ``delta`` (N, S, 3). Vertex-first keeps gathers and
+        scatter-adds on contiguous rows, several times faster than batch-first on the CPU."""
+        N, S, _ = x.shape
+        x2 = x.reshape(N, S * 3)  # 2-D rows: index_select / index_add_ are much faster than x[i]
+        d = (x2.index_select(0, j) - x2.index_select(0, i)).view(-1, S, 3)
+        length = torch.linalg.vector_norm(d, dim=-1, keepdim=True).clamp_min(1e-9)
+        C = length - rest
+        k = torch.where(C > 0, k_stretch, k_compress)
+        corr = ((0.5 * k * C / length) * d).view(-1, S * 3)
+        delta2 = delta.view(N, S * 3)  # delta is a fresh contiguous (N, S, 3) buffer
+        delta2.index_add_(0, i, corr)
+        delta2.index_add_(0, j, corr, alpha=-1)
+
+    def _anchors(self, garments: list[Garment], rest0: torch.Tensor, joints: torch.Tensor):
+        """Per garment vertex, two anchors and the rest distances to them: for the top's torso
+        panel the nearest sleeve vertex just outside the armhole (6–15 % of the
+        way from shoulder to wrist, where the sleeve moves with the arm) on each side; for the
+        bottom the nearest waistband vertex on each side. (S, N, 2) indices (−1: none) and
+        (S, N, 2) rest distances."""
+        from ..body.smpl import JOINT_NAMES
+        parts = self.body.part_labels
+        S, N = len(garments), self.body.num_vertices
+        idx = torch.full((S, N, 2), -1, dtype=torch.int64)
+        dist = torch.zeros(S, N, 2, dtype=rest0.dtype)
+        r = rest0.detach().cpu().numpy()
+        J = joints.detach().cpu().numpy()
+        for s, g in enumerate(garments):
+            left = r[s, :, 0] > 0
+            torso_top = _top_panel(self.body, g)
+            along = np.full(N, -1.0)
+            for side, sel in (("left", left), ("right", ~left)):
+                sh, wr = J[s, JOINT_NAMES.index(f"{side}_shoulder")], J[s, JOINT_NAMES.index(f"{side}_wrist")]
+                along[sel] = ((r[s, sel] - sh) @ (wr - sh)) / ((wr - sh) @ (wr - sh))
+            armhole = (g.top >= 0.5) & np.isin(parts, parts_of("upper_arm")) & (along > 0.06) & (along < 0.15)
+            bottom_v = (g.bottom >= 0.5) & ~torso_top
+            for k, side in enumerate((left, ~left)):
+                for members, anchors in ((torso_top, armhole & side), (bottom_v, g.waistband & side)):
+                    a = np.where(anchors)[0]
+                    m = np.where(members)[0]
+                    if len(a) == 0 or len(m) == 0:
+                        continue
+                    from scipy.spatial import cKDTree
+                    dd, j = cKDTree(r[s, a]).query(r[s, m])
+                    idx[s, m, k] = torch.as_tensor(a[j])
+                    dist[s, m, k] = torch.as_tensor(dd, dtype=rest0.dtype)
+        return idx.to(rest0.device), dist.to(rest0.device)
+
+    def drape(self, garments: list[Garment], betas, poses, keep_posed: bool = False, keep_canonical: bool = False,
+              progress: bool = True) -> DrapeResult:
+        """Drape S garments (one per sequence) on S shapes betas (S, 10) through poses (S, T, 72).
+        Returns a :class:`DrapeResult`; frames of a sequence are warm-started one from the next."""
+        from tqdm.auto import tqdm
+        body, p = self.body, self.params
+        dt, dev = body.dtype, body.device
+        S = len(garments)
+        poses = torch.as_tensor(np.asarray(poses), dtype=dt, device=dev)
+        if poses.ndim != 3 or poses.shape[0] != S or poses.shape[2] != 72:
+            raise ValueError(f"poses must have shape ({S}, T, 72) for {S} garments, got {tuple(poses.shape)}")
+        from ..body.poses import check_poses
+        check_poses(poses.reshape(-1, 72).cpu().numpy())  # NaN or outside the joint limits: refuse
+        betas = torch.as_tensor(np.asarray(betas), dtype=dt, device=dev).reshape(S, -1)
+        T = poses.shape[1]
+        N = body.num_vertices
+        g = lambda name: torch.as_tensor(np.stack([getattr(x, name) for x in garments]), device=dev)
+        covered0, offset = g("covered"), g("offset").to(dt)
+        # the waistband is pinned only where the bottom is the outer layer: where the top's hem
+        # hangs over it, pinning would hold the shirt to the waist and stop it rising
+        pinned = g("waistband") & (g("top") < 0.5)
+        free = (covered0 & ~pinned)[..., None]
+        on_limb = torch.as_tensor(np.isin(body.part_labels, parts_of("upper_arm", "forearm", "thigh", "shin")), device=dev)  # arms, legs
+        k_tether = torch.where(on_limb, p.sleeve_tether_stiffness, p.tether_stiffness).to(dt).reshape(-1, 1, 1)
+        fac = lambda name: torch.as_tensor([getattr(x.factors, name) for x in garments], dtype=dt, device=dev)
+        k_s, k_c, k_b = (fac(n).reshape(1, S, 1) for n in ("stretch_stiffness", "compression_stiffness", "bending_stiffness"))
+        with torch.no_grad():
+            zero = torch.zeros(S, 72, dtype=dt, device=dev)
+            rest0 = body(betas, zero, displacements=offset[..., None] * vertex_normals(body.shaped(betas), body.faces)).canonical_vertices
+            e, b = self.edges, self.bend
+            ei, ej, bi, bj = e[:, 0], e[:, 1], b[:, 0], b[:, 1]
+            r0 = rest0.transpose(0, 1)  # vertex-first (N, S, 3) inside the solver
+            L_edge = torch.linalg.vector_norm(r0[ej] - r0[ei], dim=-1, keepdim=True)
+            L_bend = torch.linalg.vector_norm(r0[bj] - r0[bi], dim=-1, keepdim=True)
+            free_v = free.transpose(0, 1)
+            if p.long_range:
+                a_idx, a_len = self._anchors(garments, rest0, body.rest_joints(betas))
+                a_idx, a_len = a_idx.transpose(0, 1), a_len.transpose(0, 1)[..., None]  # (N, S, 2), (N, S, 2, 1)
+                a_has = a_idx >= 0
+                a_gather = (a_idx.clamp_min(0) * S + torch.arange(S, device=dev)[None, :, None]).reshape(-1)
+                # the bottom hangs from the waistband's skinned rest position (the pin target, also
+                # under a shirt), the top from its sleeves as they are now
+                a_skinned = (torch.as_tensor(np.stack([x.bottom >= 0.5 for x in garments]), device=dev)
+                             & ~torch.as_tensor(np.stack([_top_panel(self.body, x) for x in garments]), device=dev)
+                             ).transpose(0, 1)[..., None, None]  # (N, S, 1, 1)
+            cov_v = covered0.transpose(0, 1)[..., None]
+            if p.folds:
+                fold = self.fold_setup(garments, r0, L_edge, free, body.rest_joints(betas))
+            inv_deg = self.inv_deg.reshape(-1, 1, 1)
+            down = torch.zeros(1, 1, 3, dtype=dt, device=dev)
+            down[..., 1] = -p.gravity_step
+            disp = torch.empty(S, T, N, 3, dtype=dt, device=dev)
+            covered = torch.empty(S, T, N, dtype=torch.bool, device=dev)
+            spikes = torch.empty(S, T, dtype=torch.int64, device=dev)
+            clipped = torch.empty(S, T, dtype=torch.int64, device=dev)
+            # garment interior: the vertex and all its ring neighbours covered at rest
+            bare = (~covered0).transpose(0, 1).to(dt)  # (N, S)
+            nb_bare = torch.zeros_like(bare).index_add_(0, ei, bare[ej]).index_add_(0, ej, bare[ei])
+            interior = ((nb_bare == 0) & (bare == 0)).transpose(0, 1)  # (S, N)
+            deg_e = torch.bincount(e.reshape(-1), minlength=N).to(dt).clamp_min(1).reshape(1, N, 1)
+            posed_all = torch.empty(S, T, N, 3, dtype=dt, device=dev) if keep_posed else None
+            canon_all = torch.empty(S, T, N, 3, dtype=dt, device=dev) if keep_canonical else None
+            canon_prev = None
+            for t in tqdm(range(T), desc="draping", disable=not progress, leave=False):
+                pose = poses[:, t]
+                out = body(betas, pose)
+                vb, canon, A = out.vertices, out.canonical_vertices, out.vertex_transforms_3x4
+                nb = vertex_normals(vb, body.faces)
+                n_canon = vertex_normals(canon, body.faces)
+                skin = lambda c: (A[..., :3] @ c[..., None])[..., 0] + A[..., 3]
+                x_skin = skin(canon + offset[..., None] * n_canon)
+                x0 = x_skin if canon_prev is None else skin(canon_prev)
+                xs, vbs, nbs = (t_.transpose(0, 1).contiguous() for t_ in (x_skin, vb, nb))
+                x = x0.transpose(0, 1).contiguous()
+                fixed = torch.where(cov_v, xs, vbs)
+                if p.long_range:
+                    anchor_skinned = xs.reshape(-1, 3).index_select(0, a_gather).reshape(N, S, 2, 3)
+                for _ in range(p.iterations):
+                    x = x + down
+                    delta = torch.zeros(x.shape, dtype=x.dtype, device=x.device)
+                    self._distance_constraints(x, delta, ei, ej, L_edge, k_s, k_c)
+                    self._distance_constraints(x, delta, bi, bj, L_bend, k_b, k_b)
+                    x = x + p.relax * delta * inv_deg
+                    x = torch.where(free_v, x, fixed)  # pins first: anchors must not be dragged
+                    if p.long_range:  # long-range attachments: at most the rest distance from each anchor
+                        anchors = torch.where(a_skinned, anchor_skinned,
+                                              x.reshape(-1, 3).index_select(0, a_gather).reshape(N, S, 2, 3))
+                        for k in range(2):
+                            anchor = anchors[:, :, k]
+                            d = x - anchor
+                            dl = torch.linalg.vector_norm(d, dim=-1, keepdim=True)
+                            over = (dl > a_len[:, :, k]) & a_has[:, :, k, None]
+                            x = torch.where(over, anchor + d * (a_len[:, :, k] / dl.clamp_min(1e-9)), x)
+                    off = (x - xs) * (1 - k_tether)  # tethers: a soft pull and a hard limit
+                    dist = torch.linalg.vector_norm(off, dim=-1, keepdim=True)
+                    x = xs + off * (p.tether / dist.clamp_min(p.tether))
+                    depth = ((x - vbs) * nbs).sum(-1, keepdim=True)  # collision with the body
+                    x = x + (p.collision_margin - depth).clamp_min(0) * nbs
+                    x = torch.where(free_v, x, fixed)
+                canon_prev = torch.linalg.solve(A[..., :3], (x.transpose(0, 1) - A[..., 3])[..., None])[..., 0]
+                if p.folds:  # the fold layer rides on the relaxed drape; the warm start does not see it
+                    x = x + self.fold_heights(x, fold) * nbs
+                    depth = ((x - vbs) * nbs).sum(-1, keepdim=True)
+                    x = x + (p.collision_margin - depth).clamp_min(0) * nbs
+                x = x.transpose(0, 1)
+                s, hit = self._sample_on_rays(x, vb, nb, covered0)
+                d = self._unpose_offsets(A[..., :3], s[..., None] * nb)
+                clothed = vb + (A[..., :3] @ d[..., None])[..., 0]  # what the body model gives back from D
+                mag = d.norm(dim=-1, keepdim=True)
+                nbr = torch.zeros_like(d).index_add_(1, ei, d[:, ej]).index_add_(1, ej, d[:, ei]) / deg_e
+                spikes[:, t] = (((d - nbr).norm(dim=-1) > p.spike) & interior).sum(1)
+                clipped[:, t] = (mag[..., 0] > p.clip).sum(1)
+                disp[:, t] = d * (p.clip / mag.clamp_min(p.clip))
+                if p.clip < float(mag.max()):
+                    clothed = vb + (A[..., :3] @ disp[:, t][..., None])[..., 0]
+                covered[:, t] = hit
+                if keep_posed:
+                    posed_all[:, t] = clothed
+                if keep_canonical:
+                    canon_all[:, t] = canon_prev
+        return DrapeResult(disp, covered, spikes, posed=posed_all, canonical_garment=canon_all, clipped=clipped)
+
+    def _unpose_offsets(self, A3, off):
+        """Canonical displacements d with A3 · d = off (S, N, 3) for blended transforms A3
+        (S, N, 3, 3), their singular values floored at ``min_singular``: exact where the blend is
+        a rotation, bounded (at most 1/min_singular times the offset) where it is near-singular."""
+        U, sv, Vh = torch.linalg.svd(A3)
+        y = (U.transpose(-1, -2) @ off[..., None])[..., 0] / sv.clamp_min(self.params.min_singular)
+        return (Vh.transpose(-1, -2) @ y[..., None])[..., 0]
+
+    # ---- the fold layer -----------------------------------------------------------------
+    def fold_setup(self, garments: list[Garment], r0, L_edge, free, joints):
+        """Per-sequence constants of the fold layer: rest-edge directions, the reference
+        direction that orients each vertex's compression axis (along the limb on arms and legs,
+        up on the torso), the garments' wavelength, phase, sharpness, softness and phase field."""
+        body, dev, dt = self.body, self.body.device, self.body.dtype
+        S, N = len(garments), body.num_vertices
+        e = self.edges
+        d = (r0[e[:, 1]] - r0[e[:, 0]]) / L_edge  # (E, S, 3)
+        dd = (d[..., :, None] * d[..., None, :]).reshape(len(e), S * 9)
+        deg = torch.bincount(e.reshape(-1), minlength=N).to(dt).clamp_min(1).reshape(N, 1)
+        parts = body.part_labels
+        ref = torch.zeros(N, 3, dtype=dt, device=dev)
+        ref[:, 1] = 1.0
+        x0 = body.v_template[:, 0]
+        arm = torch.as_tensor(np.isin(parts, parts_of("upper_arm", "forearm", "hand")), device=dev)
+        leg = torch.as_tensor(np.isin(parts, parts_of("thigh", "shin", "foot")), device=dev)
+        ref[arm] = torch.stack([torch.sign(x0[arm]), torch.zeros_like(x0[arm]), torch.zeros_like(x0[arm])], 1).to(dt)
+        ref[leg, 1] = -1.0
+        fac = lambda n: torch.as_tensor([getattr(g.factors, n) for g in garments], dtype=dt, device=dev).reshape(1, S, 1)
+        warp = torch.as_tensor(np.stack([g.fold_warp if g.fold_warp is not None else np.zeros(N) for g in garments], 1),
+                               dtype=dt, device=dev)[..., None]  # (N, S, 1)
+        # the phase is measured from the vertex's own joint (its largest skinning weight), so that a
+        # small turn of the compression axis moves the fold lines by little
+        own = body.weights.argmax(1)
+        local = r0 - joints.transpose(0, 1)[own]  # (N, S, 3)
+        return dict(dd=dd, deg=deg, ref=ref[:, None], lam=fac("fold_wavelength"), phase=fac("fold_phase"),
+                    sharp=fac("fold_sharpness"), soft=fac("softness"), warp=warp, r0=local, L=L_edge,
+                    free=(free.transpose(0, 1) | torch.zeros(N, S, 1, dtype=torch.bool, device=dev)),
+                    cov=torch.as_tensor(np.stack([g.covered for g in garments], 1), device=dev)[..., None])
+
+    def principal_compression(self, x, fold):
+        """The relaxed garment's principal compressive strain (N, S) and its direction (N, S, 3,
+        in the canonical rest frame), from vertex-first positions x (N, S, 3): each edge's
+        compression max(0, 1 − length / rest length) spread as ε · d dᵀ over its two vertices
+        (d the rest edge direction), normalised by the vertex's edge count / 2, smoothed."""
+        e = self.edges
+        N, S, _ = x.shape
+        x2 = x.reshape(N, S * 3)
+        dx = (x2.index_select(0, e[:, 1]) - x2.index_select(0, e[:, 0])).view(-1, S, 3)
+        c = (1 - torch.linalg.vector_norm(dx, dim=-1, keepdim=True) / fold["L"]).clamp_min(0)  # (E, S, 1)
+        Te = (fold["dd"].view(-1, S, 9) * c).reshape(-1, S * 9)
+        Tv = torch.zeros(N, S * 9, dtype=x.dtype, device=x.device)
+        Tv.index_add_(0, e[:, 0], Te)
+        Tv.index_add_(0, e[:, 1], Te)
+        Tv = Tv * (2 / fold["deg"])
+        for _ in range(self.params.fold_smoothing):
+            nbr = torch.zeros_like(Tv)
+            nbr.index_add_(0, e[:, 0], Tv.index_select(0, e[:, 1]))
+            nbr.index_add_(0, e[:, 1], Tv.index_select(0, e[:, 0]))
+            Tv = 0.5 * Tv + 0.5 * nbr / fold["deg"]
+        w, V = torch.linalg.eigh(Tv.view(N, S, 3, 3))
+        u = V[..., 2]
+        u = u * torch.where((u * fold["ref"]).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(u.dtype)
+        return w[..., 2], u
+
+    def fold_amplitude(self, eps, fold):
+        """(N, S, 1) fold amplitude for principal compressive strains eps (N, S):
+        gain · softness · (λ/π) · √(ε − threshold), capped at ``fold_max`` (a sinusoid of
+        amplitude a and wavelength λ is longer than its chord by (π a / λ)²: the excess length a
+        compression ε must hide)."""
+        p = self.params
+        return (p.fold_gain * fold["soft"] * fold["lam"] / np.pi * (eps[..., None] - p.fold_threshold).clamp_min(0).sqrt()
+                ).clamp_max(p.fold_max)
+
+    def fold_heights(self, x, fold):
+        """The fold layer's height along the body normal (N, S, 1) for vertex-first relaxed
+        garment positions x (N, S, 3): folds run across the principal compression direction u,
+        h = a · (2 q − 1) with q = ((1 + sin θ) / 2)^(1 + 2·sharpness) (sharp ridges for sharp
+        fabrics), θ = 2π (r₀·u / λ + phase) + the garment's phase field, and the amplitude
+        a = gain · softness · (λ/π) · √(ε − threshold) that a strip buckled at wavelength λ needs
+        to absorb a compression ε, capped at ``fold_max``; zero off the garment."""
+        eps, u = self.principal_compression(x, fold)
+        lam = fold["lam"]
+        a = self.fold_amplitude(eps, fold)
+        theta = 2 * np.pi * ((fold["r0"] * u).sum(-1, keepdim=True) / lam + fold["phase"]) + fold["warp"]
+        q = ((1 + torch.sin(theta)) / 2) ** (1 + 2 * fold["sharp"])
+        return a * (2 * q - 1) * (fold["cov"] & fold["free"])
+
+    def _sample_on_rays(self, x, vb, nb, garment_mask):
+        """Distance along each body vertex's normal ray to the relaxed garment surface, from the
+        garment vertices in the vertex's neighbourhood (a kernel average of their along-ray
+        coordinates, weighted by their distance to the ray); a ray with no garment vertex within
+        ``sample_radius`` edge lengths is bare skin."""
+        p = self.params
+        cand = self.cand  # (N, K), −1 padded
+        valid = cand >= 0
+        c = cand.clamp_min(0)
+        S, N, K = x.shape[0], cand.shape[0], cand.shape[1]
+        xc = x.index_select(1, c.reshape(-1)).reshape(S, N, K, 3)
+        rel = xc - vb[:, :, None]
+        along = (rel * nb[:, :, None]).sum(-1)
+        perp = (rel - along[..., None] * nb[:, :, None]).norm(dim=-1)
+        h = (p.sample_radius * self.local_edge)[None, :, None]
+        gm = garment_mask.index_select(1, c.reshape(-1)).reshape(S, N, K)
+        ok = valid[None] & gm & (along > -0.01)
+        w = torch.exp(-(perp / (0.5 * h)) ** 2) * ok
+        hit = ((perp < h) & ok).any(-1)
+        s = (w * along).sum(-1) / w.sum(-1).clamp_min(1e-12)
+        # deep inside the garment (every neighbour a garment vertex) a ray always meets it: where
+        # the kernel finds nothing (tips such as the nipples, where neighbours' normals fan out)
+        # fall back to the vertex's own offset along its normal
+        interior = (gm | ~valid[None]).all(-1)
+        own = ((x - vb) * nb).sum(-1)
+        s = torch.where(hit, s, torch.where(interior, own, torch.zeros_like(s)))
+        hit = hit | interior
+        s = torch.where(hit, s.clamp_min(p.collision_margin), torch.zeros_like(s))
+        return s, hit
+
+
+def quality_report(spec, n_frames: int = 18, progress: bool = False) -> dict:
+    """Measured quality of the drape, on probe sequences of every outfit (average shape, lateral
+    arm raises from arms down to arms up): the mean front-hem rise in the canonical pose with
+    arms raised against lowered (a shirt must rise ≥ 1.5 cm), the fraction of garment vertices
+    more than 2 mm inside the posed body (< 1 %), the fraction of flipped garment triangles
+    (< 3 %), the spikes and the clipped vertices. ``spec`` needs ``sim_body`` and ``seed``. The
+    measures of detail of a generated set are :func:`cape_lite.data.synthcape.detail_measures`."""
+    import trimesh
+    from ..body.smpl import load_body
+    from .clothing import CLOTHING_TYPES
+    from .garments import make_garment, sample_factors
+    from ..body.poses import motion_sequence
+    body = load_body(spec.sim_body)
+    rng = np.random.default_rng(spec.seed + 12345)
+    garments = [make_garment(body, np.zeros(10), sample_factors(o, rng)) for o in CLOTHING_TYPES]
+    # arms down and held, raised, then held up: each hold lets the drape settle
+    k = n_frames // 3
+    up = motion_sequence("arm_raise", k + 1, fps=2 * k, cycles_per_second=1.0)
+    pose = np.concatenate([np.repeat(up[:1], k, 0), up[1:], np.repeat(up[-1:], n_frames - 2 * k, 0)])
+    poses = np.repeat(pose[None], len(CLOTHING_TYPES), 0)
+    r = Draper(body).drape(garments, np.zeros((len(CLOTHING_TYPES), 10)), poses, keep_posed=True, keep_canonical=True,
+                           progress=progress)
+    faces = body.faces.numpy()
+    rest = body(torch.zeros(1, 10), torch.zeros(1, 72)).vertices[0].numpy()
+    rises, inside, flipped, n_cov, n_faces = [], 0, 0, 0, 0
+    for s, g in enumerate(garments):
+        front_hem = g.hem & (rest[:, 2] > 0.0)
+        if front_hem.any():
+            y = r.canonical_garment[s, :, front_hem, 1].double().numpy().mean(1)
+            rises.append(float(y[-1] - y[k - 1]))  # settled arms up − settled arms down
+        with torch.no_grad():
+            posed_body = body(torch.zeros(n_frames, 10), torch.as_tensor(poses[s], dtype=torch.float32)).vertices.numpy()
+        for t in (k - 1, (n_frames + k) // 2, n_frames - 1):
+            cov = r.covered[s, t].numpy()
+            bm = trimesh.Trimesh(posed_body[t], faces, process=False)
+            clothed = r.posed[s, t].numpy()
+            pts = clothed[cov]
+            closest, _, tri = trimesh.proximity.closest_point(bm, pts)
+            signed = ((pts - closest) * bm.face_normals[tri]).sum(1)
+            inside += int((signed < -0.002).sum())
+            n_cov += int(cov.sum())
+            cm = trimesh.Trimesh(clothed, faces, process=False)
+            fcov = cov[faces].all(1)
+            flipped += int(((cm.face_normals[fcov] * bm.face_normals[fcov]).sum(1) < 0).sum())
+            n_faces += int(fcov.sum())
+    return {
+        "front_hem_rise_cm": {o: round(100 * x, 2) for o, x in zip(CLOTHING_TYPES, rises)},
+        "front_hem_rise_cm_mean": round(100 * float(np.mean(rises)), 2) if rises else None,
+        "inside_body_fraction": round(inside / max(n_cov, 1), 5),
+        "flipped_triangle_fraction": round(flipped / max(n_faces, 1), 5),
+        "probe_spikes": int(r.spikes.sum()),
+        "probe_clipped": int(r.clipped.sum()),
+    }

@@ -1,0 +1,559 @@
+"""Training CAPE: the generator/discriminator alternation, the learning-rate schedule, logs,
+checkpoints that resume bit-identically (at epoch ends and mid-epoch, every N steps or M
+minutes), data-parallel training over several processes (``torch.distributed``, launched by
+``torchrun``) and a guard against divergence. Taught in
+``notebooks/05_training_and_evaluation.ipynb``.
+
+Shapes (B = global batch, b = one process's share of it, N = body vertices, M = frames):
+
+* the data: ``ClothingData`` with ``disp`` (M, N, 3), ``rot`` (M, 126), ``clo_label`` (M, 4);
+* each step takes a batch ``disp`` (b, N, 3), ``rot`` (b, 126), ``clo`` (b, 4); the generator
+  returns the reconstruction (b, N, 3) and μ, log σ² (b, nz); the discriminator (b, n_patches)
+  logits.
+
+One counter drives the loop, as nanoGPT's ``iter_num``: ``step`` (optimiser steps taken). The
+epoch is ``step // steps_per_epoch``, the batch within it ``step % steps_per_epoch``; the order of
+an epoch's frames comes from a generator seeded by ``(seed, epoch)``, so any step's batch is known
+from the step alone.
+
+Randomness, all of it explicit: the initial weights are drawn under ``torch.random.fork_rng``
+from ``torch.manual_seed(seed)`` (the caller's global RNG is left as it was); the
+re-parameterisation's ε comes from the trainer's own ``generator`` (a CPU ``torch.Generator``
+seeded by ``seed``, saved in every checkpoint); the trainer never reseeds or reads the global RNGs.
+
+A minimal run::
+
+    from cape_lite import config
+    from cape_lite.data import splits
+    from cape_lite.data import synthcape
+    from cape_lite.train.trainer import trainer as train
+    from cape_lite.train.trainer import checkpoint
+    data = synthcape.load_sample()
+    idx = splits.split(data)
+    trainer = train.Trainer(config.model_config("ci"), config.train_config("ci"), data, idx["train"],
+                            "runs/ci", val_idx=idx["test"])
+    history = trainer.fit()                      # …/log.csv, …/checkpoint.pt
+    cape, info = checkpoint.load_checkpoint("runs/ci/checkpoint.pt")
+
+Several processes: ``torchrun --nproc-per-node 2 -m cape_lite train ...`` (the CLI calls
+:func:`init_distributed`); a Trainer built after ``torch.distributed.init_process_group`` trains
+its share of every global batch (see :class:`Trainer`).
+"""
+from __future__ import annotations
+
+import contextlib
+import io
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from .._io import atomic_write, write_csv_rows
+from ..body.smpl import load_body_cached
+from .checkpoint import (CHECKPOINT_NAME, check_resumable, load_nets_state, nets_state, new_epoch_acc, read_checkpoint,
+                         restore_training, training_state)
+from ..config import ModelConfig, TrainConfig
+from ..data.datasets import check_data_body, frame_indices
+from .distributed import DataParallel, DistributedError, init_distributed, world  # noqa: F401 (re-exported)
+from ..mesh.geometry import mesh_edges
+from ..nn.losses import discriminator_gan_loss, generator_loss
+from ..nn.model import CAPE, PatchDiscriminator, clothed_region_mask
+
+__all__ = ["Trainer", "TrainingDiverged", "DistributedError", "LOG_NAME", "init_distributed", "world"]
+
+LOG_NAME = "log.csv"
+
+
+class TrainingDiverged(RuntimeError):
+    """A loss became NaN or infinite (the message names the epoch, the step and the term)."""
+
+
+# --------------------------------------------------------------------------------------
+# the step modules (what DDP wraps)
+# --------------------------------------------------------------------------------------
+
+class _GeneratorStep(nn.Module):
+    """The generator's training forward with ε given: z = μ + σ·ε, the reconstruction, μ, log σ².
+    (``CAPE.forward`` draws ε from the global RNG; the trainer draws it from its own generator, for
+    the whole global batch, so that 1 and N processes see the same numbers.) The module DDP wraps."""
+
+    def __init__(self, G: CAPE):
+        super().__init__()
+        self.G = G
+
+    def forward(self, disp, rot, clo, eps):
+        mu, logvar = self.G.encode(disp, rot, clo)
+        z = mu + torch.exp(0.5 * logvar) * eps if logvar is not None else mu
+        return self.G.decode(z, rot, clo), mu, logvar
+
+
+class _DiscriminatorStep(nn.Module):
+    """The discriminator's logits of the real and of the (detached) generated batch: one forward
+    of the module DDP wraps."""
+
+    def __init__(self, D: PatchDiscriminator):
+        super().__init__()
+        self.D = D
+
+    def forward(self, real, fake, rot, clo):
+        return self.D(real, rot, clo), self.D(fake, rot, clo)
+
+
+# --------------------------------------------------------------------------------------
+# the trainer
+# --------------------------------------------------------------------------------------
+
+class Trainer(DataParallel):
+    """Trains a :class:`~cape_lite.nn.model.CAPE` (and its :class:`~cape_lite.nn.model.PatchDiscriminator`
+    when ``model_config.discriminator``) on the frames ``train_idx`` of ``data``. Taught in
+    ``notebooks/05_training_and_evaluation.ipynb``.
+
+    Each step: the discriminator learns to tell the real batch ``disp`` (B, N, 3) from the detached
+    reconstruction (Eq. 8), then the generator minimises Eq. 9 with the discriminator's logits of
+    its reconstruction. The losses count the clothed region only (``clothed_region_mask``).
+
+    Writes into ``out_dir``: ``log.csv`` (a row per epoch: epoch, step, the loss terms averaged
+    over the epoch, ``val_recon_mm`` when ``val_idx`` is given, the learning rates, seconds, and
+    ``complete`` = 0 for a last epoch cut short by ``max_steps``), ``checkpoint.pt`` (every
+    ``checkpoint_every`` epochs, every ``checkpoint_every_steps`` steps, every
+    ``checkpoint_every_minutes`` minutes and at the end) and TensorBoard events under ``tb/`` when
+    TensorBoard is installed.
+
+    ``callbacks``: callables ``cb(trainer, row)`` run after every epoch, once its checkpoint (if
+    due) is written; an exception there stops training and the checkpoint stays valid.
+
+    ``val_recon_mm``: the mean per-vertex Euclidean error (mm) over the clothed region of the
+    reconstructions (z = μ) of the ``val_idx`` frames.
+
+    Seeds: ``train_config.seed`` alone decides the initial weights (drawn under a forked global
+    RNG, which is restored afterwards), the order of every epoch and the ε of every step (the
+    trainer's ``generator``); two fresh runs with the same seed are identical whatever else the
+    program draws, and a resumed run continues bit-identically (promised on CPU).
+
+    Data-parallel: built in every process after ``torch.distributed.init_process_group``, each of
+    the ``world_size`` processes takes its contiguous share of every global batch of
+    ``batch_size`` frames (frames, not sequences: CAPE's frames are independent samples, and
+    cutting each global batch keeps the run the same as one process's, to float rounding);
+    gradients are averaged by DDP over both networks, the logged losses over all processes. Rank
+    0 writes the checkpoint (holding every rank's RNG state) and the log; a resumption must use
+    the same number of processes (a clear CheckpointError otherwise).
+
+    ``device``: default ``config.device()`` (CUDA when available; under NCCL the process's GPU).
+    """
+
+    def __init__(self, model_config: ModelConfig, train_config: TrainConfig, data, train_idx, out_dir, *,
+                 val_idx=None, device=None, progress: bool = True, callbacks=()):
+        if not isinstance(model_config, ModelConfig):
+            raise TypeError(f"model_config must be a model.ModelConfig, got {type(model_config).__name__}")
+        if not isinstance(train_config, TrainConfig):
+            raise TypeError(f"train_config must be a train.TrainConfig, got {type(train_config).__name__}")
+        self.model_config, self.train_config = model_config, train_config
+        self.data, self.out_dir = data, Path(out_dir)
+        self.rank, self.world_size = world()
+        from ..config import device as default_device
+        if device is None and self.world_size > 1 and torch.cuda.is_available():
+            device = torch.device("cuda", torch.cuda.current_device())
+        self.device = torch.device(device) if device is not None else default_device()
+        self.progress, self.callbacks = progress and self.rank == 0, tuple(callbacks)
+        self.body = body = load_body_cached(model_config.body)
+        check_data_body(data, body)
+        self.train_idx = self._indices(train_idx, "train_idx")
+        if len(self.train_idx) == 0:
+            raise ValueError("train_idx is empty: nothing to train on")
+        self.val_idx = None if val_idx is None else self._indices(val_idx, "val_idx")
+        tc = train_config
+        self.steps_per_epoch = math.ceil(len(self.train_idx) / tc.batch_size)
+        last = len(self.train_idx) - (self.steps_per_epoch - 1) * tc.batch_size
+        if min(last, tc.batch_size) < self.world_size:
+            raise ValueError(f"{self.world_size} processes cannot share a batch of {min(last, tc.batch_size)} frames "
+                             f"({len(self.train_idx)} training frames in batches of {tc.batch_size}): every global "
+                             f"batch needs at least one frame per process; choose another batch_size")
+        if tc.amp and self.device.type == "cuda" and not torch.cuda.is_bf16_supported():
+            raise ValueError("amp=True needs bf16 on the GPU, which this one lacks: train with amp=False")
+
+        # the initial weights depend on the seed only, and leave the caller's global RNG alone
+        with torch.random.fork_rng(devices=[]):
+            torch.random.default_generator.manual_seed(int(tc.seed))
+            self.model = CAPE(model_config)
+            # with disc_shared_condition D reads G's condition networks (by reference; G alone trains them)
+            self.discriminator = PatchDiscriminator(
+                model_config, condition_nets=self.model.cond if model_config.disc_shared_condition else None) \
+                if model_config.discriminator else None
+        self.model.set_normalization(data.disp[self.train_idx])  # the training frames' statistics only
+        self.model = self.model.to(self.device)
+        if self.discriminator is not None:
+            self.discriminator = self.discriminator.to(self.device)
+        #: the ε of the re-parameterisation: one draw per global batch, the same in every process
+        self.generator = torch.Generator().manual_seed(int(tc.seed))
+
+        self.optimizer = self._make_optimizer(self.model.parameters(), tc.lr)
+        self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer, gamma=tc.lr_decay)
+        if self.discriminator is not None:
+            self.disc_optimizer = self._make_optimizer(self.discriminator.parameters(), tc.disc_lr)
+            self.disc_scheduler = torch.optim.lr_scheduler.ExponentialLR(self.disc_optimizer, gamma=tc.lr_decay)
+        else:
+            self.disc_optimizer = self.disc_scheduler = None
+        self._g_step, self._d_step = self._wrap(_GeneratorStep(self.model)), (
+            self._wrap(_DiscriminatorStep(self.discriminator)) if self.discriminator is not None else None)
+
+        mask = torch.as_tensor(clothed_region_mask(body), dtype=torch.bool)
+        edges = torch.as_tensor(mesh_edges(body.faces), dtype=torch.long)
+        # the loss drops edges leaving the region each call; doing it once here saves that work
+        self.mask = mask.to(self.device)
+        self.edges = edges[mask[edges].all(1)].to(self.device)
+        # zero-copy views of the data: batches are gathered from them, then moved to the device
+        self._disp = torch.from_numpy(np.ascontiguousarray(data.disp, dtype=np.float32))
+        self._rot = torch.from_numpy(np.ascontiguousarray(data.rot, dtype=np.float32))
+        self._clo = torch.from_numpy(np.ascontiguousarray(data.clo_label, dtype=np.float32))
+        self.step, self.history, self._acc = 0, [], new_epoch_acc()
+        self._order = (None, None)
+        self._saved_step, self._last_save = None, time.monotonic()  # the checkpoint's step, when written
+        # a second fresh fit() must start from these, not from the weights the first one left
+        # (serialised: deepcopy cannot copy the sparse CSR sampling matrices)
+        self._initial = io.BytesIO()
+        torch.save(nets_state(self), self._initial)
+
+    # ---- set-up ----
+    def _indices(self, idx, name) -> np.ndarray:
+        return frame_indices(self.data, idx, name)
+
+    def _make_optimizer(self, params, lr):
+        tc = self.train_config
+        if tc.optimizer == "sgd":
+            return torch.optim.SGD(params, lr=lr, momentum=tc.momentum, weight_decay=tc.weight_decay)
+        return torch.optim.Adam(params, lr=lr, weight_decay=tc.weight_decay)
+
+    @property
+    def epoch(self) -> int:
+        """Epochs completed: ``step // steps_per_epoch``."""
+        return self.step // self.steps_per_epoch
+
+    @property
+    def total_steps(self) -> int:
+        """Where this run ends: ``epochs`` epochs, or ``max_steps`` when sooner."""
+        tc = self.train_config
+        end = tc.epochs * self.steps_per_epoch
+        return end if tc.max_steps is None else min(end, tc.max_steps)
+
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.out_dir / CHECKPOINT_NAME
+
+    @property
+    def log_path(self) -> Path:
+        return self.out_dir / LOG_NAME
+
+    def _epoch_batches(self, epoch: int) -> list:
+        """The epoch's global batches of frame indices, from a generator seeded by (seed, epoch)
+        alone, so a resumed run sees the same order without replaying earlier epochs."""
+        if self._order[0] != epoch:
+            rng = np.random.default_rng([int(self.train_config.seed), int(epoch)])
+            order = self.train_idx[rng.permutation(len(self.train_idx))]
+            bs = self.train_config.batch_size
+            self._order = (epoch, [order[i:i + bs] for i in range(0, len(order), bs)])
+        return self._order[1]
+
+    def batch_at(self, step: int) -> np.ndarray:
+        """The global batch (frame indices) of optimiser step ``step`` (0-based)."""
+        epoch, b = divmod(int(step), self.steps_per_epoch)
+        return self._epoch_batches(epoch)[b]
+
+    def _batch_tensors(self, idx):
+        t = torch.from_numpy(np.asarray(idx))
+        cuda = self.device.type == "cuda"
+        # pinned host memory lets the copies overlap the GPU's work (non_blocking)
+        return tuple((a[t].pin_memory() if cuda else a[t]).to(self.device, non_blocking=True)
+                     for a in (self._disp, self._rot, self._clo))
+
+    def _autocast(self):
+        if self.train_config.amp and self.device.type == "cuda":
+            return torch.autocast("cuda", dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    # ---- one step ----
+    def _guard(self, values: dict, epoch: int):
+        bad = [k for k, v in values.items() if not math.isfinite(v)]
+        if bad:
+            k = bad[0]
+            raise TrainingDiverged(f"training diverged at epoch {epoch + 1}, step {self.step + 1}: the loss term "
+                                   f"{k!r} is {values[k]} (all terms: {values}); the last checkpoint "
+                                   f"{self.checkpoint_path} is untouched. Check the data for NaN/inf or lower the "
+                                   "learning rate")
+
+    def train_step(self, idx, epoch: int | None = None, *, generator: torch.Generator | None = None) -> dict:
+        """One discriminator + one generator update on the global batch of frames ``idx`` (B,)
+        (each process takes its share); returns the loss terms as floats, the means over the whole
+        batch. ε (B, nz) is drawn from ``generator`` (default the trainer's ``generator``). Raises
+        TrainingDiverged before any update a non-finite loss would make."""
+        return self._step(idx, epoch, generator, vote=False)[0]
+
+    def _step(self, idx, epoch, generator, vote: bool) -> tuple:
+        """train_step, and the sum over the processes of their ``vote`` (added to the losses'
+        collective: rank 0 tells the others that a checkpoint is due at no extra cost)."""
+        tc, G, D = self.train_config, self.model, self.discriminator
+        epoch = self.epoch if epoch is None else epoch
+        gen = self.generator if generator is None else generator
+        idx = np.asarray(idx)
+        local, start = self._shard(idx)
+        # the shares' losses are means over b frames; weighted by b·W/B, DDP's mean of the
+        # gradients is the gradient of the mean over the global batch (b = B/W: weight 1)
+        weight = len(local) * self.world_size / len(idx)
+        share = len(local) / len(idx)
+        disp, rot, clo = self._batch_tensors(local)
+        eps = None
+        if self.model_config.variational:
+            eps = torch.randn(len(idx), self.model_config.nz, generator=gen)[start:start + len(local)]
+            eps = eps.to(self.device, non_blocking=True)
+        G.train()
+        with self._autocast():
+            recon, mu, logvar = self._g_step(disp, rot, clo, eps)
+        recon = recon.float()
+        out = {}
+        if D is not None:
+            D.train()
+            D.requires_grad_(True)
+            shared = D.cond is None and G.cond is not None and self.model_config.disc_shared_condition
+            if shared:  # D's own loss must not train G's condition networks
+                G.cond.requires_grad_(False)
+            fake_in, real_in = G.normalize(recon.detach()), G.normalize(disp)
+            for _ in range(tc.disc_updates):  # an update ratio > 1 lets a slow D keep up with G
+                with self._autocast():
+                    real_l, fake_l = self._d_step(real_in, fake_in, rot, clo)
+                d_loss = discriminator_gan_loss(real_l.float(), fake_l.float(), tc.loss_weights.label_smoothing)
+                d_val = float(self._all_reduce((d_loss.detach() * share).reshape(1).cpu(), "the discriminator's loss")[0]) \
+                    if self.world_size > 1 else d_loss.item()
+                self._guard({"disc": d_val}, epoch)
+                self.disc_optimizer.zero_grad(set_to_none=True)
+                # scaled by γ_gan as the release's loss_d (Adam barely notices; SGD's step does)
+                (d_loss * (weight * tc.loss_weights.gan)).backward()
+                self.disc_optimizer.step()
+            if shared:
+                G.cond.requires_grad_(True)
+            out["disc"] = d_val
+            # the generator's step needs gradients through D, not of D's own weights (the bare
+            # network, not DDP's wrapper: D's weights get no gradient here to average)
+            D.requires_grad_(False)
+            with self._autocast():
+                fake_logits = D(G.normalize(recon), rot, clo).float()
+        else:
+            fake_logits = None
+        # the losses are taken on standardised displacements (units of the data's std, as the
+        # release's normalised data): in metres an L1 of ~3e-3 would leave γ_kl·KL dominant and
+        # collapse the posterior; the discriminator sees the same units
+        terms = generator_loss(G.normalize(recon), G.normalize(disp), mu.float(), None if logvar is None else logvar.float(),
+                               self.edges, self.mask, fake_logits=fake_logits, weights=tc.loss_weights)
+        # one device sync (and one collective) for all terms
+        stacked = torch.stack([terms[k].detach().float() for k in terms])
+        if self.world_size > 1:
+            reduced = self._all_reduce(torch.cat([(stacked * share).cpu(), torch.tensor([float(vote)])]),
+                                       "the losses' average")
+            values, votes = dict(zip(terms, reduced[:-1].tolist())), float(reduced[-1])
+        else:
+            values, votes = dict(zip(terms, stacked.tolist())), float(vote)
+        self._guard(values, epoch)
+        self.optimizer.zero_grad(set_to_none=True)
+        (terms["total"] * weight if weight != 1.0 else terms["total"]).backward()
+        if tc.grad_clip is not None:  # the release clips the generator's gradients at global norm 5
+            torch.nn.utils.clip_grad_norm_(G.parameters(), tc.grad_clip)
+        self.optimizer.step()
+        if D is not None:
+            D.requires_grad_(True)
+        return {**values, **out}, votes > 0
+
+    @torch.no_grad()
+    def validate(self, idx=None) -> float:
+        """Mean per-vertex Euclidean reconstruction error (mm) over the clothed region of the frames
+        ``idx`` (default ``val_idx``), with z = μ (eval mode: consumes no random numbers). Under
+        several processes each takes a share of the frames and the sums are added."""
+        idx = self.val_idx if idx is None else self._indices(idx, "idx")
+        if idx is None or len(idx) == 0:
+            raise ValueError("validate needs frames: pass val_idx to the Trainer or idx here")
+        idx = np.array_split(idx, self.world_size)[self.rank]
+        G = self.model
+        was_training = G.training
+        G.eval()
+        total, count = 0.0, 0
+        bs = self.train_config.batch_size
+        for i in range(0, len(idx), bs):
+            disp, rot, clo = self._batch_tensors(idx[i:i + bs])
+            recon = G(disp, rot, clo)[0]
+            err = (recon - disp)[:, self.mask].norm(dim=-1)
+            total += float(err.sum()) * 1000.0
+            count += err.numel()
+        G.train(was_training)
+        if self.world_size > 1:
+            total, count = self._all_reduce(torch.tensor([total, float(count)], dtype=torch.float64),
+                                            "the validation's sums").tolist()
+        return total / count
+
+    @torch.no_grad()
+    def discriminator_accuracy(self, idx=None) -> float:
+        """The discriminator's accuracy at telling real patches from generated ones on the frames
+        ``idx`` (default ``val_idx``): each frame's patches real, its reconstruction's (z = μ)
+        patches generated, a logit > 0 read as 'real'; 0.5 is chance. Eval mode: consumes no
+        random numbers."""
+        idx = self.val_idx if idx is None else self._indices(idx, "idx")
+        if self.discriminator is None:
+            raise ValueError("this model has no discriminator (discriminator=False)")
+        if idx is None or len(idx) == 0:
+            raise ValueError("discriminator_accuracy needs frames: pass val_idx to the Trainer or idx here")
+        idx = np.array_split(idx, self.world_size)[self.rank]
+        G, D = self.model, self.discriminator
+        was_g, was_d = G.training, D.training
+        G.eval()
+        D.eval()
+        right, count = 0.0, 0.0
+        for i in range(0, len(idx), self.train_config.batch_size):
+            disp, rot, clo = self._batch_tensors(idx[i:i + self.train_config.batch_size])
+            recon = G(disp, rot, clo)[0]
+            real_l, fake_l = D(G.normalize(disp), rot, clo), D(G.normalize(recon), rot, clo)
+            right += float((real_l > 0).sum() + (fake_l <= 0).sum())
+            count += real_l.numel() + fake_l.numel()
+        G.train(was_g)
+        D.train(was_d)
+        if self.world_size > 1:
+            right, count = self._all_reduce(torch.tensor([right, count], dtype=torch.float64),
+                                            "the discriminator's accuracy").tolist()
+        return right / count
+
+    def save_checkpoint(self) -> Path:
+        """Write ``out_dir/checkpoint.pt`` atomically (the previous one survives an interruption);
+        under several processes every rank must call it (the RNG states are gathered) and rank 0
+        writes."""
+        state = training_state(self)
+        self._saved_step, self._last_save = self.step, time.monotonic()
+        if self.rank != 0:
+            return self.checkpoint_path
+        return atomic_write(self.checkpoint_path, lambda f: torch.save(state, f))
+
+    def _fresh(self):
+        self._initial.seek(0)
+        load_nets_state(self, torch.load(self._initial, map_location=self.device, weights_only=True))
+        self.generator.manual_seed(int(self.train_config.seed))
+        self.step, self.history, self._acc, self._saved_step = 0, [], new_epoch_acc(), None
+
+    def _row(self, epoch: int, complete: bool) -> dict:
+        acc = self._acc
+        row = {"epoch": epoch + 1, "step": self.step, "complete": int(complete)}
+        row.update({k: v / max(acc["n"], 1) for k, v in acc["terms"].items()})
+        if self.val_idx is not None and len(self.val_idx):
+            row["val_recon_mm"] = self.validate()
+            if self.discriminator is not None:
+                row["disc_acc"] = self.discriminator_accuracy()
+        row["lr"] = self.optimizer.param_groups[0]["lr"]
+        if self.disc_optimizer is not None:
+            row["disc_lr"] = self.disc_optimizer.param_groups[0]["lr"]
+        row["seconds"] = acc["seconds"]
+        return row
+
+    def _due(self) -> bool:
+        """Rank 0's answer to: is a mid-epoch checkpoint due after this step (every N steps or M
+        minutes)? The other ranks follow rank 0's vote (summed with the losses)."""
+        tc = self.train_config
+        if tc.checkpoint_every_steps and (self.step + 1) % tc.checkpoint_every_steps == 0:
+            return True
+        return bool(tc.checkpoint_every_minutes) and self.rank == 0 and \
+            time.monotonic() - self._last_save >= 60.0 * tc.checkpoint_every_minutes
+
+    # ---- the loop ----
+    def fit(self, resume: bool = False) -> list:
+        """Train until ``epochs`` (or ``max_steps``); returns the history, a dict per epoch (the
+        rows of log.csv). ``resume=True`` continues from ``out_dir/checkpoint.pt`` when it exists
+        (bit-identical to an uninterrupted run on CPU, from an epoch's end or from mid-epoch) and
+        refuses one made for another model config, train config (``epochs``, ``max_steps`` and
+        the checkpoint intervals excepted), dataset, frames, body or number of processes; without
+        a checkpoint it starts afresh. ``resume=False`` starts afresh and overwrites the
+        checkpoint and log."""
+        from tqdm.auto import tqdm
+        self._saved_step = None
+        if resume and self.checkpoint_path.exists():
+            ck = read_checkpoint(self.checkpoint_path)
+            check_resumable(ck, self.checkpoint_path, self.model_config, self.train_config, self.data,
+                            self.train_idx, self.body, world_size=self.world_size)
+            restore_training(self, ck)
+        else:
+            self._fresh()
+        self._last_save = time.monotonic()
+        if self.rank == 0:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+        writer = self._tensorboard() if self.rank == 0 else None
+        end, n = self.total_steps, self.steps_per_epoch
+        bar = tqdm(total=max(0, end - self.step), desc="training", unit="step", disable=not self.progress)
+        l1_mm = 1000.0 * self.model.scale_m  # the losses are in units of the data's std
+        try:
+            while self.step < end:
+                epoch, b = divmod(self.step, n)
+                if self.history and not self.history[-1].get("complete", 1):
+                    self.history.pop()  # the cut-short epoch's row is replaced once the epoch goes on
+                if b == 0:
+                    self._acc = new_epoch_acc()
+                idx = self.batch_at(self.step)
+                t0 = time.perf_counter()
+                try:
+                    values, due = self._step(idx, epoch, None, vote=self._due())
+                except (TrainingDiverged, DistributedError):
+                    raise
+                except RuntimeError as e:  # DDP's gradient average inside backward()
+                    if self.world_size > 1:
+                        raise self._peer_lost(e, "a collective of the training step") from e
+                    raise
+                self.step += 1
+                acc = self._acc
+                acc["terms"] = {k: acc["terms"].get(k, 0.0) + v * len(idx) for k, v in values.items()}
+                acc["n"] += len(idx)
+                acc["seconds"] += time.perf_counter() - t0
+                if writer is not None:
+                    for k, v in values.items():
+                        writer.add_scalar(f"train_step/{k}", v, self.step)
+                bar.update(1)
+                bar.set_postfix(epoch=epoch + 1, total=f"{values['total']:.4g}", l1_mm=f"{values['recon'] * l1_mm:.2f}")
+                if self.step % n == 0:
+                    self._end_epoch(epoch, writer, due)
+                elif self.step == end:
+                    # cut short by max_steps: the log gets the epoch so far, the checkpoint where it stopped
+                    self.history.append(self._row(epoch, complete=False))
+                    if self.rank == 0:
+                        write_csv_rows(self.log_path, self.history)
+                    self.save_checkpoint()
+                elif due:
+                    self.save_checkpoint()
+            if self._saved_step is None:
+                # resumed at or past the end: nothing trained, but leave a checkpoint in place
+                self.save_checkpoint()
+        finally:
+            bar.close()
+            if writer is not None:
+                writer.close()
+        return self.history
+
+    def _end_epoch(self, epoch: int, writer, due: bool):
+        tc = self.train_config
+        row = self._row(epoch, complete=True)
+        self.history.append(row)
+        self.scheduler.step()
+        if self.disc_scheduler is not None:
+            self.disc_scheduler.step()
+        self._acc = new_epoch_acc()
+        if self.rank == 0:
+            write_csv_rows(self.log_path, self.history)
+        if writer is not None:
+            for k, v in row.items():
+                if k not in ("epoch", "step", "complete"):
+                    writer.add_scalar(f"epoch/{k}", v, self.epoch)
+        if due or self.step == self.total_steps or self.epoch % tc.checkpoint_every == 0:
+            self.save_checkpoint()
+        for cb in self.callbacks:
+            cb(self, row)
+
+    def _tensorboard(self):
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError:  # TensorBoard is optional; log.csv has everything
+            return None
+        try:
+            return SummaryWriter(str(self.out_dir / "tb"))
+        except Exception:
+            return None
