@@ -13,7 +13,8 @@ and, once trained (``notebooks/05_training_and_evaluation.ipynb``), dressed::
     body = cape_lite.load_body("openbody-2k")
     d = cape_lite.dress(body, torch.zeros(10), torch.zeros(72), "shortlong", n=4)
 """
-from .body.smpl import BodyModel, BodyOutput, load_body, shipped_bodies, JOINT_NAMES, PARENTS, PART_NAMES, CLOTHING_JOINTS
+from .body.smpl import (
+    BodyModel, BodyOutput, load_body, shipped_bodies, JOINT_NAMES, PARENTS, PART_NAMES, CLOTHING_JOINTS)
 from .config import get_profile
 from .sample.generate import dress, load_pretrained
 

@@ -62,9 +62,9 @@ def _cmd_synth(a) -> int:
     q = q or data.meta.get("quality")
     if q is not None:
         print(json.dumps(q, indent=1))
-    from .data.synthcape import detail_measures, format_detail_measures
+    from .data.detail import detail_measures, format_detail_measures
     detail = (q or {}).get("detail") or detail_measures(data)  # measured now for a file that lacks them
-    print("detail measures (issue 11's targets):\n" + format_detail_measures(detail))
+    print("detail measures (against the course's targets for its data):\n" + format_detail_measures(detail))
     return 0
 
 
@@ -117,7 +117,7 @@ def _cmd_train(a) -> int:
     tc = train_config(prof.name, **overrides)
     out = Path(a.out) if a.out else cache_dir() / "runs" / f"cape-{prof.name}-nz{a.nz}"
     if a.body and not a.data:
-        print("error: --body needs --data: a dataset packed on that body (datasets.pack_cape_raw)", file=sys.stderr)
+        print("error: --body needs --data: a dataset packed on that body (cape_raw.pack_cape_raw)", file=sys.stderr)
         return 2
 
     def run():

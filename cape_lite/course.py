@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from .train.evaluate import bootstrap_mean_ci  # the notebooks' interval (it lives with the errors it bounds)
+from .viz import SKIN
 
 __all__ = ["Checker", "as_array", "bootstrap_mean_ci", "with_floor", "fitted_range", "show_widget", "epoch_printer"]
 
@@ -104,7 +105,6 @@ def with_floor(meshes, faces, rgb=None, scalars=None, pad: float = 0.2):
     if scalars is not None:
         scal_out = [None if s is None else np.concatenate([as_array(s).reshape(n), np.full(4, np.nan)]) for s in scalars]
     if rgb_out is None and scal_out is None:   # plain skin on a grey floor
-        from .viz import SKIN
         skin = np.array([int(SKIN[i:i + 2], 16) for i in (1, 3, 5)], np.uint8)
         rgb_out = [np.concatenate([np.tile(skin, (n, 1)), np.tile(np.array(FLOOR_RGB, np.uint8), (4, 1))]) for _ in out]
     return out, faces_out, rgb_out, scal_out

@@ -10,6 +10,9 @@ import torch
 from ._io import atomic_write_bytes
 from .body.smpl import load_body
 from .body.poses import named_pose
+from .viz import render_meshes, clothing_rgb
+from .data.clothing import CLOTHING_TYPES
+from .sample.generate import dress, load_pretrained
 
 SHAPES = {"average": [0.0], "tall": [2.0], "short-heavy": [-1.5, 0.0, 2.0], "slender": [0.5, 0.0, -1.5]}
 POSES = ["a-pose", "walk", "squat", "boxer", "arms-up"]
@@ -30,7 +33,6 @@ def write_obj(path, vertices, faces) -> Path:
 def run_demo(out="demo_out", body_name="openbody-7k", seed=0, dress: bool = True) -> list[Path]:
     """Render every demo shape in every demo pose. One picture per pose shows all shapes side by
     side at one scale, standing on one floor, so that shape differences (height!) are visible."""
-    from .viz import render_meshes
     torch.manual_seed(seed)
     out = Path(out)
     body = load_body(body_name)
@@ -58,9 +60,6 @@ def run_dressing(out, seed=0, model=None, temperature: float = DRESS_TEMPERATURE
     """Dress the model's body (the shipped generator's is ``openbody-2k``) with DRESS_SAMPLES
     draws of z ~ N(0, temperature² I) for every clothing type, in each of DRESS_POSES: one picture
     per clothing type (rows of the same z across poses: the same outfit moving), one OBJ per mesh."""
-    from .data.clothing import CLOTHING_TYPES
-    from .sample.generate import dress, load_pretrained
-    from .viz import clothing_rgb, render_meshes
     out = Path(out)
     if model is None:
         model = load_pretrained()[0]

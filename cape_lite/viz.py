@@ -10,6 +10,8 @@ from __future__ import annotations
 import os
 
 import numpy as np
+from .body.smpl import PART_NAMES
+from ._io import atomic_write_bytes
 
 if not os.environ.get("DISPLAY") and "VTK_DEFAULT_OPENGL_WINDOW" not in os.environ:
     os.environ["VTK_DEFAULT_OPENGL_WINDOW"] = "vtkOSOpenGLRenderWindow"
@@ -53,7 +55,6 @@ def clothing_rgb(part_labels, disp, threshold: float = 0.0025) -> np.ndarray:
     are cloth (blue on the upper body, green below the waist), the rest skin. disp (N, 3). The
     default sits under SynthCAPE's 3 mm collision margin (real cloth is never closer) and above
     most of a trained decoder's residue on bare skin."""
-    from .body.smpl import PART_NAMES
     upper = np.isin(np.asarray(part_labels), [PART_NAMES.index(p) for p in
                                               ("head", "neck", "torso", "upper_arm", "forearm", "hand")])
     cloth = np.linalg.norm(_np(disp), axis=-1) > threshold
@@ -91,7 +92,6 @@ class Picture:
         return buf.getvalue()
 
     def save(self, path):
-        from ._io import atomic_write_bytes
         return atomic_write_bytes(path, self._repr_png_())
 
     def __repr__(self):

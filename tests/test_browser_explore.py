@@ -17,6 +17,8 @@ import pytest
 
 from _browser import chromium_page, free_port, require_browser
 
+pytestmark = [pytest.mark.browser]
+
 ROOT = Path(__file__).resolve().parents[1]
 ART = Path(os.environ.get("CAPE_LITE_ARTIFACTS", ROOT / ".cache" / "test-artifacts"))
 
@@ -92,11 +94,17 @@ def _wait_still(read, still, timeout=30.0):
     return last
 
 
-def _wait_quiet(status, still=1.5):
-    """The explorer's status line (its update counter and timings) unchanged for ``still`` s: the
-    updates a drag queued in the kernel are done, as when a user looks at the result before the
-    next input."""
-    return _wait_still(status.inner_text, still)
+def _wait_settled(app, timeout=60.0):
+    """The explorer's own state, read from its status line: no update pending or scheduled and
+    its last frame pushed (``data-settled='1'``), as when a user looks at the result before the
+    next input. Returns the update count."""
+    state = app.locator(".cape-state").last
+    state.wait_for(state="attached", timeout=timeout * 1000)
+    t0 = time.perf_counter()
+    while state.get_attribute("data-settled") != "1":
+        assert time.perf_counter() - t0 < timeout, f"the explorer did not settle within {timeout:.0f} s"
+        time.sleep(0.1)
+    return int(state.get_attribute("data-updates"))
 
 
 def _wait_scroll_settled(page, still=1.0):
@@ -195,14 +203,10 @@ def test_browser_explore_jupyterlab(tmp_path):
             frame = app.locator("iframe").first
             frame.wait_for(state="visible", timeout=60_000)
             view = frame
+            # no resize, scroll or click here: the explorer itself must get its first frame to the
+            # view (it pushes one to every client that connects, again after 0.5, 2 and 5 s)
+            _wait_settled(app)
             a = _wait_drawn(view, timeout=120)
-            if (a.min(-1) < 200).mean() <= 0.01:
-                # seen in fresh clones: the first frame arrives while the output area is still being
-                # laid out and the view stays blank until the window changes size (a user's resize or
-                # scroll does the same); the view must then draw, or the test fails below
-                print("\nJupyterLab explorer: blank first frame; drawn after a window resize")
-                page.set_viewport_size({"width": 1500, "height": 1001})
-                a = _wait_drawn(view, timeout=60)
             _save(a, "explore-lab-0.png")
             assert (a.min(-1) < 200).mean() > 0.01, "the explorer's 3D view stayed blank in JupyterLab"
             # drag the first z slider's handle to the right
@@ -217,7 +221,7 @@ def test_browser_explore_jupyterlab(tmp_path):
             assert frac_z > 0.002, f"the view did not change after moving z (changed fraction {frac_z:.4f})"
             # the drag's queued updates run in the kernel for a moment after the first changed
             # frame (each ~0.15 s, a trailing push 0.3 s later): change the type once they are done
-            _wait_quiet(app.locator(".widget-html").last)
+            _wait_settled(app)
             b = _pixels(view)
             select = app.locator("select").first          # the clothing type
             before_type = select.input_value()

@@ -3,8 +3,7 @@ with SMPL's rule) pack to the same displacements; the switch forces either conve
 import numpy as np
 import pytest
 
-from cape_lite.data import cape_raw
-from cape_lite.data import datasets
+from cape_lite.data import cape_raw, datasets
 from cape_lite.body.smpl import load_body_cached
 from cape_lite.data.datasets import DatasetError
 

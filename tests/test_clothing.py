@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 import torch
 
-from cape_lite.data.clothing import (CLOTHING_TYPES, ClothingTypeError, clothing_index, clothing_indices, clothing_label,
-                                clothing_one_hot)
+from cape_lite.data.clothing import (
+    CLOTHING_TYPES, ClothingTypeError, clothing_index, clothing_indices, clothing_label, clothing_one_hot)
 
 
 def test_names_and_indices():

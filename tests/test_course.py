@@ -157,6 +157,7 @@ def test_notebook05_default_loads_the_shipped_run():
     assert "loaded the shipped run" in outs          # the committed outputs come from that path
 
 
+@pytest.mark.slow
 def test_notebook05_train_from_scratch_path(tmp_path):
     """TRAIN_FROM_SCRATCH = True under ci, up to the first evaluation of the model it trained
     (the cells after it use the shipped model on both paths)."""

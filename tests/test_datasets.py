@@ -7,14 +7,12 @@ import torch
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from cape_lite.data import datasets as ds
+from cape_lite.data import datasets as ds, cape_raw, splits
 from cape_lite.body.smpl import PARENTS, BodyModel
 from cape_lite.data.datasets import DatasetError
 from cape_lite.body.poses import pose_condition
 from cape_lite import config
-from cape_lite.data import cape_raw
 from cape_lite.train import checkpoint
-from cape_lite.data import splits
 from cape_lite.data import synthcape  # noqa: F401
 from cape_lite.body.smpl import body_hash, load_body_cached  # noqa: F401
 from cape_lite.data.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401

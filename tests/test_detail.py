@@ -73,3 +73,17 @@ def test_normal_error(body):
     assert normal_error_deg(bumped, T, body.faces) > 5
     with pytest.raises(ValueError, match="equal in shape"):
         normal_error_deg(T, T[:, :10], body.faces)
+
+
+def test_basis_cache_is_keyed_by_content_not_by_object():
+    """Two different small meshes, with the topology cache emptied between them (it evicts after
+    64 meshes, and a freed object's id can be reused): each must get its own basis."""
+    from cape_lite.mesh import topology as topo
+    tet = np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]])        # 4 vertices, all joined
+    strip = np.array([[0, 1, 2], [1, 2, 3], [2, 3, 4]])                # 5 vertices, a path-like strip
+    a = spectral_basis(tet)
+    topo._CACHE.clear()
+    b = spectral_basis(strip)
+    assert a.num_vertices == 4 and b.num_vertices == 5
+    assert spectral_basis(tet.copy()) is a                             # same content, another array
+    np.testing.assert_allclose(np.sort(a.eigenvalues), [0, 4 / 3, 4 / 3, 4 / 3], atol=1e-12)  # K4: 1 + 1/3

@@ -18,10 +18,11 @@ import torch
 
 from _browser import free_port
 from cape_lite import config
-from cape_lite.data import splits
-from cape_lite.data import synthcape
+from cape_lite.data import splits, synthcape
 from cape_lite.train.checkpoint import CheckpointError
 from cape_lite.train.trainer import Trainer
+
+pytestmark = [pytest.mark.distributed, pytest.mark.slow]
 
 EPOCHS, BATCH, EVERY = 4, 8, 2
 ARGS = ["--profile", "ci", "--data", str(synthcape.SAMPLE_PATH), "--epochs", str(EPOCHS), "--batch-size", str(BATCH),

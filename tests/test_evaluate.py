@@ -9,13 +9,13 @@ import torch
 from cape_lite.nn.baselines import TABLE2_MODELS, PCABaseline, PCAFileError, coma_config, slug, table2_variants
 from cape_lite.data.synthcape import load_sample
 from cape_lite.data.splits import split
-from cape_lite.train.evaluate import evaluate_models, model_reconstructor, pca_reconstructor, per_vertex_errors, summarize
+from cape_lite.train.evaluate import (
+    evaluate_models, model_reconstructor, pca_reconstructor, per_vertex_errors, summarize)
 from cape_lite.train.table2 import load_table2, save_table2, table2_markdown
 from cape_lite.nn.model import CAPE, clothed_region_mask, model_config
 from cape_lite import config
-from cape_lite.data import cape_raw
+from cape_lite.data import cape_raw, splits
 from cape_lite.train import checkpoint
-from cape_lite.data import splits
 from cape_lite.data import synthcape  # noqa: F401
 from cape_lite.body.smpl import body_hash, load_body_cached  # noqa: F401
 from cape_lite.data.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401
@@ -224,6 +224,7 @@ def test_table2_variants():
 # the whole table, tiny
 # --------------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_run_table2_tiny(sample, mask, tmp_path):
     from cape_lite.train.table2 import REFERENCE_ROWS, load_runs, run_table2
     data, s = sample

@@ -9,9 +9,10 @@ import torch
 
 from cape_lite.body.smpl import JOINT_NAMES, load_body_cached
 from cape_lite.config import get_profile
-from cape_lite.fit.smplify import (BODY25_TO_SMPL, OPENPOSE_BODY25, FitError, PosePrior, aligned_vertex_error, angle_prior,
-                           body_joints, check_keypoints, fit_pose_prior, gmof, load_openpose_json, load_pose_prior,
-                           openpose_to_smpl, prior_poses, smplify, smplify_cape)
+from cape_lite.fit.smplify import (
+    BODY25_TO_SMPL, OPENPOSE_BODY25, FitError, PosePrior, aligned_vertex_error, angle_prior, body_joints,
+    check_keypoints, fit_pose_prior, gmof, load_openpose_json, load_pose_prior, openpose_to_smpl, prior_poses,
+    smplify, smplify_cape)
 from cape_lite.fit.table3 import make_examples, select_examples
 from cape_lite.nn.model import clothed_region_mask
 from cape_lite.fit.render import Camera

@@ -5,7 +5,8 @@ import torch
 import trimesh
 
 from cape_lite import load_body
-from cape_lite.mesh.graph import (ChebConv, MeshGraphError, Pool, ResBlock, Unpool, adjacency, check_mesh, laplacian, scaled_laplacian)
+from cape_lite.mesh.graph import (
+    ChebConv, MeshGraphError, Pool, ResBlock, Unpool, adjacency, check_mesh, laplacian, scaled_laplacian)
 from cape_lite.mesh.mesh_sampling import mesh_sampling
 from conftest import require
 

@@ -10,9 +10,8 @@ from cape_lite.nn import losses
 from cape_lite.mesh.geometry import mesh_edges
 from cape_lite.nn.model import clothed_region_mask
 from cape_lite import config
-from cape_lite.data import cape_raw
+from cape_lite.data import cape_raw, splits
 from cape_lite.train import checkpoint
-from cape_lite.data import splits
 from cape_lite.data import synthcape  # noqa: F401
 from cape_lite.body.smpl import body_hash, load_body_cached  # noqa: F401
 from cape_lite.data.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401

@@ -8,6 +8,8 @@ import torch
 
 from conftest import require
 
+pytestmark = [pytest.mark.slow]
+
 anny = require("anny", "assets")
 require("pymeshlab", "assets")
 

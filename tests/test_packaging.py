@@ -3,6 +3,7 @@ import re
 import tomllib
 from pathlib import Path
 
+import pytest
 import yaml
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -54,6 +55,7 @@ def test_readme_starts_with_the_two_commands():
     assert "make test" in ci and "CAPE_LITE_PROFILE=ci" in ci
 
 
+@pytest.mark.slow
 def test_installed_wheel_finds_the_shipped_data(tmp_path):
     """A wheel built from the repository, installed outside it, loads the open bodies, the
     SynthCAPE sample and the shipped model (package data), and names CAPE_LITE_DATA when the

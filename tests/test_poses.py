@@ -3,8 +3,8 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from cape_lite.body.poses import (JOINT_LIMITS, MOTIONS, NAMED_POSES, PoseError, check_poses, motion_sequence, named_pose,
-                             pose_condition)
+from cape_lite.body.poses import (
+    JOINT_LIMITS, MOTIONS, NAMED_POSES, PoseError, check_poses, motion_sequence, named_pose, pose_condition)
 
 
 def test_at_least_twelve_motions_within_limits_and_smooth():

@@ -5,8 +5,9 @@ import pytest
 import torch
 
 from cape_lite import load_body
-from cape_lite.fit.render import (Camera, RenderError, mask_iou, rasterize, render_mask, render_silhouette,
-                              soft_silhouette, soft_silhouette_dense)
+from cape_lite.fit.render import (
+    Camera, RenderError, mask_iou, rasterize, render_mask, render_silhouette, soft_silhouette,
+    soft_silhouette_dense)
 
 
 @pytest.fixture(scope="module")

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from _study_fixtures import small_study
-from cape_lite.study import (AnswerError, PlanError, SCHEMA_VERSION, Store, StoreError, bootstrap_ci,
-                             exclude_by_catch, fooling_rate, make_plan, mixed_model, raters_needed, rates_by,
-                             side_bias, summary, two_afc)
+from cape_lite.study import (
+    AnswerError, PlanError, SCHEMA_VERSION, Store, StoreError, bootstrap_ci, exclude_by_catch, fooling_rate,
+    make_plan, mixed_model, raters_needed, rates_by, side_bias, summary, two_afc)
 from cape_lite.study.plan import Item
 
 TOKS = [f"rater-token-{i:03d}" for i in range(20)]
@@ -323,6 +323,7 @@ def test_judge_models_auto_uses_finished_table2_runs_else_short_ones(tmp_path, m
 
 
 # ---------------------------------------------------------------------------- make + CLI
+@pytest.mark.slow
 def test_make_study_ci_and_cli(tmp_path):
     env = dict(os.environ, CAPE_LITE_PROFILE="ci", OMP_NUM_THREADS="1", VTK_DEFAULT_OPENGL_WINDOW="vtkOSOpenGLRenderWindow")
     study = tmp_path / "st"

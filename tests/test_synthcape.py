@@ -5,7 +5,8 @@ import pytest
 
 from cape_lite.body.smpl import load_body_cached
 from cape_lite.data.datasets import load, pack
-from cape_lite.data.synthcape import (DETAIL_TARGETS, SYNTH_VERSION, detail_measures, format_detail_measures, load_sample)
+from cape_lite.data.detail import DETAIL_TARGETS, detail_measures, format_detail_measures
+from cape_lite.data.synthcape import SYNTH_VERSION, load_sample
 
 MOTIONS = ["walk", "squat", "arm_raise", "elbow_curl", "punch", "lunge"]
 

@@ -9,15 +9,12 @@ import numpy as np
 import pytest
 import torch
 
-from cape_lite.data import datasets
+from cape_lite.data import datasets, cape_raw, splits
 from cape_lite.nn import model
-from cape_lite.train import trainer as train
+from cape_lite.train import trainer as train, checkpoint
 from cape_lite.train.checkpoint import CheckpointError
 from cape_lite.train.trainer import Trainer, TrainingDiverged
 from cape_lite import config
-from cape_lite.data import cape_raw
-from cape_lite.train import checkpoint
-from cape_lite.data import splits
 from cape_lite.data import synthcape  # noqa: F401
 from cape_lite.body.smpl import body_hash, load_body_cached  # noqa: F401
 from cape_lite.data.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401
@@ -69,6 +66,7 @@ def _losses(history):
 
 # ---- 1. over-fitting -------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_overfits_a_few_meshes(data, tmp_path):
     idx = np.array([0, 21])
     # twice the ci widths: the ci network cannot hold two v3 garments' folds (the loss falls only 4.6×)
@@ -325,6 +323,7 @@ def test_a_format_1_checkpoint_resumes_bit_identically(data, tmp_path, reference
     assert _losses(history) == _losses(ref_history)
 
 
+@pytest.mark.slow
 def test_step_checkpoints_and_compile(data, tmp_path, reference):
     ref, ref_history, _ = reference
     # a checkpoint every step: the run is the same, and the last one is where it ended

@@ -31,7 +31,7 @@ import torch
 from tqdm.auto import tqdm
 
 from .smpl import JOINT_NAMES, pose_features, rigid_transforms
-from ..mesh.geometry import barycentric_closest_points, rodrigues
+from ..mesh.geometry import barycentric_closest_points, rodrigues, rotation_to_axis_angle
 from ..mesh.topology import topology
 
 ANNY_TO_SMPL = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])
@@ -170,7 +170,6 @@ def tpose_bone_transforms(heads: np.ndarray, labels, parents) -> np.ndarray:
 
 
 def Rotation_axis_angle(R):
-    from ..mesh.geometry import rotation_to_axis_angle
     aa = rotation_to_axis_angle(torch.as_tensor(R)[None]).numpy()[0]
     ang = np.linalg.norm(aa)
     return (aa / ang if ang > 1e-12 else np.array([1.0, 0, 0])), ang

@@ -31,10 +31,10 @@ from tqdm.auto import tqdm
 
 from .._io import atomic_savez
 from .smpl import CLOTHING_JOINTS, JOINT_NAMES, PARENTS, PART_NAMES, BodyModel, body_content_hash
-from .openbody import (ANNY_TO_SMPL, CLOTHED_PARTS, JOINT_PART, LICENCE, PART_QUALITY, BuildParams, _joint_heads,
-                       _joint_key, _lbs_np, _posedirs_data, _skin_error_summary, _transfer, barycentric_transfer,
-                       bone_to_joint, fit_joint_regressor, fit_posedirs, random_poses, smooth_labels,
-                       tpose_bone_transforms)
+from .openbody import (
+    ANNY_TO_SMPL, CLOTHED_PARTS, JOINT_PART, LICENCE, PART_QUALITY, BuildParams, _joint_heads, _joint_key, _lbs_np,
+    _posedirs_data, _skin_error_summary, _transfer, barycentric_transfer, bone_to_joint, fit_joint_regressor,
+    fit_posedirs, random_poses, smooth_labels, tpose_bone_transforms)
 from ..mesh.remesh import collapse_flipped_faces, decimate_region_aware, mesh_report, repair_flipped_faces
 
 __all__ = ["Rig", "Shapes", "ShapeSpace", "load_rig", "tpose_shapes", "shape_space", "full_part_labels",

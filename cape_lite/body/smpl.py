@@ -19,10 +19,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .._io import atomic_write_bytes, content_hash
+from .._io import atomic_write_bytes, content_hash, atomic_savez
 from ..config import data_path
 from ..mesh.geometry import check_finite, rodrigues
 from .smpl_files import SMPL_KEYS, BodyFileError, read_npz, read_pickle
+from ..mesh.topology import topology
 
 __all__ = [
     "JOINT_NAMES",
@@ -244,7 +245,6 @@ class BodyModel(torch.nn.Module):
     def topology(self):
         """The mesh's connectivity (edges, adjacency, neighbourhoods), computed once:
         :class:`cape_lite.mesh.topology.MeshTopology`."""
-        from ..mesh.topology import topology
         return topology(self.faces, self.num_vertices)
 
     def extra_repr(self) -> str:
@@ -389,7 +389,6 @@ class BodyModel(torch.nn.Module):
 
     def save_npz(self, path) -> Path:
         """Write the model as an SMPL-key ``.npz`` (atomically), with part labels and metadata."""
-        from .._io import atomic_savez
         d = self.smpl_dict()
         extra = {"meta": np.array(json.dumps(self.meta))}
         if self.part_labels is not None:

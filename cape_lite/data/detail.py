@@ -5,8 +5,7 @@ A displacement field on the mesh splits into graph frequencies: the eigenvectors
 normalised graph Laplacian L = I − D^−½ W D^−½ (eigenvalues λ in [0, 2]); small λ are smooth
 modes (looseness, length), large λ vary from vertex to vertex (folds, creases).
 ``notebooks/02_clothing_as_displacements.ipynb`` measures the data with it
-(:func:`cape_lite.data.synthcape.detail_measures`); measuring the models with it is the next step of
-the model-fidelity work.
+(:func:`detail_measures`, one function per measure below it); chapter 05 measures the models.
 
 * :class:`SpectralBasis` — the eigenbasis of a mesh (dense ``eigh``: ~1–2 s at 2k vertices,
   cached per mesh), the projection of fields onto it, and the split at a cut-off λ;
@@ -20,11 +19,19 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from scipy.spatial.transform import Rotation
+from sklearn.utils.extmath import randomized_svd
 
+from ..body.smpl import CLOTHING_JOINTS, PART_NAMES, load_body_cached
 from ..mesh.geometry import vertex_normals
-from ..mesh.topology import topology
+from ..mesh.topology import mesh_key, topology
+from .datasets import DatasetError
+from .splits import split
 
-__all__ = ["HIGHPASS_CUTOFF", "SpectralBasis", "spectral_basis", "highpass_share", "band_errors", "normal_error_deg"]
+__all__ = ["HIGHPASS_CUTOFF", "SpectralBasis", "spectral_basis", "highpass_share", "band_errors", "normal_error_deg",
+           "pca_heldout_explained", "pose_share", "pose_blind_error_mm", "pose_range_deg", "garment_boundary",
+           "garment_interior", "fold_amplitude_mm", "interior_outliers", "detail_measures", "DETAIL_TARGETS",
+           "format_detail_measures"]
 
 #: λ above which a mode counts as detail (normalised Laplacian, spectrum in [0, 2]): at the
 #: course's ~3.5 cm torso edges modes above 0.2 have wavelengths of a few edges (≲ 15 cm).
@@ -66,12 +73,16 @@ class SpectralBasis:
 
 
 _BASES: dict = {}
+_MAX_BASES = 4  # each holds a dense N × N float64 basis: 32 MB at 2k vertices, 380 MB at 7k
 
 
 def spectral_basis(faces, num_vertices: int | None = None) -> SpectralBasis:
-    """:class:`SpectralBasis` of a mesh, computed once per face array in this process."""
-    key = id(topology(faces, num_vertices))
+    """:class:`SpectralBasis` of a mesh, computed once per distinct face array in this process
+    (keyed by the faces' content, so another mesh can never get this one's basis)."""
+    key = mesh_key(faces, num_vertices)
     if key not in _BASES:
+        while len(_BASES) >= _MAX_BASES:
+            _BASES.pop(next(iter(_BASES)))
         _BASES[key] = SpectralBasis(faces, num_vertices)
     return _BASES[key]
 
@@ -121,3 +132,205 @@ def normal_error_deg(pred_vertices, true_vertices, faces, mask=None, per_frame: 
     ang = torch.rad2deg(torch.arccos(cos)).numpy()
     m = slice(None) if mask is None else np.asarray(mask, bool)
     return ang[:, m].mean(1) if per_frame else float(ang[:, m].mean())
+
+
+# --------------------------------------------------------------------------------------
+# the data's detail measures (notebook 02): is there anything in it a linear basis cannot hold?
+# one function per measure; detail_measures() runs them all on a packed dataset
+# --------------------------------------------------------------------------------------
+def pca_heldout_explained(disp, train, heldout, n_components: int = 18, seed: int = 0) -> float | None:
+    """Share of the variance of the held-out frames ``disp[heldout]`` (M, N, 3) that a PCA of
+    ``n_components`` fitted on ``disp[train]`` explains — CAPE's PCA baseline (scikit-learn's
+    randomised SVD). Low means detail a linear basis cannot hold; None without enough frames."""
+    if len(heldout) == 0 or len(train) <= n_components:
+        return None
+    D = np.asarray(disp, np.float64)
+    X = D[train].reshape(len(train), -1)
+    mu = X.mean(0)
+    _, _, B = randomized_svd(X - mu, n_components, n_oversamples=16, n_iter=4, random_state=seed)
+    Y = D[heldout].reshape(len(heldout), -1) - mu
+    R = Y - (Y @ B.T) @ B
+    return float(1 - (R ** 2).sum() / (Y ** 2).sum())
+
+
+def pose_share(disp, sequences: dict) -> float:
+    """The within-sequence share of the variance of D — one garment on one shape, so what pose
+    (and the sequence's history) moves: Σ|D − D̄_seq|² / Σ|D − D̄|²."""
+    D = np.asarray(disp, np.float64)
+    total = ((D - D.mean(0)) ** 2).sum()
+    within = sum(((D[i] - D[i].mean(0)) ** 2).sum() for i in sequences.values())
+    return float(within / max(total, 1e-30))
+
+
+def pose_blind_error_mm(disp, sequences: dict) -> float:
+    """Mean per-vertex error (mm) of predicting every frame by its sequence's first frame (frames
+    after the first, all vertices): what a model that ignores pose scores."""
+    D = np.asarray(disp, np.float64)
+    err, n = 0.0, 0
+    for i in sequences.values():
+        if len(i) > 1:
+            err += np.linalg.norm(D[i[1:]] - D[i[:1]], axis=-1).sum()
+            n += (len(i) - 1) * D.shape[1]
+    return float(1000 * err / max(n, 1))
+
+
+def pose_range_deg(pose, sequences: dict, joints=CLOTHING_JOINTS) -> dict:
+    """Per sequence, the largest rotation of any of ``joints`` away from the sequence's first
+    frame (degrees); {'median', 'p10', 'p90'} over the sequences."""
+    ranges = []
+    for i in sequences.values():
+        P = np.asarray(pose[i], np.float64).reshape(len(i), 24, 3)[:, list(joints)]
+        R0 = Rotation.from_rotvec(np.repeat(P[:1], len(i), 0).reshape(-1, 3))
+        ranges.append(np.degrees((R0.inv() * Rotation.from_rotvec(P.reshape(-1, 3))).magnitude().max()))
+    r = np.asarray(ranges)
+    return {"median": float(np.median(r)), "p10": float(np.percentile(r, 10)), "p90": float(np.percentile(r, 90))}
+
+
+def garment_boundary(covered, adjacency) -> np.ndarray:
+    """(F, N) bool: vertices on a frame's garment boundary — a ring holding both covered and bare
+    vertices, or a vertex unlike all of its neighbours."""
+    cov = np.asarray(covered, np.float64)
+    deg = np.asarray(adjacency.sum(1)).ravel()
+    frac = (cov @ adjacency.T) / np.maximum(deg, 1)       # covered share of each vertex's neighbours
+    return ((frac > 0) & (frac < 1)) | ((cov > 0.5) & (frac == 0)) | ((cov < 0.5) & (frac == 1))
+
+
+def garment_interior(covered, adjacency, rings: int = 2) -> np.ndarray:
+    """(F, N) bool: covered vertices whose ``rings``-ring neighbourhood is all covered."""
+    cov = np.asarray(covered, np.float64)
+    reach = adjacency
+    for _ in range(rings - 1):
+        reach = reach @ adjacency + reach
+    R = (reach > 0).astype(np.float64)
+    return (cov > 0.5) & ((cov @ R.T) >= np.asarray(R.sum(1)).ravel() - 0.5)
+
+
+def fold_amplitude_mm(normal_offset, faces, part_labels, interior=None, cutoff: float = HIGHPASS_CUTOFF,
+                      min_vertices: int = 50) -> dict:
+    """Per body part, the 95th percentile (mm) of the high-passed normal offset of each frame
+    (F, N) over the part's garment-interior vertices: the folds' half peak-to-trough. Parts with
+    ``min_vertices`` or fewer are left out."""
+    o = np.asarray(normal_offset, np.float64)
+    folds = np.abs(spectral_basis(faces, o.shape[1]).split(o[..., None], cutoff)[1][..., 0])
+    amp = {}
+    if part_labels is None:
+        return amp
+    for k, name in enumerate(PART_NAMES):
+        m = (np.asarray(part_labels) == k)[None] & (interior if interior is not None else True)
+        if m.sum() > min_vertices:
+            amp[name] = float(1000 * np.percentile(folds[np.broadcast_to(m, folds.shape)], 95))
+    return amp
+
+
+def interior_outliers(disp, adjacency, covered=None, threshold: float = 0.02, chunk: int = 256) -> int:
+    """Garment-interior vertices (every frame's) farther than ``threshold`` (m) from the mean of
+    their ring neighbours' D: spikes a smooth drape does not make. A hem's step from cloth to skin
+    is not counted (only vertices whose whole ring is covered, when ``covered`` is given)."""
+    D = np.asarray(disp, np.float64)
+    M, N = D.shape[:2]
+    deg = np.asarray(adjacency.sum(1)).ravel()
+    rows = adjacency.multiply(1 / np.maximum(deg, 1)[:, None]).tocsr()
+    count = 0
+    for s in range(0, M, chunk):
+        Dm = D[s:s + chunk]
+        F = len(Dm)
+        ring_mean = (rows @ Dm.transpose(1, 0, 2).reshape(N, F * 3)).reshape(N, F, 3).transpose(1, 0, 2)
+        far = np.linalg.norm(Dm - ring_mean, axis=-1) > threshold
+        if covered is not None:
+            c = np.asarray(covered[s:s + chunk], np.float64)
+            far &= (c @ adjacency.T >= deg - 0.5) & (c > 0.5)
+        count += int(far.sum())
+    return count
+
+
+def detail_measures(data, body=None, n_components: int = 18, cutoff: float = HIGHPASS_CUTOFF,
+                    max_frames: int = 2048, seed: int = 0, clip: float = 0.08) -> dict:
+    """Every detail measure of a packed dataset (:class:`~cape_lite.data.datasets.ClothingData`),
+    taught in notebook 02:
+
+    - ``pca18_heldout_explained`` (:func:`pca_heldout_explained`) on the held-out sequences (test +
+      unseen pose of :func:`cape_lite.data.splits.split`);
+    - ``pose_share`` (:func:`pose_share`) and ``pose_blind_error_mm`` (:func:`pose_blind_error_mm`);
+    - ``pose_range_deg`` (:func:`pose_range_deg`) over the clothing joints;
+    - ``highpass_share`` (:func:`highpass_share`) of the normal offset ⟨D, n⟩ on the template,
+      ``highpass_near_boundary``: the part of that high-pass energy on the frames' garment
+      boundaries (:func:`garment_boundary`), and ``boundary_vertex_fraction``;
+    - ``fold_amplitude_mm`` (:func:`fold_amplitude_mm`) over the two-ring garment interior;
+    - ``spikes``: stored vertices whose |D| sits at the generator's clip (``clip``, m), interior
+      outliers (:func:`interior_outliers`), and what the generator reported clipping.
+
+    At most ``max_frames`` frames (whole sequences, drawn with ``seed``) enter the Laplacian and
+    amplitude measures."""
+    if body is None:
+        meta_body = data.meta.get("body")
+        body = load_body_cached(meta_body.get("name", "openbody-2k") if isinstance(meta_body, dict) else "openbody-2k")
+    if body.num_vertices != data.num_vertices:
+        raise DatasetError(f"detail_measures: the body has {body.num_vertices} vertices, the data {data.num_vertices}")
+    D = data.disp.astype(np.float64)
+    seqs = data.sequences()
+    out = {"frames": int(len(D)), "sequences": len(seqs)}
+    try:
+        s = split(data)
+        train, heldout = s["train"], np.concatenate([s["test"], s["unseen_pose"]])
+    except DatasetError:  # too few sequences to hold any out
+        train, heldout = np.arange(len(D)), np.arange(0)
+    pca = pca_heldout_explained(D, train, heldout, n_components, seed)
+    out["pca18_heldout_explained"] = None if pca is None else round(pca, 4)
+    out["pose_share"] = round(pose_share(D, seqs), 4)
+    out["pose_blind_error_mm"] = round(pose_blind_error_mm(D, seqs), 3)
+    out["pose_range_deg"] = {k: round(v, 1) for k, v in pose_range_deg(data.pose, seqs).items()}
+    # the spectral measures on a seeded subset of whole sequences
+    ids = list(seqs)
+    np.random.default_rng(seed).shuffle(ids)
+    take, n = [], 0
+    for k in ids:
+        if n >= max_frames:
+            break
+        take.append(seqs[k])
+        n += len(seqs[k])
+    take = np.sort(np.concatenate(take))
+    with torch.no_grad():
+        normals = vertex_normals(body.v_template[None].double(), body.faces)[0].cpu().numpy()
+    o = (D[take] * normals).sum(-1)                       # (F, N) normal offset
+    out["highpass_share"] = round(highpass_share(o[..., None], body.faces, cutoff), 4)
+    W = body.topology.adjacency
+    interior = None
+    if data.covered is not None:
+        cov = data.covered[take]
+        var = o - o.mean(0)
+        high = spectral_basis(body.faces, body.num_vertices).split(var[..., None], cutoff)[1][..., 0]
+        boundary = garment_boundary(cov, W)
+        out["highpass_near_boundary"] = round(float((high ** 2 * boundary).sum() / max(float((high ** 2).sum()), 1e-30)), 4)
+        out["boundary_vertex_fraction"] = round(float(boundary.mean()), 4)
+        interior = garment_interior(cov, W, rings=2)
+    else:
+        out["highpass_near_boundary"] = None
+    out["fold_amplitude_mm"] = {k: round(v, 2) for k, v in
+                                fold_amplitude_mm(o, body.faces, body.part_labels, interior, cutoff).items()}
+    gen = data.meta.get("generator") if isinstance(data.meta.get("generator"), dict) else {}
+    out["spikes"] = {"clipped": int((np.linalg.norm(D, axis=-1) > clip - 1e-5).sum()),
+                     "interior_outliers_2cm": interior_outliers(D, W, data.covered),
+                     "clipped_in_generation": (gen.get("quality") or {}).get("clipped_spikes")}
+    return out
+
+
+#: what a dataset must reach to hold detail worth modelling (the course's data requirements)
+DETAIL_TARGETS = {"pca18_heldout_explained": ("≤", 0.85), "pose_share": ("≥", 0.10), "highpass_share": ("≥", 0.20),
+                  "highpass_near_boundary": ("<", 1 / 3), "pose_blind_error_mm": ("≥", 2.0)}
+
+
+def format_detail_measures(m: dict) -> str:
+    """The detail measures as a short table, each against its target in :data:`DETAIL_TARGETS` (✓/✗)."""
+    lines = [f"{'measure':34s} {'value':>10s}  target"]
+    for k, (op, t) in DETAIL_TARGETS.items():
+        v = m.get(k)
+        ok = v is not None and {"≤": v <= t, "≥": v >= t, "<": v < t}[op]
+        lines.append(f"{k:34s} {v if v is not None else '—':>10}  {op} {t:.3g} {'✓' if ok else '✗'}")
+    sp = m["spikes"]
+    lines.append(f"{'clipped spikes (stored)':34s} {sp['clipped']:>10}  = 0 {'✓' if sp['clipped'] == 0 else '✗'}")
+    lines.append(f"{'clipped in generation':34s} {str(sp['clipped_in_generation']):>10}")
+    lines.append(f"{'interior outliers (> 2 cm)':34s} {sp['interior_outliers_2cm']:>10}")
+    pr = m["pose_range_deg"]
+    lines.append(f"{'pose range per sequence (deg)':34s} {pr['median']:>10}  (p10 {pr['p10']}, p90 {pr['p90']})")
+    lines.append("fold amplitude p95 (mm): " + ", ".join(f"{k} {v}" for k, v in m["fold_amplitude_mm"].items()))
+    return "\n".join(lines)

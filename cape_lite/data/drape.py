@@ -30,9 +30,11 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..body.smpl import BodyModel, parts_of
+from ..body.smpl import BodyModel, parts_of, load_body, JOINT_NAMES
 from ..mesh.geometry import vertex_normals
-from .garments import Garment
+from .garments import Garment, make_garment, sample_factors
+from .clothing import CLOTHING_TYPES
+from ..body.poses import motion_sequence, check_poses
 
 __all__ = ["DrapeParams", "Draper", "DrapeResult"]
 
@@ -159,7 +161,6 @@ class Draper:
         way from shoulder to wrist, where the sleeve moves with the arm) on each side; for the
         bottom the nearest waistband vertex on each side. (S, N, 2) indices (−1: none) and
         (S, N, 2) rest distances."""
-        from ..body.smpl import JOINT_NAMES
         parts = self.body.part_labels
         S, N = len(garments), self.body.num_vertices
         idx = torch.full((S, N, 2), -1, dtype=torch.int64)
@@ -198,7 +199,6 @@ class Draper:
         poses = torch.as_tensor(np.asarray(poses), dtype=dt, device=dev)
         if poses.ndim != 3 or poses.shape[0] != S or poses.shape[2] != 72:
             raise ValueError(f"poses must have shape ({S}, T, 72) for {S} garments, got {tuple(poses.shape)}")
-        from ..body.poses import check_poses
         check_poses(poses.reshape(-1, 72).cpu().numpy())  # NaN or outside the joint limits: refuse
         betas = torch.as_tensor(np.asarray(betas), dtype=dt, device=dev).reshape(S, -1)
         T = poses.shape[1]
@@ -433,12 +433,8 @@ def quality_report(spec, n_frames: int = 18, progress: bool = False) -> dict:
     arms raised against lowered (a shirt must rise ≥ 1.5 cm), the fraction of garment vertices
     more than 2 mm inside the posed body (< 1 %), the fraction of flipped garment triangles
     (< 3 %), the spikes and the clipped vertices. ``spec`` needs ``sim_body`` and ``seed``. The
-    measures of detail of a generated set are :func:`cape_lite.data.synthcape.detail_measures`."""
+    measures of detail of a generated set are :func:`cape_lite.data.detail.detail_measures`."""
     import trimesh
-    from ..body.smpl import load_body
-    from .clothing import CLOTHING_TYPES
-    from .garments import make_garment, sample_factors
-    from ..body.poses import motion_sequence
     body = load_body(spec.sim_body)
     rng = np.random.default_rng(spec.seed + 12345)
     garments = [make_garment(body, np.zeros(10), sample_factors(o, rng)) for o in CLOTHING_TYPES]

@@ -39,6 +39,8 @@ from ..mesh.geometry import rodrigues
 from ..nn.model import clothed_region_mask
 from ..body.poses import MOTIONS, motion_sequence, pose_condition
 from .render import Camera, RenderError, render_silhouette
+from ..sample.generate import load_pretrained
+from .._io import atomic_savez
 
 __all__ = ["FitError", "OPENPOSE_BODY25", "BODY25_TO_SMPL", "openpose_to_smpl", "load_openpose_json",
            "PosePrior", "fit_pose_prior", "load_pose_prior", "POSE_PRIOR_PATH", "gmof", "angle_prior",
@@ -163,7 +165,6 @@ class PosePrior:
         return (0.5 * m - self.log_weights.to(body_pose)).min(1).values
 
     def save(self, path) -> Path:
-        from .._io import atomic_savez
         return atomic_savez(path, means=self.means.numpy(), precisions=self.precisions.numpy(),
                             log_weights=self.log_weights.numpy())
 
@@ -455,7 +456,6 @@ def smplify_cape(body: BodyModel, keypoints, masks, camera: Camera, clothing_typ
     target, cam = _pool_to(masks, camera, (cfg.fit_size, cfg.fit_size))
     if clothing:
         if model is None:
-            from ..sample.generate import load_pretrained
             model = load_pretrained()[0]
         if model.num_vertices != body.num_vertices:
             raise FitError(f"the generator was trained on {model.num_vertices} vertices but the body has {body.num_vertices}")

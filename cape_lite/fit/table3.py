@@ -15,12 +15,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..body.smpl import BodyModel
+from ..body.smpl import BodyModel, load_body_cached
 from ..data.clothing import CLOTHING_TYPES
 from ..config import FitConfig, data_path, get_profile
 from .smplify import FitError, aligned_vertex_error, load_pose_prior, project_joints, smplify, smplify_cape
 from ..nn.model import clothed_region_mask
 from .render import Camera, render_mask
+from ..data.splits import split
+from ..data.synthcape import SynthSpec, load_sample, make_synthcape
+from ..data.datasets import load
+from .._io import atomic_write_bytes
 
 __all__ = ["Examples", "select_examples", "make_examples", "fit_examples", "run_table3", "summarise", "write_table3"]
 
@@ -59,7 +63,6 @@ def select_examples(data, n: int, seed: int = 0, split_name: str = "test") -> np
     """n frames of the held-out ``split_name`` sequences (a split name or a tuple of them), as
     evenly over the four clothing types (and over sequences within a type) as the split allows;
     sorted."""
-    from ..data.splits import split
     parts = split(data)
     names = (split_name,) if isinstance(split_name, str) else tuple(split_name)
     unknown = [s for s in names if s not in parts]
@@ -152,14 +155,11 @@ def run_table3(profile=None, n: int | None = None, out=None, progress: bool = Tr
     (default ``data_samples/checkpoints/table3-<profile>.csv``) atomically; returns
     {'rows', 'summary', 'path'}. ``data``: a packed dataset (.npz path or ClothingData) on the
     profile's body instead of the profile's SynthCAPE."""
-    from ..body.smpl import load_body_cached
-    from ..data.synthcape import SynthSpec, load_sample, make_synthcape
     prof = get_profile(profile)
     cfg = prof.fit
     n = n or cfg.n_examples
     body = load_body_cached(prof.model_body)
     if data is not None:
-        from ..data.datasets import load
         data_name = str(data) if not hasattr(data, "disp") else "given"
         data = load(data, body) if not hasattr(data, "disp") else data
     elif prof.name == "ci":
@@ -211,7 +211,6 @@ def summarise(rows) -> list:
 def write_table3(path, rows, summary, meta) -> Path:
     import io
 
-    from .._io import atomic_write_bytes
     buf = io.StringIO()
     buf.write("# Table 3 replica (cape_lite.fit.table3.run_table3): per-vertex squared error in m^2 on the clothed region "
               "after a global scale + translation; " + ", ".join(f"{k}={v}" for k, v in meta.items()) + "\n")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from .topology import topology
 
 __all__ = [
     "rodrigues",
@@ -103,7 +104,6 @@ def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
 def mesh_edges(faces) -> np.ndarray:
     """Unique undirected edges (E, 2), sorted with i < j, of a triangle array (F, 3): the
     cached :func:`cape_lite.mesh.topology.topology`'s edges (read-only)."""
-    from .topology import topology
     return topology(faces).edges.copy()
 
 

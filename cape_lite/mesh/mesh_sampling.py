@@ -20,6 +20,8 @@ import torch
 
 from .._io import atomic_savez
 from .graph import check_mesh, scaled_laplacian
+from .geometry import barycentric_closest_points
+from ..config import cache_dir
 
 __all__ = ["MeshSampling", "mesh_sampling"]
 
@@ -155,7 +157,6 @@ def _decimate_subset(vertices, faces, factor):
 
 def _upsampling(fine_vertices, coarse_vertices, coarse_faces) -> sp.csr_matrix:
     """CoMA's U: each fine vertex as barycentric weights of its closest point on the coarse mesh."""
-    from .geometry import barycentric_closest_points
     idx, w = barycentric_closest_points(coarse_vertices, coarse_faces, fine_vertices)
     w[w < 1e-12] = 0.0  # drop round-off weights next to a kept vertex's 1
     w /= w.sum(1, keepdims=True)
@@ -183,7 +184,6 @@ def mesh_sampling(vertices, faces, factors=(2, 2, 2), cache: bool | str | Path =
     key = _mesh_key(v0, f0, factors)
     path = None
     if cache:
-        from ..config import cache_dir
         folder = Path(cache) if isinstance(cache, (str, Path)) else cache_dir() / "sampling"
         path = folder / f"{key[:24]}.npz"
         if path.exists():

@@ -14,7 +14,7 @@ from functools import cached_property
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["MeshTopology", "topology"]
+__all__ = ["MeshTopology", "mesh_key", "topology"]
 
 
 class MeshTopology:
@@ -77,15 +77,22 @@ class MeshTopology:
 _CACHE: dict = {}
 
 
-def topology(faces, num_vertices: int | None = None) -> MeshTopology:
-    """The :class:`MeshTopology` of a face array, computed once per distinct (faces,
-    num_vertices) in this process."""
+def mesh_key(faces, num_vertices: int | None = None) -> tuple:
+    """A content key of a mesh's connectivity: equal for equal face arrays (and vertex counts),
+    whatever object holds them — what every per-mesh cache of the package is keyed by."""
     f = np.ascontiguousarray(np.asarray(faces.detach().cpu() if hasattr(faces, "detach") else faces))
     if num_vertices is None and f.ndim == 2 and f.size:
         num_vertices = int(f.max()) + 1
-    key = (hashlib.sha1(f.tobytes()).hexdigest(), f.shape, str(f.dtype), num_vertices)
+    return hashlib.sha1(f.tobytes()).hexdigest(), f.shape, str(f.dtype), num_vertices
+
+
+def topology(faces, num_vertices: int | None = None) -> MeshTopology:
+    """The :class:`MeshTopology` of a face array, computed once per distinct (faces,
+    num_vertices) in this process."""
+    key = mesh_key(faces, num_vertices)
     if key not in _CACHE:
         if len(_CACHE) > 64:
             _CACHE.clear()
-        _CACHE[key] = MeshTopology(f, num_vertices)
+        f = np.ascontiguousarray(np.asarray(faces.detach().cpu() if hasattr(faces, "detach") else faces))
+        _CACHE[key] = MeshTopology(f, key[3])
     return _CACHE[key]

@@ -22,6 +22,7 @@ import numpy as np
 
 from .._io import atomic_savez
 from ..config import ModelConfig, model_config, train_config
+from ..body.smpl import load_body_cached
 
 __all__ = ["PCABaseline", "PCAFileError", "coma_config", "coma4_factor", "PAPER_COMA4_COARSE", "TABLE2_MODELS", "table2_variants", "slug"]
 
@@ -247,7 +248,6 @@ def table2_variants(profile=None, nz: int = 18, train_overrides: dict | None = N
             out[name] = (None, over)
             continue
         if kind == "coma-4":  # the paper's bottleneck size (~27 vertices), not its factor, on this body
-            from ..body.smpl import load_body_cached
             cfg = coma_config(base, round(coma4_factor(load_body_cached(base.body).num_vertices), 3))
         elif kind.startswith("coma-"):
             cfg = coma_config(base, int(kind.split("-")[1]))

@@ -23,6 +23,7 @@ from torch import nn
 from ..config import ModelConfig, model_config
 from ..mesh.graph import ChebConv, Pool, ResBlock, Unpool
 from ..mesh.mesh_sampling import MeshSampling, mesh_sampling
+from ..body.smpl import PART_NAMES, load_body_cached
 
 __all__ = ["ModelConfig", "model_config", "CAPE", "PatchDiscriminator", "ConditionNets",
            "clothed_region_mask", "POSE_DIM", "N_CLOTHING"]
@@ -37,7 +38,6 @@ OUTPUT_INIT_SCALE = 1e-2
 def clothed_region_mask(body) -> np.ndarray:
     """(N,) bool: the vertices the losses and errors count (head, hands and feet masked out, as
     in the paper)."""
-    from ..body.smpl import PART_NAMES
     labels = getattr(body, "part_labels", None)
     if labels is None:
         raise ValueError("clothed_region_mask needs a body with per-vertex part_labels (N,) indexing PART_NAMES "
@@ -128,7 +128,6 @@ class CAPE(nn.Module):
         super().__init__()
         self.config = c = config
         if sampling is None:
-            from ..body.smpl import load_body_cached
             body = load_body_cached(c.body)
             sampling = mesh_sampling(body.v_template, body.faces, c.sampling_factors)
         if len(sampling.down) < len(c.pool_after):
@@ -308,7 +307,6 @@ class PatchDiscriminator(nn.Module):
         super().__init__()
         c = config
         if sampling is None:
-            from ..body.smpl import load_body_cached
             body = load_body_cached(c.body)
             sampling = mesh_sampling(body.v_template, body.faces, c.sampling_factors)
         if c.conditional and c.disc_shared_condition and condition_nets is None:

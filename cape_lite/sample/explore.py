@@ -354,11 +354,34 @@ class LatentExplorer(ExplorerWidgets):
             self._trailing = loop.call_later(0.3, self._push_view)
 
     def _push_view(self):
-        self._trailing = None
+        trailing, self._trailing = self._trailing, None
         try:
             self._view.update()
         except Exception:  # a closed browser tab: the next show() builds a new view
             pass
+        if trailing is not None:
+            self._show_status()  # the status line's "settled" state: the last frame is out
+
+    def _greet_client(self, **_):
+        """A browser that connects (a first load, a reload, JupyterLab re-attaching the output's
+        iframe) gets the current frame pushed to it, again a little later: the server-rendered
+        view otherwise waits for the client's first size message, which a busy or still-laying-out
+        page can send before its view is listening, leaving it blank until the next render."""
+        import asyncio
+        if self._view is None:
+            return
+        self._push_view()
+        try:
+            loop = asyncio.get_running_loop()
+        except RuntimeError:
+            return
+        for delay in (0.5, 2.0, 5.0):
+            loop.call_later(delay, lambda: self._view is not None and self._push_view())
+
+    @property
+    def settled(self) -> bool:
+        """No update pending or scheduled and the last frame pushed: what a user sees is the state."""
+        return not (self._dirty or self._scheduled or self._trailing is not None)
 
     def flush(self):
         """Update now if the state is dirty (the poll step of a live kernel)."""

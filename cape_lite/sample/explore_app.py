@@ -7,7 +7,8 @@ from __future__ import annotations
 from ..data.clothing import CLOTHING_TYPES
 from .explore import ExplorerError, LatentExplorer
 from ..body.poses import MOTIONS
-from .generate import load_pretrained, posterior_axes
+from .generate import load_pretrained, posterior_axes, posterior_codes
+from ..data.synthcape import load_sample
 
 __all__ = ["build_app", "serve"]
 
@@ -94,6 +95,7 @@ def build_app(ex: LatentExplorer, server=None):
             with v3.VContainer(fluid=True, classes="pa-0 fill-height"):
                 view = PyVistaRemoteView(ex._plotter, interactive_ratio=1, still_ratio=1)
     ex._view = view
+    server.controller.on_client_connected.add(ex._greet_client)  # every new tab gets the current frame
     return server
 
 
@@ -101,12 +103,10 @@ def serve(checkpoint=None, port: int = 8080, host: str = "127.0.0.1", open_brows
     """Serve the explorer of ``checkpoint`` (the shipped generator when None) on http://host:port/.
     The sliders' axes come from the posterior of the shipped SynthCAPE sample (load_sample) when
     its body fits the model's. Blocks until stopped (Ctrl-C)."""
-    from .generate import posterior_codes
     model, info = load_pretrained(checkpoint) if checkpoint is not None else load_pretrained()
     kw.setdefault("gmm", info.get("latent_density") or False)
     posterior = None
     try:
-        from ..data.synthcape import load_sample
         data = load_sample()
         if data.num_vertices == model.num_vertices:
             posterior = posterior_axes(posterior_codes(model, data))

@@ -22,9 +22,11 @@ class ExplorerWidgets:
 
     def _status_text(self):
         t = self.timings
+        # a machine-readable state for tests and tools: the update count and whether it has settled
+        state = f"<span class='cape-state' data-updates='{self.n_updates}' data-settled='{int(self.settled)}'></span>"
         if self.message:
-            return f"<span style='color:#b00020'><b>not applied:</b> {self.message}</span>"
-        return (f"decode {t.get('decode_ms', 0):.0f} ms · pose {t.get('pose_ms', 0):.0f} ms · "
+            return state + f"<span style='color:#b00020'><b>not applied:</b> {self.message}</span>"
+        return state + (f"decode {t.get('decode_ms', 0):.0f} ms · pose {t.get('pose_ms', 0):.0f} ms · "
                 f"push {t.get('push_ms', 0):.0f} ms · render {t.get('render_ms', 0):.0f} ms · total {t.get('total_ms', 0):.0f} ms "
                 f"(update {self.n_updates}, decodes {self.n_decodes})")
 
@@ -69,7 +71,6 @@ class ExplorerWidgets:
         if self._controls is not None:
             return self._controls
         import ipywidgets as w
-        from .explore import ExplorerError  # (explore imports this module)
         lay = w.Layout(width="330px")
         c = {}
         ex = self.posterior["explained"]
@@ -98,7 +99,7 @@ class ExplorerWidgets:
                     return
                 try:
                     fn(change)
-                except ExplorerError as e:
+                except ValueError as e:  # the explorer's refusals: ExplorerError, PoseError, ClothingTypeError
                     self.message = str(e)
                     self._show_status()
             return cb
@@ -163,14 +164,13 @@ class ExplorerWidgets:
         if self._widget is not None:
             return self._widget
         import ipywidgets as w
-        from .explore import ExplorerError
         try:
             from IPython import get_ipython
             kernel = getattr(get_ipython(), "kernel", None)
         except ImportError:
             kernel = None
         if kernel is None:
-            raise ExplorerError("the interactive explorer needs a Jupyter kernel (JupyterLab); outside Jupyter use "
+            raise RuntimeError("the interactive explorer needs a Jupyter kernel (JupyterLab); outside Jupyter use "
                                 "`python -m cape_lite explore` or .snapshot()")
         try:
             import trame_pyvista  # noqa: F401  (registers the trame backends)
@@ -181,6 +181,9 @@ class ExplorerWidgets:
         view = self._plotter.show(jupyter_backend="trame", return_viewer=True, auto_close=False, jupyter_kwargs=dict(
             mode="server", collapse_menu=True, add_menu=False, width=f"{W + 20}px", height=f"{H + 20}px"))
         self._view = getattr(view, "viewer", None)
+        server = getattr(self._view, "server", None)
+        if server is not None:
+            server.controller.on_client_connected.add(self._greet_client)
         if hasattr(view, "layout"):  # a fixed size: the iframe would otherwise shrink to fit the HBox
             view.layout.width = view.layout.min_width = f"{W + 24}px"
             view.layout.height = f"{H + 24}px"

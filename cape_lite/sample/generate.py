@@ -13,11 +13,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..body.smpl import BodyModel
+from ..body.smpl import BodyModel, load_body_cached
 from ..data.clothing import CLOTHING_TYPES, clothing_one_hot
-from ..config import data_path
+from ..config import data_path, cache_dir
 from ..nn.model import clothed_region_mask
-from ..body.poses import check_poses, pose_condition
+from ..body.poses import check_poses, pose_condition, MOTIONS, motion_sequence, named_pose
+from ..train.checkpoint import load_checkpoint
+from .._io import atomic_write_bytes
+from ..viz import render_frames, clothing_rgb, render_grid, render_meshes
+from ..data.datasets import DatasetError, load
+from ..data.synthcape import SynthSpec, make_synthcape, synthcape_path
 
 __all__ = ["PRETRAINED_PATH", "load_pretrained", "dress", "Dressed", "clothing_one_hot", "dress_grid", "encode",
            "lerp", "slerp", "interpolate", "switch_type", "retarget", "animate", "write_obj", "unseen_betas",
@@ -34,7 +39,6 @@ def load_pretrained(path=None, map_location="cpu"):
     SynthCAPE, on ``openbody-2k``; the CAPE row of the shipped Table 2), in eval mode. Returns
     (model, info); ``info`` holds the configs, the training history and the dataset hash. Cached
     per path."""
-    from ..train.checkpoint import load_checkpoint
     path = Path(path) if path is not None else PRETRAINED_PATH
     if not path.exists():
         raise FileNotFoundError(f"no pretrained model at {path}: train one with `python -m cape_lite train --profile course` "
@@ -290,7 +294,6 @@ def unseen_betas(n: int, scale: float = 1.0, seed: int = UNSEEN_BETA_SEED, num_b
 
 def write_obj(path, vertices, faces) -> Path:
     """One mesh as a Wavefront OBJ (vertices (N, 3) in metres, triangles (F, 3)), written atomically."""
-    from .._io import atomic_write_bytes
     v = np.asarray(vertices.detach().cpu() if isinstance(vertices, torch.Tensor) else vertices, dtype=np.float64)
     f = np.asarray(faces.detach().cpu() if isinstance(faces, torch.Tensor) else faces, dtype=np.int64) + 1
     lines = ["# cape_lite dressed body"] + [f"v {a:.6f} {b:.6f} {c:.6f}" for a, b, c in v] + \
@@ -304,7 +307,6 @@ def animate(body: BodyModel, motion: str, z, clothing_type, out_dir, n_frames: i
     OBJ per frame (``frame_000.obj`` …, when ``obj``) and a video ``animation.gif`` or
     ``animation.mp4`` (imageio; ``video=None`` for none) of the clothed body, camera fixed.
     Returns {'objs': [paths], 'video': path | None, 'dressed': Dressed}."""
-    from ..body.poses import MOTIONS, motion_sequence
     if motion not in MOTIONS:
         raise KeyError(f"unknown motion {motion!r}: expected one of {sorted(MOTIONS)}")
     if video not in (None, "gif", "mp4"):
@@ -319,7 +321,6 @@ def animate(body: BodyModel, motion: str, z, clothing_type, out_dir, n_frames: i
     vid = None
     if video is not None:
         import imageio.v2 as imageio
-        from ..viz import render_frames
         frames = render_frames(d.vertices, d.faces, rgb=[_cloth_rgb(body, x) for x in d.disp], window_size=window_size)
         vid = out / f"animation.{video}"
         tmp = vid.with_name(f".{vid.stem}.tmp.{video}")
@@ -333,7 +334,6 @@ def animate(body: BodyModel, motion: str, z, clothing_type, out_dir, n_frames: i
 
 
 def _cloth_rgb(body, disp):
-    from ..viz import clothing_rgb
     return clothing_rgb(body.part_labels, disp)
 
 
@@ -342,8 +342,6 @@ def fig5_samples(body: BodyModel, n_shapes: int = 3, n_z: int = 3, types=CLOTHIN
     """CAPE's Fig. 5: ``n_shapes`` unseen body shapes (:func:`unseen_betas`) × ``n_z`` codes per
     clothing type, one row per type, all in one scene (one scale, one floor per row). Returns
     (Picture, Dressed) with the meshes in :func:`dress_grid` order (shape, pose, type, code)."""
-    from ..body.poses import named_pose
-    from ..viz import render_grid
     model = _model(model)
     g = torch.Generator().manual_seed(int(seed))
     z = temperature * torch.randn(n_z, model.config.nz, generator=g)
@@ -367,8 +365,6 @@ def fig6_pose_dependence(body: BodyModel, z, clothing_type="shortlong", poses=("
     canonical displacement fields, |D(z, θ_a) − D(z, θ_b)| in mm, drawn on the canonical (shaped,
     zero-pose) body with a colour bar, beside the two posed outfits. Returns (Picture, diff_mm (N,),
     Dressed of the two poses)."""
-    from ..body.poses import named_pose
-    from ..viz import render_meshes
     model = _model(model)
     P = torch.cat([named_pose(p) if isinstance(p, str) else torch.as_tensor(p, dtype=torch.float32).reshape(1, 72)
                    for p in poses])
@@ -457,10 +453,6 @@ def training_data(info: dict | None = None, profile=None):
     model was trained, or another machine) it makes the profile's SynthCAPE and warns that the
     split is then not the training split."""
     import warnings
-    from ..body.smpl import load_body_cached
-    from ..config import cache_dir
-    from ..data.datasets import DatasetError, load
-    from ..data.synthcape import SynthSpec, make_synthcape, synthcape_path
     if info is None:
         info = load_pretrained()[1]
     want = info.get("dataset_sha256")

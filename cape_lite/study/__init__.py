@@ -11,9 +11,12 @@
 """
 from .plan import CASES, KINDS, Item, PlanError, StudyPlan, Trial, make_plan
 from .store import AnswerError, SCHEMA_VERSION, Store, StoreError
-from .stats import (bootstrap_ci, exclude_by_catch, fooling_rate, mixed_model, plot_study, raters_needed, rates_by,
-                    side_bias, summary)
-from .build import RenderSettings, StudyFields, catch_field, generator_data, heldout_frames, make_study, pair_fields, render_study_image, study_camera
+from .stats import (
+    bootstrap_ci, exclude_by_catch, fooling_rate, mixed_model, plot_study, raters_needed, rates_by, side_bias,
+    summary)
+from .build import (
+    RenderSettings, StudyFields, catch_field, generator_data, heldout_frames, make_study, pair_fields,
+    render_study_image, study_camera)
 from .widget import NotebookRater
 from .judge import DisplacementJudge, judge_models, judge_table, run_judge, sample_generator, simulate_answers, two_afc
 

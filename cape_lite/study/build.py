@@ -21,6 +21,16 @@ import torch
 from .._io import atomic_write_bytes
 from .plan import Item, make_plan
 from .store import Store
+from ..viz import to_polydata
+from ..config import cache_dir, get_profile
+from ..data.datasets import load
+from ..data.synthcape import SynthSpec, load_sample, make_synthcape
+from ..data.splits import split
+from ..data.clothing import CLOTHING_TYPES, clothing_one_hot
+from ..nn.model import clothed_region_mask
+from ..body.poses import named_pose, pose_condition
+from ..body.smpl import load_body_cached
+from ..sample.generate import load_pretrained
 
 __all__ = ["RenderSettings", "study_camera", "render_study_image", "pair_fields", "make_study", "StudyFields",
            "catch_field", "heldout_frames", "generator_data"]
@@ -69,7 +79,6 @@ def render_study_image(vertices, faces, camera, out_dir, settings: RenderSetting
     if path.exists():
         return name
     import io
-    from ..viz import to_polydata  # first: it selects the off-screen (OSMesa) window when there is no display
     import pyvista as pv
     from PIL import Image
     W, H = map(int, settings.size)
@@ -107,9 +116,6 @@ def generator_data(info=None, profile=None, progress: bool = False):
     ``load_pretrained()``), so that "real" and "fake" differ by the model and not by a change of
     the data generator since it was trained; else the profile's SynthCAPE (``ci``: the shipped
     sample). Returns (data, note) with a note saying which."""
-    from ..config import cache_dir, get_profile
-    from ..data.datasets import load
-    from ..data.synthcape import SynthSpec, load_sample, make_synthcape
     prof = get_profile(profile)
     if prof.name == "ci":
         return load_sample(), "the shipped SynthCAPE sample (ci)"
@@ -126,7 +132,6 @@ def generator_data(info=None, profile=None, progress: bool = False):
 
 def heldout_frames(data, seed: int = 0) -> np.ndarray:
     """Indices of the frames no network saw in training (splits 'test' + 'unseen_pose')."""
-    from ..data.splits import split
     s = split(data, seed=seed)
     return np.sort(np.concatenate([s["test"], s["unseen_pose"]]))
 
@@ -152,10 +157,6 @@ def pair_fields(data, frames, case: str = "varied_pose", generator="cape", model
     own, or the A-pose for ``case='a_pose'``), shape and clothing type. ``generator``: 'cape'
     (``model`` or the shipped generator, z ~ N(0, temperature² I)) or a callable
     f(pose (M,72) tensor, clothing names, torch.Generator) → (M, N, 3)."""
-    from ..data.clothing import CLOTHING_TYPES
-    from ..nn.model import clothed_region_mask
-    from ..body.poses import named_pose, pose_condition
-    from ..data.clothing import clothing_one_hot
     frames = np.asarray(frames, dtype=np.int64)
     clo = [CLOTHING_TYPES[int(i)] for i in np.asarray(data.clo_label)[frames].argmax(1)]
     pose = torch.as_tensor(np.asarray(data.pose)[frames], dtype=torch.float32).reshape(len(frames), 72)
@@ -166,13 +167,11 @@ def pair_fields(data, frames, case: str = "varied_pose", generator="cape", model
     g = torch.Generator().manual_seed(int(seed))
     if generator == "cape":
         if model is None:
-            from ..sample.generate import load_pretrained
             model = load_pretrained()[0]
         z = float(temperature) * torch.randn(len(frames), model.config.nz, generator=g)
         p = next(model.parameters())
         with torch.no_grad():
             fake = model.decode(z.to(p), pose_condition(pose.double()).to(p), clothing_one_hot(clo).to(p)).double().cpu().numpy()
-        from ..body.smpl import load_body_cached
         fake = fake * clothed_region_mask(load_body_cached(model.config.body))[:, None]
     else:
         fake = np.asarray(generator(pose, clo, g), dtype=np.float64)
@@ -189,7 +188,6 @@ def catch_field(real_disp, noise_m: float = 0.015, seed: int = 0) -> np.ndarray:
 
 
 def _shipped_info():
-    from ..sample.generate import load_pretrained
     return load_pretrained()[1]
 
 
@@ -213,9 +211,6 @@ def make_study(out_dir, profile=None, data=None, model=None, seed: int = 0, n_ra
     (with feedback); catch pairs: a real frame against itself with noise (:func:`catch_field`).
     Data default: :func:`generator_data` (the shipped generator's own training data when cached,
     else the profile's SynthCAPE; ``ci``: the shipped sample)."""
-    from ..body.smpl import load_body_cached
-    from ..data.clothing import CLOTHING_TYPES
-    from ..config import get_profile
     from tqdm.auto import tqdm
     prof = get_profile(profile)
     sc = prof.study

@@ -16,6 +16,16 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from ..nn.baselines import PCABaseline, slug
+from ..data.clothing import CLOTHING_TYPES, clothing_one_hot
+from ..nn.model import clothed_region_mask
+from ..body.smpl import load_body_cached
+from ..body.poses import pose_condition
+from ..train.checkpoint import CheckpointError, load_checkpoint
+from ..config import cache_dir, get_profile
+from ..train.table2 import run_table2
+from ..sample.generate import load_pretrained
+from ..data.splits import split
 
 __all__ = ["DisplacementJudge", "two_afc", "sample_generator", "judge_table", "simulate_answers", "laplacian", "judge_models",
            "run_judge"]
@@ -103,11 +113,6 @@ def sample_generator(kind, data, train_idx, model=None, seed: int = 0, nz: int =
     frames; 'pca': a Gaussian in the PCA space of the training frames of the same clothing type
     (:class:`~cape_lite.nn.baselines.PCABaseline` of ``nz`` components, codes ~ N(0, diag(variance)));
     pose is ignored by 'coma' and 'pca' (they have no condition)."""
-    from ..nn.baselines import PCABaseline
-    from ..data.clothing import CLOTHING_TYPES, clothing_one_hot
-    from ..nn.model import clothed_region_mask
-    from ..body.smpl import load_body_cached
-    from ..body.poses import pose_condition
     if kind not in ("cape", "coma", "pca"):
         raise ValueError(f"unknown generator kind {kind!r}: expected 'cape', 'coma' or 'pca'")
     train_idx = np.asarray(train_idx)
@@ -159,7 +164,6 @@ def judge_table(data, generators: dict, train_idx, test_idx, faces, mask, n_trai
     """For each named generator: train a judge on real training frames vs the generator's
     samples under those frames' conditions, then the 2AFC fooling rate on held-out frames vs
     samples under theirs (with a Wilson 95 % interval and the judge's held-out accuracy)."""
-    from ..data.clothing import CLOTHING_TYPES
     from .stats import _wilson
     rng = np.random.default_rng(seed)
     train_idx, test_idx = np.asarray(train_idx), np.asarray(test_idx)
@@ -213,9 +217,6 @@ def simulate_answers(store, skill_of_pair, n_inattentive: int = 0, skill: float 
 
 def _finished_table2_runs(pname: str, names, data) -> bool:
     """Are the full-length Table 2 runs (seed 0) of these rows in the cache, finished on ``data``?"""
-    from ..nn.baselines import slug
-    from ..train.checkpoint import CheckpointError, load_checkpoint
-    from ..config import cache_dir
     for n in names:
         path = cache_dir() / "table2" / f"{pname}-nz18" / slug(n) / "seed-0" / "checkpoint.pt"
         try:
@@ -234,10 +235,6 @@ def judge_models(profile=None, data=None, splits=None, steps: int | None | str =
     ``cache_dir()/study-judge/``); None: the profile's full training (Table 2's own folder);
     'auto': the full training when Table 2's runs are finished in the cache, else the profile's
     ``StudyConfig.judge_steps``. The chosen steps are in the returned dict's ``'steps'``."""
-    from ..nn.baselines import slug
-    from ..train.checkpoint import load_checkpoint
-    from ..config import cache_dir, get_profile
-    from ..train.table2 import run_table2
     prof = get_profile(profile)
     pname = prof.name
     names = ["CoMA-1", "CAPE w/o discriminator"]
@@ -260,11 +257,6 @@ def run_judge(profile=None, data=None, cape=None, steps="profile", seed: int = 0
     'profile' (the profile's StudyConfig.judge_steps), None (full training), 'auto' (the full
     training when Table 2's runs are in the cache, else the profile's) or a number.
     Returns the rows of :func:`judge_table`, each with ``baseline_steps`` ('full' or the count)."""
-    from ..body.smpl import load_body_cached
-    from ..config import get_profile
-    from ..nn.model import clothed_region_mask
-    from ..sample.generate import load_pretrained
-    from ..data.splits import split
     prof = get_profile(profile)
     if data is None:
         from .build import generator_data

@@ -23,6 +23,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from .plan import StudyPlan
+from .._io import atomic_write_bytes
 
 __all__ = ["Store", "StoreError", "AnswerError", "SCHEMA_VERSION", "ANSWER_COLUMNS"]
 
@@ -324,6 +325,5 @@ class Store:
             w.writerow(r)
         text = buf.getvalue()
         if path is not None:
-            from .._io import atomic_write_bytes
             atomic_write_bytes(path, text.encode())
         return text

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from .app import RENDERS, STUDY_DB
 from .store import Store
+from ..viz import side_by_side
 
 __all__ = ["NotebookRater"]
 
@@ -55,7 +56,6 @@ class NotebookRater:
         since a widget's state does not survive saving."""
         import io
         from PIL import Image
-        from ..viz import side_by_side
         return side_by_side([Image.open(io.BytesIO(im.value)).convert("RGB") for im in (self.left, self.right)])
 
     def choose(self, side: str) -> dict:

@@ -24,6 +24,7 @@ from ..body.smpl import body_hash, load_body_cached
 from ..config import ModelConfig, TrainConfig
 from ..mesh.mesh_sampling import MeshSampling
 from ..nn.model import CAPE
+from ..nn.latent import LatentDensity
 
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "READABLE_VERSIONS", "CHECKPOINT_NAME", "RESUMABLE_FIELDS",
            "CheckpointError", "DISCRIMINATOR_FIELDS", "relevant_train_dict", "relevant_model_dict", "dataset_hash", "index_hash", "body_record", "read_checkpoint", "check_body",
@@ -246,7 +247,6 @@ def load_checkpoint(path, body=None, model_config: ModelConfig | None = None, da
             "has_discriminator": ck.get("discriminator") is not None,
             "latent_density": None}
     if ck.get("latent_density") is not None:
-        from ..nn.latent import LatentDensity
         try:
             info["latent_density"] = LatentDensity.from_state(ck["latent_density"])
         except (ValueError, KeyError, np.linalg.LinAlgError) as e:

@@ -24,6 +24,11 @@ import math
 
 import numpy as np
 import torch
+from ..data.datasets import frame_indices
+from ..data.detail import band_errors, normal_error_deg
+from ..nn.losses import discriminator_gan_loss
+from ..nn.model import PatchDiscriminator
+from ..data.clothing import CLOTHING_TYPES, clothing_one_hot
 
 __all__ = ["per_vertex_errors", "frame_metrics", "model_reconstructor", "pca_reconstructor", "summarize",
            "evaluate_models", "bootstrap_mean_ci", "generated_fields", "observer_accuracy", "ClothingTypeJudge", "sample_type_accuracy", "SPLITS",
@@ -59,7 +64,6 @@ def per_vertex_errors(reconstruct, data, indices=None, mask=None, batch_size: in
     docstring); ``mask`` (N,) bool, None for every vertex."""
     N = data.num_vertices
     m = _mask_array(mask, N)
-    from ..data.datasets import frame_indices
     idx = frame_indices(data, indices)
     if batch_size < 1:
         raise ValueError(f"batch_size must be ≥ 1, got {batch_size}")
@@ -88,8 +92,6 @@ def frame_metrics(reconstruct, data, indices, body, mask=None, batch_size: int =
     template T̄ + D, canonical pose), and over every vertex of every frame ``vertex_mean``,
     ``vertex_std``, ``vertex_median`` (Table 2's numbers). ``body``: the data's body (its faces
     and template)."""
-    from ..data.datasets import frame_indices
-    from ..data.detail import band_errors, normal_error_deg
     N = data.num_vertices
     m = _mask_array(mask, N)
     if body.num_vertices != N:
@@ -150,9 +152,6 @@ def observer_accuracy(generator, data, train_idx, val_idx, *, fake: str = "recon
     indistinguishable). Returns {'accuracy', 'real', 'fake'} (patch accuracies) and 'steps'.
     The caller's global RNG is left alone (a forked, seeded one draws the weights and batches)."""
     from dataclasses import replace as _replace
-    from ..data.datasets import frame_indices
-    from ..nn.losses import discriminator_gan_loss
-    from ..nn.model import PatchDiscriminator
     if fake not in ("reconstruction", "sample"):
         raise ValueError(f"fake must be 'reconstruction' or 'sample', got {fake!r}")
     if not generator.config.conditional and fake == "sample":
@@ -303,7 +302,6 @@ class ClothingTypeJudge:
     def __init__(self, data, train_idx, nz: int = 18, seed: int = 0, coverage_mm: float = 3.0):
         from sklearn.decomposition import PCA
         from sklearn.linear_model import LogisticRegression
-        from ..data.datasets import frame_indices
         idx = frame_indices(data, train_idx)
         labels = np.asarray(data.outfit)[idx]
         if len(set(labels.tolist())) < 2:
@@ -324,7 +322,6 @@ class ClothingTypeJudge:
         return self.classifier.predict(self.pca.transform(self._coverage(d))).astype(np.int64)
 
     def accuracy(self, data, indices) -> float:
-        from ..data.datasets import frame_indices
         idx = frame_indices(data, indices)
         return float((self(data.disp[idx]) == np.asarray(data.outfit)[idx]).mean())
 
@@ -339,8 +336,6 @@ def sample_type_accuracy(model, data, judge: ClothingTypeJudge, pose_indices, n_
     overall one, ``temperature`` scaling each draw's offset from its component mean. Returns
     {'per_type': {name: fraction}, 'mean': float, 'confusion': (4, 4) int array, rows requested,
     columns judged}."""
-    from ..data.datasets import frame_indices
-    from ..data.clothing import CLOTHING_TYPES, clothing_one_hot
     if not model.config.conditional:
         raise ValueError("sample_type_accuracy needs a conditional model (the clothing type is its condition)")
     if n_per_type < 1 or not (temperature >= 0 and math.isfinite(temperature)):

@@ -39,8 +39,15 @@ from pathlib import Path
 import numpy as np
 
 from .._io import atomic_savez, atomic_write_bytes
-from .evaluate import (SPLITS, SPLIT_TITLES, bootstrap_mean_ci, frame_metrics, model_reconstructor,
-                       pca_reconstructor)
+from .evaluate import SPLITS, SPLIT_TITLES, bootstrap_mean_ci, frame_metrics, model_reconstructor, pca_reconstructor
+from ..nn.baselines import TABLE2_MODELS, PCABaseline, PCAFileError, slug, table2_variants
+from .checkpoint import dataset_hash, index_hash, relevant_model_dict, relevant_train_dict, CheckpointError
+from ..config import train_config, cache_dir, get_profile
+from .trainer import Trainer
+from ..body.smpl import load_body_cached
+from ..data.splits import split
+from ..data.synthcape import SynthSpec, make_synthcape
+from ..nn.model import clothed_region_mask
 
 __all__ = ["run_table2", "summarize_table2", "table2_markdown", "save_table2", "load_table2", "load_runs",
            "first_frame_reconstructor", "sequence_mean_reconstructor", "REFERENCE_ROWS", "RELEASE_TABLE2",
@@ -171,7 +178,6 @@ def load_runs(out_dir, within: dict | None = None) -> tuple[list, dict]:
     """Every measured run under ``out_dir`` (``<row>/seed-<s>/metrics.npz``, written by
     :func:`run_table2`, by any process): (rows, {(name, seed): frames}) in Table 2's order;
     ``within``: only runs measured on these data and splits (run_table2 passes its own)."""
-    from ..nn.baselines import TABLE2_MODELS
     out_dir = Path(out_dir)
     found = []
     for path in sorted(out_dir.glob(f"*/seed-*/{_METRICS_FILE}")):
@@ -317,7 +323,6 @@ def _plain(x):
 def _run_key(cfg, train_cfg, data, train_idx) -> dict:
     """What a fit or a measurement must share with this one to be reused (the networks' runs are
     identified by their checkpoints, see :func:`_train_model`)."""
-    from .checkpoint import dataset_hash, index_hash, relevant_model_dict, relevant_train_dict  # a run's identity
     tc = relevant_train_dict(_plain(train_cfg), bool(cfg is not None and cfg.discriminator))
     return {"model_config": None if cfg is None else relevant_model_dict(_plain(cfg)), "train_config": tc,
             "data": dataset_hash(data), "train_idx": index_hash(np.asarray(train_idx, dtype=np.int64))}
@@ -335,7 +340,6 @@ def _write_run(folder: Path, key: dict, finished: bool):
 
 
 def _fit_pca(folder: Path, nz, data, train_idx, retrain):
-    from ..nn.baselines import PCABaseline, PCAFileError
     path = folder / "pca.npz"
     key = _run_key(None, {"nz": nz}, data, train_idx)
     run = _read_run(folder)
@@ -355,9 +359,6 @@ def _train_model(folder: Path, cfg, train_overrides, profile, data, train_idx, r
     data and frames (the checkpoint's identity checks) is loaded as it is, a shorter or
     interrupted one continues; a checkpoint that cannot be resumed (another configuration,
     corrupt, or trained past this run's end) is replaced by a fresh run."""
-    from .checkpoint import CheckpointError
-    from ..config import train_config
-    from .trainer import Trainer
     tcfg = train_config(profile, **train_overrides)
 
     def trainer():
@@ -395,12 +396,6 @@ def run_table2(profile=None, out_dir=None, nz: int = 18, data=None, retrain: boo
     ``config.cache_dir()/table2/<profile>-nz<nz>``; ``train_overrides``: TrainConfig fields for
     every network (e.g. ``{'max_steps': 10}``). The networks are built on the data's body.
     Processes that share ``out_dir`` must run disjoint rows or seeds."""
-    from ..nn.baselines import TABLE2_MODELS, slug, table2_variants
-    from ..config import cache_dir, get_profile
-    from ..body.smpl import load_body_cached
-    from ..data.splits import split
-    from ..data.synthcape import SynthSpec, make_synthcape
-    from ..nn.model import clothed_region_mask
     pname = get_profile(profile).name
     seeds = tuple(int(s) for s in seeds)
     if not seeds or any(s < 0 for s in seeds) or len(set(seeds)) != len(seeds):

@@ -53,9 +53,10 @@ from torch import nn
 
 from .._io import atomic_write, write_csv_rows
 from ..body.smpl import load_body_cached
-from .checkpoint import (CHECKPOINT_NAME, check_resumable, load_nets_state, nets_state, new_epoch_acc, read_checkpoint,
-                         restore_training, training_state)
-from ..config import ModelConfig, TrainConfig
+from .checkpoint import (
+    CHECKPOINT_NAME, check_resumable, load_nets_state, nets_state, new_epoch_acc, read_checkpoint,
+    restore_training, training_state)
+from ..config import ModelConfig, TrainConfig, device as default_device
 from ..data.datasets import check_data_body, frame_indices
 from .distributed import DataParallel, DistributedError, init_distributed, world  # noqa: F401 (re-exported)
 from ..mesh.geometry import mesh_edges
@@ -153,7 +154,6 @@ class Trainer(DataParallel):
         self.model_config, self.train_config = model_config, train_config
         self.data, self.out_dir = data, Path(out_dir)
         self.rank, self.world_size = world()
-        from ..config import device as default_device
         if device is None and self.world_size > 1 and torch.cuda.is_available():
             device = torch.device("cuda", torch.cuda.current_device())
         self.device = torch.device(device) if device is not None else default_device()
