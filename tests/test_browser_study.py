@@ -34,7 +34,7 @@ def test_browser_rater_answers_reloads_and_continues(tmp_path):
         assert s.count() == 3
         page.reload()
         page.wait_for_function("document.getElementById('progress').textContent.startsWith('Pair 4 of')")
-        assert page.evaluate("document.getElementById('img-left').src").endswith(f"/{order[3][0]}/left")
+        assert page.evaluate("document.getElementById('img-left').src").endswith("/" + s.public_ids(tok)["of"][order[3][0]][1])
         for k in range(3, len(order)):
             answer("right" if k % 2 else "left", k)
         page.wait_for_selector("#done:not([hidden])", timeout=15000)

@@ -29,8 +29,10 @@ def test_a_rater_answers_moves_on_and_resumes(app_study):
     tok = s.tokens()[0]
     assert c.get(f"/r/{tok}").status_code == 200
     order = s.plan().raters[tok]
+    ids = s.public_ids(tok)
     n = c.get(f"/api/{tok}/next").get_json()
-    assert n["trial_id"] == order[0][0] and n["kind"] == "practice" and n["n_total"] == len(order)
+    assert ids["trial"][n["trial_id"]] == order[0][0] and n["practice"] is True and n["n_total"] == len(order)
+    assert "kind" not in n and order[0][0] not in json.dumps(n)  # the study's own names stay on the server
     left = c.get(n["images"]["left"])
     assert left.status_code == 200 and left.mimetype == "image/png" and left.data[:4] == b"\x89PNG"
     real_side = order[0][1]
@@ -40,13 +42,13 @@ def test_a_rater_answers_moves_on_and_resumes(app_study):
     again = c.post(f"/api/{tok}/answer", json={"trial_id": n["trial_id"], "choice": real_side})
     assert again.status_code == 200 and again.get_json()["duplicate"] is True
     n2 = c.get(f"/api/{tok}/next").get_json()
-    assert n2["trial_id"] == order[1][0] and n2["n_done"] == 1
+    assert ids["trial"][n2["trial_id"]] == order[1][0] and n2["n_done"] == 1
     r = c.post(f"/api/{tok}/answer", json={"trial_id": n2["trial_id"], "choice": "left"})
     assert r.status_code == 201 and "feedback" not in r.get_json()  # test trials: no feedback
     assert s.count() == 2
     # a fresh client (a closed and reopened tab) continues at the first unanswered trial
     c2 = create_app(app_study[2]).test_client()
-    assert c2.get(f"/api/{tok}/next").get_json()["trial_id"] == order[2][0]
+    assert c2.get(f"/api/{tok}/next").get_json()["trial_id"] == ids["of"][order[2][0]][0]
 
 
 def test_bad_input_gets_4xx_and_writes_nothing(app_study):
@@ -54,7 +56,7 @@ def test_bad_input_gets_4xx_and_writes_nothing(app_study):
     tok, other = s.tokens()[:2]
     mine = {t for t, _ in s.plan().raters[tok]}
     theirs = [t for t, _ in s.plan().raters[other] if t not in mine]
-    first = s.next_trial(tok)["trial_id"]
+    first = s.public_ids(tok)["of"][s.next_trial(tok)["trial_id"]][0]
     (folder.parent / "secret.txt").write_text("secret")
     cases = [
         ("get", "/r/not-a-rater-token", None, 403, "unknown rater token"),
@@ -69,13 +71,17 @@ def test_bad_input_gets_4xx_and_writes_nothing(app_study):
         ("post", f"/api/{tok}/answer", ["not", "an", "object"], 400, "JSON object"),
         ("get", f"/img/{tok}/{first}/../../secret.txt", None, 404, None),
         ("get", f"/img/{tok}/..%2F..%2Fsecret.txt/left", None, 404, None),
-        ("get", f"/img/{tok}/{first}/up", None, 404, "left or /right"),
+        ("get", f"/img/{tok}/{first}/up", None, 404, None),
+        ("get", f"/img/{tok}/{first}", None, 404, "not in this rater's plan"),  # a trial id is not an image id
+        ("get", f"/img/{tok}/c000", None, 404, "not in this rater's plan"),  # nor is the study's own name
         ("get", "/admin/progress", None, 403, "admin key"),
         ("get", "/admin/export.csv?key=wrong", None, 403, "admin key"),
     ]
     if theirs:
-        cases += [("post", f"/api/{tok}/answer", {"trial_id": theirs[0], "choice": "left"}, 404, "not in this rater's plan"),
-                  ("get", f"/img/{tok}/{theirs[0]}/left", None, 404, "not in this rater's plan")]
+        pub = s.public_ids(other)["of"][theirs[0]]  # another rater's own ids are nothing to this one
+        cases += [("post", f"/api/{tok}/answer", {"trial_id": pub[0], "choice": "left"}, 404, "not in this rater's plan"),
+                  ("post", f"/api/{tok}/answer", {"trial_id": theirs[0], "choice": "left"}, 404, "not in this rater's plan"),
+                  ("get", f"/img/{tok}/{pub[1]}", None, 404, "not in this rater's plan")]
     for method, url, body, status, msg in cases:
         r = c.get(url) if method == "get" else c.post(url, json=body)
         assert r.status_code == status, (url, body, r.status_code, r.data[:200])
@@ -94,7 +100,7 @@ def test_bad_input_gets_4xx_and_writes_nothing(app_study):
     assert s.count() == 0
     # another rater's answers are not readable through any rater route; admin sees counts, not tokens
     s.record(other, s.next_trial(other)["trial_id"], "left")
-    p = c.get("/admin/progress?key=admin-key-for-tests").get_json()
+    p = c.get("/admin/progress?key=admin-key-for-tests&format=json").get_json()
     assert p["answers"] == 1 and other not in json.dumps(p)
     csv = c.get("/admin/export.csv", headers={"X-Admin-Key": "admin-key-for-tests"})
     assert csv.status_code == 200 and csv.data.decode().count("\n") == 2 and other not in csv.data.decode()
@@ -117,11 +123,12 @@ def test_kill9_mid_session_loses_nothing_and_resumes(tmp_path):
     c = sqlite3.connect(tmp_path / "st" / "study.sqlite")
     assert c.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
     c.close()
-    assert [a["trial_id"] for a in Store(tmp_path / "st" / "study.sqlite").answers(tok)] == committed
+    pub = s.public_ids(tok)["of"]
+    assert [pub[a["trial_id"]][0] for a in Store(tmp_path / "st" / "study.sqlite").answers(tok)] == committed
     with server(tmp_path / "st", free_port()) as url2:
         n = requests.get(f"{url2}/api/{tok}/next", timeout=10).json()
         order = s.plan().raters[tok]
-        assert n["trial_id"] == order[5][0] and n["n_done"] == 5
+        assert n["trial_id"] == s.public_ids(tok)["of"][order[5][0]][0] and n["n_done"] == 5
         r = requests.post(f"{url2}/api/{tok}/answer", json={"trial_id": committed[-1], "choice": "left"}, timeout=10)
         assert r.status_code == 200 and r.json()["duplicate"]  # the retried last request is not counted twice
     assert Store(tmp_path / "st" / "study.sqlite").count() == 5
@@ -189,6 +196,6 @@ def test_notebook_rater_writes_to_the_same_store(app_study):
     r.choose("left")
     assert [a["client"] for a in s.answers(tok)] == ["notebook", "notebook"]
     # the web app continues where the notebook stopped
-    assert c.get(f"/api/{tok}/next").get_json()["trial_id"] == order[2][0]
+    assert c.get(f"/api/{tok}/next").get_json()["trial_id"] == s.public_ids(tok)["of"][order[2][0]][0]
     with pytest.raises(ValueError, match="unknown rater token"):
         NotebookRater(folder, "not-a-rater-token")

@@ -6,23 +6,92 @@ Security: the token in the URL is the rater's only identity; every request names
 app accepts only trial ids from that rater's own plan; images are looked up through the
 rater's assignment (the file name never comes from the request) and served from the study's
 render folder only; bodies over 16 KiB are refused; errors are JSON ``{"error": message}``
-with a 4xx status. The admin views need the study's admin key (``admin_key.txt``).
+with a 4xx status (a malformed answer of any shape, nesting or encoding included, is a 400, never
+a 500). The admin views need the study's admin key (``admin_key.txt``).
+
+No label reaches the browser. A scripted rater sees sizes, headers, ids and JSON fields, not
+only pixels, so every one of them is made to say nothing:
+
+- ids: a rater sees opaque per-rater ids (:meth:`Store.public_ids`, an HMAC of a server secret,
+  the token and the trial) for trials and images, never the study's names (``c-catch-000``);
+- images: each render is re-encoded as an *uncompressed* RGB PNG (zlib level 0), whose byte size
+  depends on its width and height only. Padding a compressed PNG to one size would not do: its
+  IDAT chunk lengths, readable by any script, still tell the smooth fake from the detailed real
+  render, and a noisy catch fake from both. Both sides of a trial get one canvas size. No
+  ``Last-Modified`` or ``ETag`` (a file's time says which render was made first), the same
+  headers for every image. The cost: width × height × 3 bytes per image (ci 65 KB, course 405 KB);
+- JSON: ``/next`` says whether a pair is practice (the rater is told, and gets feedback), never
+  whether it is a test or a catch trial; the answer's reply has feedback for practice pairs only.
+
+What stays visible is what the study asks the rater to judge: the pixels.
 """
 from __future__ import annotations
 
+import functools
 import hmac
+import html
+import io
+import json
 import re
+import socket
 from pathlib import Path
 
 from .plan import ID_RE, TOKEN_RE
 from .store import AnswerError, Store
 
-__all__ = ["create_app", "serve", "STUDY_DB", "RENDERS", "MAX_BODY"]
+__all__ = ["create_app", "serve", "rater_links", "served_png", "STUDY_DB", "RENDERS", "MAX_BODY"]
 
 STUDY_DB = "study.sqlite"
 RENDERS = "renders"
 MAX_BODY = 16 * 1024
 FILE_RE = re.compile(r"^[0-9a-f]{8,64}\.png$")
+ANSWER_FIELDS = ("trial_id", "choice", "response_ms", "exposure_ms", "blur_count", "events", "shown_at")
+
+
+@functools.lru_cache(maxsize=512)
+def _png_size(path: str) -> tuple:
+    from PIL import Image
+    with Image.open(path) as im:
+        return im.size
+
+
+@functools.lru_cache(maxsize=64)
+def served_png(path: str, size: tuple | None = None) -> bytes:
+    """The render at ``path`` as the browser gets it: RGB, centred on a white canvas of ``size``
+    (width, height; default its own) and PNG-encoded without compression, so that its byte size
+    is a function of ``size`` alone (see the module's docstring). Cached: renders never change."""
+    from PIL import Image
+    with Image.open(path) as im:
+        rgb = im.convert("RGB")
+    if size is not None and tuple(size) != rgb.size:
+        if size[0] < rgb.size[0] or size[1] < rgb.size[1]:
+            raise ValueError(f"canvas {size} is smaller than the render {rgb.size}")
+        canvas = Image.new("RGB", tuple(size), "white")
+        canvas.paste(rgb, ((size[0] - rgb.size[0]) // 2, (size[1] - rgb.size[1]) // 2))
+        rgb = canvas
+    fresh = Image.frombytes("RGB", rgb.size, rgb.tobytes())  # no metadata (ICC, text) carried over
+    buf = io.BytesIO()
+    fresh.save(buf, format="PNG", compress_level=0)
+    return buf.getvalue()
+
+
+def rater_links(store: Store, base_url: str) -> list:
+    """One full link per rater, in rater order: ``<base_url>/r/<token>``."""
+    base = str(base_url).rstrip("/")
+    if not re.match(r"^https?://[^/\s]+", base):
+        raise ValueError(f"base_url must be like 'http://host:port', got {base_url!r}")
+    return [f"{base}/r/{t}" for t in store.tokens()]
+
+
+def base_url(host: str, port: int) -> str:
+    """The address raters reach a server bound to ``host``:``port`` at (a wildcard bind: this
+    machine's name, which the raters' network must resolve)."""
+    if host in ("", "0.0.0.0", "::"):
+        host = socket.gethostname()
+    if ":" in host and not host.startswith("["):
+        host = f"[{host}]"
+    return f"http://{host}:{int(port)}"
+
 
 PAGE = r"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>Which one is real?</title>
@@ -30,26 +99,33 @@ PAGE = r"""<!doctype html>
 <style>
  body{font-family:system-ui,sans-serif;margin:0;background:#f4f4f4;color:#222;text-align:center}
  header{padding:10px}#progress{color:#666}
- .pair{display:flex;justify-content:center;gap:24px;flex-wrap:wrap}
+ .pair{display:flex;justify-content:center;align-items:flex-start;gap:24px;flex-wrap:wrap}
  figure{margin:0;background:#fff;padding:8px;border-radius:6px}
- figure img{max-height:70vh;max-width:44vw;cursor:zoom-in;display:block}
+ figure img{max-height:70vh;max-width:44vw;cursor:zoom-in;display:block;margin:auto}
  figure img.zoom{max-height:none;max-width:none;cursor:zoom-out}
+ figcaption{color:#666;font-size:.85em;min-height:1.2em}
  button{font-size:1.1em;margin-top:8px;padding:8px 22px;cursor:pointer}
  #feedback{height:1.6em;font-weight:bold}
+ #notice{min-height:1.4em;color:#8a5a00}
+ #resnote{color:#666;font-size:.9em}
  .ok{color:#1a7f37}.bad{color:#b42318}
 </style></head><body>
 <header><h2>Which of the two is the <em>real</em> one?</h2>
-<div>Both images are shown together, take as long as you need; click an image to zoom. Keys: F = left, J = right.</div>
-<div id="progress"></div><div id="feedback"></div></header>
+<div>Both images are shown together, take as long as you need; click an image to enlarge it. Keys: F = left, J = right.</div>
+<div id="resnote"></div>
+<div id="progress"></div><div id="feedback"></div><div id="notice" role="status"></div></header>
 <main id="main"><div class="pair">
- <figure><img id="img-left" alt="left image"><button id="btn-left" data-side="left">Left is real</button></figure>
- <figure><img id="img-right" alt="right image"><button id="btn-right" data-side="right">Right is real</button></figure>
+ <figure><img id="img-left" alt="left image"><figcaption id="cap-left"></figcaption><button id="btn-left" data-side="left">Left is real</button></figure>
+ <figure><img id="img-right" alt="right image"><figcaption id="cap-right"></figcaption><button id="btn-right" data-side="right">Right is real</button></figure>
 </div></main>
 <div id="done" hidden><h2>Thank you, that was all.</h2><p>You may close this tab.</p></div>
 <script>
 const TOKEN = __TOKEN__;
+const ZOOM = 2;  // a click shows the image at twice its size on the page (at least its own pixels)
 let cur = null, t0 = null, shownAt = null, events = [], blurs = 0, busy = false, loaded = 0;
 const now = () => performance.now();
+const $ = id => document.getElementById(id);
+const sleep = ms => new Promise(res => setTimeout(res, ms));
 window.addEventListener('blur', () => { blurs++; events.push({type: 'blur', t: Math.round(now() - (t0 || now()))}); });
 window.addEventListener('focus', () => events.push({type: 'focus', t: Math.round(now() - (t0 || now()))}));
 let hiddenMs = 0, hiddenSince = null;  // exposure = time the pair was on screen with the tab visible
@@ -57,23 +133,45 @@ document.addEventListener('visibilitychange', () => {
   events.push({type: document.hidden ? 'hidden' : 'visible', t: Math.round(now() - (t0 || now()))});
   if (document.hidden) hiddenSince = now(); else if (hiddenSince !== null) { hiddenMs += now() - hiddenSince; hiddenSince = null; }
 });
+function unzoom(img) { img.classList.remove('zoom'); img.style.height = ''; $('cap-' + img.dataset.side).textContent = ''; }
+function zoom(img) {
+  const h = img.getBoundingClientRect().height, target = Math.max(ZOOM * h, img.naturalHeight);
+  img.classList.add('zoom'); img.style.height = Math.round(target) + 'px';
+  const f = target / img.naturalHeight;
+  $('cap-' + img.dataset.side).textContent = `×${f.toFixed(1)} of the ${img.naturalWidth}×${img.naturalHeight} px render` +
+    (f > 1.05 ? ' (enlarged: no finer detail than its pixels)' : '') + ' · click again to shrink';
+}
 for (const side of ['left', 'right']) {
-  const img = document.getElementById('img-' + side);
-  img.addEventListener('load', () => { if (++loaded === 2) { t0 = now(); shownAt = new Date().toISOString(); setButtons(true); } });
-  img.addEventListener('click', () => { img.classList.toggle('zoom'); events.push({type: 'zoom', side: side, t: Math.round(now() - (t0 || now()))}); });
-  document.getElementById('btn-' + side).addEventListener('click', () => answer(side));
+  const img = $('img-' + side);
+  img.dataset.side = side;
+  img.addEventListener('load', () => {
+    if (++loaded === 2) {
+      t0 = now(); shownAt = new Date().toISOString(); setButtons(true);
+      $('resnote').textContent = img.naturalHeight < 400 ? `The renders are ${img.naturalWidth}×${img.naturalHeight} px: enlarging shows them bigger, not in more detail.` : '';
+    }
+  });
+  img.addEventListener('click', () => {
+    if (img.classList.contains('zoom')) unzoom(img); else zoom(img);
+    events.push({type: 'zoom', side: side, t: Math.round(now() - (t0 || now()))});
+  });
+  $('btn-' + side).addEventListener('click', () => answer(side));
 }
 document.addEventListener('keydown', e => { if (e.key === 'f') answer('left'); if (e.key === 'j') answer('right'); });
-function setButtons(on) { for (const s of ['left', 'right']) document.getElementById('btn-' + s).disabled = !on; }
+function setButtons(on) { for (const s of ['left', 'right']) $('btn-' + s).disabled = !on; }
+function notice(msg) { $('notice').textContent = msg; }
+async function getJSON(r) { try { return await r.json(); } catch (e) { return {error: `the server answered ${r.status} without a message`}; } }
 async function next() {
   setButtons(false);
-  const r = await fetch('/api/' + TOKEN + '/next');
-  const j = await r.json();
-  if (!r.ok) { document.getElementById('feedback').textContent = j.error || 'error'; return; }
-  document.getElementById('progress').textContent = j.done ? '' : `Pair ${j.n_done + 1} of ${j.n_total}` + (j.kind === 'practice' ? ' (practice)' : '');
-  if (j.done) { document.getElementById('main').hidden = true; document.getElementById('done').hidden = false; return; }
+  let r = null, j = null;
+  for (let attempt = 0; r === null; attempt++) {
+    try { r = await fetch('/api/' + TOKEN + '/next'); j = await getJSON(r); }
+    catch (e) { notice('The connection to the study server was lost; trying again…'); await sleep(Math.min(5000, 500 * (attempt + 1))); }
+  }
+  if (!r.ok) { notice(j.error || 'error'); return; }
+  $('progress').textContent = j.done ? '' : `Pair ${j.n_done + 1} of ${j.n_total}` + (j.practice ? ' (practice)' : '');
+  if (j.done) { $('main').hidden = true; $('done').hidden = false; return; }
   cur = j; loaded = 0; t0 = null; events = []; blurs = 0; hiddenMs = 0; hiddenSince = null;
-  for (const s of ['left', 'right']) { const img = document.getElementById('img-' + s); img.classList.remove('zoom'); img.src = j.images[s]; }
+  for (const s of ['left', 'right']) { const img = $('img-' + s); unzoom(img); img.src = j.images[s]; }
 }
 async function answer(side) {
   if (busy || !cur || t0 === null) return;
@@ -82,16 +180,22 @@ async function answer(side) {
                 blur_count: blurs, events: events.slice(0, 200), shown_at: shownAt};
   try {
     for (let attempt = 0; attempt < 5; attempt++) {
+      let r;
       try {
-        const r = await fetch('/api/' + TOKEN + '/answer', {method: 'POST', headers: {'Content-Type': 'application/json'}, body: JSON.stringify(body)});
-        const j = await r.json();
-        if (!r.ok) { document.getElementById('feedback').textContent = j.error || 'error'; return; }
-        const fb = document.getElementById('feedback');
-        if (j.feedback !== undefined) { fb.textContent = j.feedback ? 'Correct: that was the real one.' : 'No: the other one was real.'; fb.className = j.feedback ? 'ok' : 'bad';
-          await new Promise(res => setTimeout(res, 900)); }
-        fb.textContent = ''; fb.className = '';
+        r = await fetch('/api/' + TOKEN + '/answer', {method: 'POST', headers: {'Content-Type': 'application/json'}, body: JSON.stringify(body)});
+      } catch (e) { await sleep(500 * (attempt + 1)); continue; }  // the same answer again: stored once
+      const j = await getJSON(r);
+      if (r.status === 409) {  // answered differently in another tab or window: that answer counts; go on
+        notice((j.error || 'This pair was already answered elsewhere.') + ' Moving on to the next pair.');
         break;
-      } catch (e) { await new Promise(res => setTimeout(res, 500 * (attempt + 1))); }  // the same answer again: stored once
+      }
+      if (!r.ok) { notice(j.error || 'error'); setButtons(true); return; }
+      notice('');
+      const fb = $('feedback');
+      if (j.feedback !== undefined) { fb.textContent = j.feedback ? 'Correct: that was the real one.' : 'No: the other one was real.'; fb.className = j.feedback ? 'ok' : 'bad';
+        await sleep(900); }
+      fb.textContent = ''; fb.className = '';
+      break;
     }
     await next();
   } finally { busy = false; }
@@ -105,9 +209,34 @@ INDEX = """<!doctype html><html lang="en"><head><meta charset="utf-8"><title>Stu
 <p>Open the link with your personal token that you were given (…/r/&lt;token&gt;).</p></body></html>"""
 
 
+PROGRESS = """<!doctype html><html lang="en"><head><meta charset="utf-8"><title>Study progress</title>
+<style>body{font-family:system-ui,sans-serif;margin:20px;color:#222}table{border-collapse:collapse}
+td,th{border:1px solid #ccc;padding:3px 10px;text-align:right}th{background:#eee}caption{text-align:left;margin-bottom:6px}</style>
+</head><body><h2>Study progress: __NAME__</h2>
+<p>__ANSWERS__ of __EXPECTED__ answers (__PCT__ %) from __STARTED__ of __N__ raters; __FINISHED__ finished.
+<a href="__JSON__">as JSON</a> · <a href="__CSV__">answers as CSV</a> (no tokens)</p>
+<table><caption>per rater (no tokens: the rater index is the rater's row in plan.json)</caption>
+<tr><th>rater</th><th>answered</th><th>of</th><th>last answer (UTC)</th></tr>
+__ROWS__
+</table></body></html>"""
+
+
+def _parse_json(request):
+    """The request's JSON body, or AnswerError(400) naming what is wrong (not JSON, not UTF-8,
+    nested too deeply for the parser: never a 500)."""
+    data = request.get_data(cache=False)
+    try:
+        return json.loads(data)
+    except RecursionError:
+        raise AnswerError("the body is nested too deeply: send one flat JSON object {trial_id, choice, …}", 400) from None
+    except ValueError as e:  # JSONDecodeError, UnicodeDecodeError, too many digits in an int
+        raise AnswerError(f"the body must be a JSON object {{trial_id, choice, response_ms, …}} ({type(e).__name__})",
+                          400) from None
+
+
 def create_app(study_dir, admin_key: str | None = None):
     """The Flask app for the study in ``study_dir`` (``study.sqlite`` + ``renders/``)."""
-    from flask import Flask, jsonify, request, send_from_directory
+    from flask import Flask, jsonify, request
     from werkzeug.exceptions import HTTPException
 
     study_dir = Path(study_dir)
@@ -132,8 +261,9 @@ def create_app(study_dir, admin_key: str | None = None):
         return err(str(e), e.status)
 
     def rater(token):
-        if not TOKEN_RE.match(token) or not store.is_rater(token):
+        if not TOKEN_RE.fullmatch(token) or not store.is_rater(token):
             raise AnswerError("unknown rater token: open the link you were given", 403)
+        return store.public_ids(token)
 
     @app.after_request
     def _headers(resp):
@@ -150,31 +280,38 @@ def create_app(study_dir, admin_key: str | None = None):
     def page(token):
         rater(token)
         store.seen(token, request.headers.get("User-Agent"))
-        import json
         return PAGE.replace("__TOKEN__", json.dumps(token))
 
     @app.get("/api/<token>/next")
     def nxt(token):
-        rater(token)
+        ids = rater(token)
         n = store.next_trial(token)
+        out = {"done": n["done"], "n_done": n["n_done"], "n_total": n["n_total"]}
         if not n["done"]:
-            n["images"] = {s: f"/img/{token}/{n['trial_id']}/{s}" for s in ("left", "right")}
-        return jsonify(n)
+            tid, left, right = ids["of"][n["trial_id"]]
+            # practice is announced (and answered with feedback); test and catch trials look alike
+            out.update(trial_id=tid, position=n["position"], practice=n["kind"] == "practice",
+                       images={"left": f"/img/{token}/{left}", "right": f"/img/{token}/{right}"})
+        return jsonify(out)
 
     @app.post("/api/<token>/answer")
     def answer(token):
-        rater(token)
+        ids = rater(token)
         if not request.is_json:
             return err("send the answer as JSON (Content-Type: application/json)", 415)
-        body = request.get_json(silent=True)
+        body = _parse_json(request)
         if not isinstance(body, dict):
             return err("the body must be a JSON object {trial_id, choice, response_ms, …}", 400)
-        unknown = set(body) - {"trial_id", "choice", "response_ms", "exposure_ms", "blur_count", "events", "shown_at"}
+        unknown = set(body) - set(ANSWER_FIELDS)
         if unknown:
-            return err(f"unknown fields {sorted(unknown)}", 400)
-        tid = body.get("trial_id")
-        if not isinstance(tid, str) or not ID_RE.match(tid):
-            return err("trial_id must be a trial id string from /next", 400)
+            names = ", ".join(json.dumps(k)[:40] for k in sorted(unknown)[:5])
+            return err(f"unknown fields {names}; an answer has {', '.join(ANSWER_FIELDS)}", 400)
+        pub = body.get("trial_id")
+        if not isinstance(pub, str) or not ID_RE.fullmatch(pub):
+            return err("trial_id must be the trial id string from /next", 400)
+        tid = ids["trial"].get(pub)
+        if tid is None:
+            return err(f"trial {pub!r} is not in this rater's plan (use the trial_id from /next)", 404)
         res = store.record(token, tid, body.get("choice"), body.get("response_ms"), body.get("exposure_ms"),
                            body.get("blur_count", 0), body.get("events", []), body.get("shown_at"))
         out = {"ok": True, "duplicate": res["duplicate"], "position": res["position"]}
@@ -182,18 +319,24 @@ def create_app(study_dir, admin_key: str | None = None):
             out["feedback"] = res["chose_real"]
         return jsonify(out), (200 if res["duplicate"] else 201)
 
-    @app.get("/img/<token>/<trial_id>/<side>")
-    def image(token, trial_id, side):
-        rater(token)
-        if side not in ("left", "right") or not ID_RE.match(trial_id):
-            return err("an image is /img/<token>/<trial_id>/left or /right", 404)
-        a = store.assignment(token, trial_id)
-        if a is None:
-            return err(f"trial {trial_id!r} is not in this rater's plan", 404)
-        name = a["real_file"] if side == a["real_side"] else a["fake_file"]
-        if not FILE_RE.match(name) or not (renders / name).resolve().is_relative_to(renders):
-            return err("image not available", 404)
-        return send_from_directory(renders, name, mimetype="image/png", max_age=3600)
+    @app.get("/img/<token>/<image_id>")
+    def image(token, image_id):
+        ids = rater(token)
+        hit = ids["image"].get(image_id) if ID_RE.fullmatch(image_id) else None
+        if hit is None:
+            return err("an image is /img/<token>/<image id from /next>; this one is not in this rater's plan", 404)
+        tid, side = hit
+        a = store.assignment(token, tid)
+        paths = {}
+        for s, name in (("real", a["real_file"]), ("fake", a["fake_file"])):
+            if not FILE_RE.match(name) or not (renders / name).resolve().is_relative_to(renders) \
+                    or not (renders / name).is_file():
+                return err("image not available", 404)
+            paths[s] = str(renders / name)
+        sizes = [_png_size(p) for p in paths.values()]
+        canvas = (max(w for w, _ in sizes), max(h for _, h in sizes))  # both sides: one size
+        data = served_png(paths["real"] if side == a["real_side"] else paths["fake"], canvas)
+        return app.response_class(data, mimetype="image/png")
 
     def admin():
         given = request.args.get("key", "") or request.headers.get("X-Admin-Key", "")
@@ -202,9 +345,28 @@ def create_app(study_dir, admin_key: str | None = None):
 
     @app.get("/admin/progress")
     def progress():
+        """An HTML table for a person; JSON with ?format=json or ``Accept: application/json``."""
         admin()
         rows = store.progress()
-        return jsonify(raters=rows, answers=sum(r["n_done"] for r in rows), expected=sum(r["n_total"] for r in rows))
+        done, expected = sum(r["n_done"] for r in rows), sum(r["n_total"] for r in rows)
+        fmt = request.args.get("format", "")
+        if fmt not in ("", "json", "html"):
+            return err(f"format must be 'json' or 'html', got {fmt[:20]!r}", 400)
+        acc = request.accept_mimetypes  # a client that prefers JSON to HTML (not */*) gets JSON
+        if fmt == "json" or (fmt == "" and acc["application/json"] > acc["text/html"]):
+            return jsonify(raters=rows, answers=done, expected=expected)
+        from urllib.parse import quote
+        e = html.escape
+        q = e("key=" + quote(request.args["key"], safe=""), quote=True) if request.args.get("key") else ""
+        body = "\n".join(f"<tr><td>{r['rater_index']}</td><td>{r['n_done']}</td><td>{r['n_total']}</td>"
+                         f"<td>{e(r['last_answer'] or '–')}</td></tr>" for r in rows)
+        page = (PROGRESS.replace("__NAME__", e(store.meta("name") or "")).replace("__ANSWERS__", str(done))
+                .replace("__EXPECTED__", str(expected)).replace("__PCT__", f"{100 * done / max(expected, 1):.0f}")
+                .replace("__STARTED__", str(sum(r["n_done"] > 0 for r in rows))).replace("__N__", str(len(rows)))
+                .replace("__FINISHED__", str(sum(r["n_done"] == r["n_total"] for r in rows)))
+                .replace("__JSON__", "?" + "&amp;".join(x for x in (q, "format=json") if x))
+                .replace("__CSV__", "export.csv" + ("?" + q if q else "")).replace("__ROWS__", body))
+        return app.response_class(page, mimetype="text/html")
 
     @app.get("/admin/export.csv")
     def export():
@@ -216,9 +378,16 @@ def create_app(study_dir, admin_key: str | None = None):
 
 
 def serve(study_dir, host: str = "127.0.0.1", port: int = 8050, threads: int = 8):
-    """Serve the study with waitress (a production WSGI server; blocks)."""
+    """Serve the study with waitress (a production WSGI server; blocks). Prints the full rater
+    links (the address raters use: for a wildcard bind, this machine's name)."""
     from waitress import serve as wserve
     app = create_app(study_dir)
-    print(f"serving study {Path(study_dir).resolve()} on http://{host}:{port}/ (rater links: /r/<token>)", flush=True)
+    base = base_url(host, port)
+    links = rater_links(app.config["store"], base)
+    print(f"serving study {Path(study_dir).resolve()} on {base}/ (bound to {host}:{port}); "
+          f"{len(links)} rater links, one per person:", flush=True)
+    for link in links:
+        print(f"  {link}", flush=True)
+    print(f"progress: {base}/admin/progress?key=<admin_key.txt>", flush=True)
     wserve(app, host=host, port=port, threads=threads, ident="cape_lite-study", connection_limit=200,
            max_request_body_size=MAX_BODY * 4)

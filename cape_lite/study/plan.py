@@ -116,6 +116,16 @@ class StudyPlan:
         return sum(len(v) for v in self.raters.values())
 
 
+def _token() -> str:
+    """A fresh random rater token that does not start with '-' (a spreadsheet would read
+    '-abc…' in an export with tokens as a formula and the apostrophe that neutralises it would
+    change the token)."""
+    while True:
+        t = secrets.token_urlsafe(12)
+        if not t.startswith("-"):
+            return t
+
+
 def make_plan(items, pairs, n_raters: int | None = None, raters_per_pair: int = 10, trials_per_rater: int | None = None,
               practice=(), catch=(), seed: int = 0, name: str = "study", tokens=None) -> StudyPlan:
     """Build a plan.
@@ -162,7 +172,7 @@ def make_plan(items, pairs, n_raters: int | None = None, raters_per_pair: int = 
     rng = np.random.default_rng(seed)
     circle = [test[i] for i in rng.permutation(n)]
     if tokens is None:
-        tokens = [secrets.token_urlsafe(12) for _ in range(n_raters)]
+        tokens = [_token() for _ in range(n_raters)]
     tokens = list(tokens)
     if len(tokens) != n_raters or len(set(tokens)) != n_raters:
         raise PlanError(f"need {n_raters} distinct tokens, got {len(tokens)} ({len(set(tokens))} distinct)")

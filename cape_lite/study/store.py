@@ -14,8 +14,12 @@ All SQL is parameterised (``?`` placeholders); no value is ever formatted into a
 from __future__ import annotations
 
 import csv
+import hashlib
+import hmac
 import io
 import json
+import math
+import re
 import sqlite3
 import threading
 from contextlib import contextmanager
@@ -24,7 +28,8 @@ from pathlib import Path
 
 from .plan import StudyPlan
 
-__all__ = ["Store", "StoreError", "AnswerError", "SCHEMA_VERSION", "ANSWER_COLUMNS"]
+__all__ = ["Store", "StoreError", "AnswerError", "SCHEMA_VERSION", "ANSWER_COLUMNS", "EVENT_TYPES", "check_shown_at",
+           "check_events", "csv_safe"]
 
 SCHEMA_VERSION = 1
 
@@ -92,6 +97,71 @@ class AnswerError(ValueError):
 
 def _now():
     return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
+
+
+# ISO 8601 with a date, a time to the second, optional fraction and a zone (JavaScript's
+# toISOString(), Python's isoformat()); ASCII digits only (re.ASCII: without it \d takes any
+# Unicode digit) and the whole string (fullmatch: '$' would let a trailing newline through), so
+# nothing stored can fail to encode and no exported cell can start with a formula character.
+SHOWN_AT_RE = re.compile(r"\d{4}-\d{2}-\d{2}T\d{2}:\d{2}:\d{2}(\.\d{1,6})?(Z|[+-]\d{2}:\d{2})", re.ASCII)
+EVENT_TYPES = ("blur", "focus", "hidden", "visible", "zoom")
+MAX_EVENTS = 200
+
+
+def check_shown_at(v):
+    """``v`` if it is None or an ISO 8601 timestamp with a zone ('2026-01-01T00:00:00.000Z'); else AnswerError."""
+    if v is None:
+        return None
+    if not isinstance(v, str) or not SHOWN_AT_RE.fullmatch(v):
+        raise AnswerError("shown_at must be an ISO 8601 timestamp with a zone, e.g. '2026-01-01T12:00:00.000Z'", 400)
+    try:
+        datetime.fromisoformat(v)
+    except ValueError:  # the shape is right but e.g. month 13
+        raise AnswerError(f"shown_at {v!r} is not a valid date and time (ISO 8601 with a zone expected)", 400) from None
+    return v
+
+
+def _brief(v) -> str:
+    """A value for an error message: short, and never a repr of a deep structure (which can
+    itself overflow the stack)."""
+    if v is None or isinstance(v, (bool, int, float, str)):
+        r = repr(v)
+        return r if len(r) <= 60 else r[:57] + "…"
+    return f"a JSON {'array' if isinstance(v, (list, tuple)) else 'object' if isinstance(v, dict) else type(v).__name__}"
+
+
+def _ms(v):
+    return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v < 1e9
+
+
+def check_events(events) -> list:
+    """The page's focus/visibility/zoom log, checked to its one flat shape: a list of at most
+    200 objects {type: one of EVENT_TYPES, t: milliseconds in [0, 1e9), side: 'left'|'right'
+    (optional)}. Anything else (nesting, other keys, other types) is an AnswerError: the log
+    goes into the export verbatim, so it must be as harmless as the rest of the row."""
+    if not isinstance(events, (list, tuple)) or len(events) > MAX_EVENTS:
+        raise AnswerError(f"events must be a list of at most {MAX_EVENTS} entries", 400)
+    out = []
+    for k, e in enumerate(events):
+        if not isinstance(e, dict) or not set(e) <= {"type", "t", "side"} or e.get("type") not in EVENT_TYPES \
+                or not _ms(e.get("t")) or e.get("side", "left") not in ("left", "right"):
+            raise AnswerError(f"events[{k}] must be {{type: one of {list(EVENT_TYPES)}, t: milliseconds ≥ 0, "
+                              "side: 'left'|'right' (optional)}", 400)
+        out.append({k2: e[k2] for k2 in ("type", "t", "side") if k2 in e})
+    return out
+
+
+# OWASP's CSV injection advice: a cell a spreadsheet would read as a formula (=, +, -, @) or
+# whose leading tab/CR it would strip before doing so gets a leading apostrophe, which every
+# spreadsheet shows as text. Numbers are left alone (the store's numbers are never negative).
+FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
+
+
+def csv_safe(v):
+    """A value as a spreadsheet-safe CSV cell (see FORMULA_START)."""
+    if isinstance(v, str) and v.startswith(FORMULA_START):
+        return "'" + v
+    return v
 
 
 class Store:
@@ -181,7 +251,9 @@ class Store:
         s.migrate()
         with s._tx() as c:
             meta = {"name": plan.name, "seed": str(plan.seed), "plan_hash": plan.order_hash(), "created_at": _now(),
-                    "admin_key": admin_key or secrets.token_urlsafe(18), "plan": plan.to_json()}
+                    "admin_key": admin_key or secrets.token_urlsafe(18), "plan": plan.to_json(),
+                    # keys the raters' opaque trial and image ids (public_ids): never sent to a browser
+                    "id_key": secrets.token_hex(32)}
             c.executemany("INSERT INTO meta(key, value) VALUES (?, ?)", list(meta.items()))
             c.executemany("INSERT INTO items VALUES (?, ?, ?, ?, ?)",
                           [(i.item_id, i.source, i.clothing, i.file, json.dumps(i.meta)) for i in plan.items.values()])
@@ -207,6 +279,32 @@ class Store:
             return False
         with self._conn() as c:
             return c.execute("SELECT 1 FROM raters WHERE token = ?", (token,)).fetchone() is not None
+
+    def public_ids(self, token) -> dict:
+        """What a rater's browser may see instead of the study's own names: per rater, an opaque
+        id for each trial and for each of its two images, 16 hex digits of an HMAC keyed by the
+        study's secret ``id_key`` (older studies: their admin key). The same trial gets unrelated
+        ids for two raters, and a catch trial's id looks like any other. Returns dict(trial={id:
+        trial_id}, image={id: (trial_id, side)}, of={trial_id: (id, left id, right id)});
+        None for an unknown token. Cached: a rater's assignments never change."""
+        cache = self.__dict__.setdefault("_ids", {})
+        if token in cache:
+            return cache[token]
+        if not self.is_rater(token):
+            return None
+        key = (self.meta("id_key") or "admin:" + self.meta("admin_key")).encode()
+
+        def h(*parts):
+            return hmac.new(key, "\x00".join(parts).encode(), hashlib.sha256).hexdigest()[:16]
+        out = {"trial": {}, "image": {}, "of": {}}
+        with self._conn() as c:
+            for (tid,) in c.execute("SELECT trial_id FROM assignments WHERE token = ? ORDER BY position", (token,)):
+                ids = (h("trial", token, tid), h("image", token, tid, "left"), h("image", token, tid, "right"))
+                out["trial"][ids[0]] = tid
+                out["image"][ids[1]], out["image"][ids[2]] = (tid, "left"), (tid, "right")
+                out["of"][tid] = ids
+        cache[token] = out
+        return out
 
     def tokens(self) -> list:
         with self._conn() as c:
@@ -249,19 +347,16 @@ class Store:
         if not isinstance(trial_id, str):
             raise AnswerError("trial_id must be a string", 400)
         if chosen_side not in ("left", "right"):
-            raise AnswerError(f"choice must be 'left' or 'right', got {chosen_side!r}", 400)
+            raise AnswerError(f"choice must be 'left' or 'right', got {_brief(chosen_side)}", 400)
         for name, v in (("response_ms", response_ms), ("exposure_ms", exposure_ms)):
-            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 <= v < 1e9)):
-                raise AnswerError(f"{name} must be a number of milliseconds in [0, 1e9), got {v!r}", 400)
+            if v is not None and not _ms(v):
+                raise AnswerError(f"{name} must be a number of milliseconds in [0, 1e9), got {_brief(v)}", 400)
         if isinstance(blur_count, bool) or not isinstance(blur_count, int) or not 0 <= blur_count < 1_000_000:
-            raise AnswerError(f"blur_count must be a non-negative integer, got {blur_count!r}", 400)
-        if not isinstance(events, (list, tuple)) or len(events) > 200:
-            raise AnswerError("events must be a list of at most 200 entries", 400)
-        ev = json.dumps(list(events))
+            raise AnswerError(f"blur_count must be a non-negative integer, got {_brief(blur_count)}", 400)
+        ev = json.dumps(check_events(events))
         if len(ev) > 8000:
             raise AnswerError("events too large (at most 8000 characters of JSON)", 413)
-        if shown_at is not None and (not isinstance(shown_at, str) or len(shown_at) > 40):
-            raise AnswerError("shown_at must be an ISO timestamp string", 400)
+        check_shown_at(shown_at)
         with self._tx() as c:
             a = c.execute("SELECT position, real_side FROM assignments WHERE token = ? AND trial_id = ?",
                           (token, trial_id)).fetchone()
@@ -271,7 +366,8 @@ class Store:
                             (token, trial_id)).fetchone()
             if old is not None:
                 if old["chosen_side"] != chosen_side:
-                    raise AnswerError(f"trial {trial_id!r} was already answered '{old['chosen_side']}'; answers cannot be changed", 409)
+                    raise AnswerError(f"this pair was already answered '{old['chosen_side']}' (in another tab or "
+                                      "window?); the first answer counts and cannot be changed", 409)
                 return {"chose_real": bool(old["chose_real"]), "position": a["position"], "duplicate": True}
             chose_real = int(chosen_side == a["real_side"])
             c.execute("INSERT INTO answers(token, trial_id, position, chosen_side, real_side, chose_real, response_ms, "
@@ -315,13 +411,14 @@ class Store:
 
     def export_csv(self, path=None, with_tokens: bool = False) -> str:
         """All answers as CSV (tokens left out unless ``with_tokens``: the rater index identifies a
-        rater in the analysis). Written atomically to ``path`` if given; returns the text."""
+        rater in the analysis). Text cells that a spreadsheet would run as a formula are
+        neutralised (:func:`csv_safe`). Written atomically to ``path`` if given; returns the text."""
         cols = [c for c in ANSWER_COLUMNS if with_tokens or c != "token"]
         buf = io.StringIO()
         w = csv.DictWriter(buf, fieldnames=cols, extrasaction="ignore", lineterminator="\n")
         w.writeheader()
         for r in self.answers():
-            w.writerow(r)
+            w.writerow({k: csv_safe(v) for k, v in r.items()})
         text = buf.getvalue()
         if path is not None:
             from .._io import atomic_write_bytes
