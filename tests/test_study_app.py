@@ -1,18 +1,26 @@
 """Chapter 07: the rater web app — the protocol over HTTP, bad input, kill -9 and a bounded load."""
 from __future__ import annotations
 
+import csv
+import io
 import json
+import math
+import os
+import re
 import sqlite3
+import subprocess
+import sys
 import threading
 import time
 
+import numpy as np
 import pytest
 import requests
 
 from _browser import free_port
 from _study_fixtures import small_study
 from _study_server import kill9, server, start
-from cape_lite.study import Store, create_app
+from cape_lite.study import AnswerError, Store, create_app
 
 TOKS = [f"web-rater-{i:04d}" for i in range(64)]
 
@@ -199,3 +207,321 @@ def test_notebook_rater_writes_to_the_same_store(app_study):
     assert c.get(f"/api/{tok}/next").get_json()["trial_id"] == s.public_ids(tok)["of"][order[2][0]][0]
     with pytest.raises(ValueError, match="unknown rater token"):
         NotebookRater(folder, "not-a-rater-token")
+
+
+# ---------------------------------------------------------------------------- what a scripted rater sees
+def _at_chance(hits, n, z=4.0):
+    """|hits − n/2| within z binomial standard deviations of a fair coin (z = 4: a false alarm
+    once in ~16 000 runs per rule)."""
+    return abs(hits - n / 2) <= z * math.sqrt(n / 4)
+
+
+def test_a_rater_side_classifier_on_http_responses_is_at_chance(tmp_path):
+    toks = [f"leak-rater-{i:04d}" for i in range(16)]
+    s = small_study(tmp_path / "st", n_pairs=12, raters_per_pair=8, trials_per_rater=6, tokens=toks, practice=2, catch=2,
+                    size=(24, 36), leaky=True)
+    plan = s.plan()
+    renders = tmp_path / "st" / "renders"
+    # the renders on disk do leak (as real ones do): the test could fail if the app served them as they are
+    raw_size = raw_time = n_raw = 0
+    for tok, order in plan.raters.items():
+        for tid, real_side in order:
+            t = plan.trials[tid]
+            if t.kind == "catch":
+                continue
+            real, fake = (renders / plan.items[t.real].file).stat(), (renders / plan.items[t.fake].file).stat()
+            raw_size += real.st_size > fake.st_size
+            raw_time += real.st_mtime < fake.st_mtime
+            n_raw += 1
+    assert raw_size == raw_time == n_raw
+    seen, ids_by_trial, bodies = [], {}, []
+    with server(tmp_path / "st", free_port()) as url:
+        for tok in toks:
+            sess = requests.Session()
+            while True:
+                r = sess.get(f"{url}/api/{tok}/next", timeout=30)
+                n = r.json()
+                bodies.append(r.text)
+                if n["done"]:
+                    break
+                imgs = {side: sess.get(url + n["images"][side], timeout=30) for side in ("left", "right")}
+                a = sess.post(f"{url}/api/{tok}/answer", json={"trial_id": n["trial_id"], "choice": "left", "response_ms": 700,
+                                                              "shown_at": "2026-03-01T10:00:00.000Z"}, timeout=30)
+                bodies.append(a.text)
+                tid = s.public_ids(tok)["trial"][n["trial_id"]]
+                real_side = dict(plan.raters[tok])[tid]
+                seen.append(dict(tok=tok, tid=tid, kind=plan.trials[tid].kind, real=real_side, next=n, next_status=r.status_code,
+                                 answer=a.json(), answer_status=a.status_code, imgs=imgs))
+                ids_by_trial.setdefault(tid, []).append(n["trial_id"])
+    assert len(seen) == sum(len(v) for v in plan.raters.values()) == 160
+    # 1. sizes and headers: the same for both sides of every pair, and for every image of the study
+    lengths = set()
+    for p in seen:
+        hdr = {side: {k: v for k, v in p["imgs"][side].headers.items() if k.lower() != "date"} for side in ("left", "right")}
+        assert all(p["imgs"][side].status_code == 200 for side in ("left", "right"))
+        assert hdr["left"] == hdr["right"], hdr
+        assert len(p["imgs"]["left"].content) == len(p["imgs"]["right"].content)
+        assert not {"last-modified", "etag", "content-disposition"} & {k.lower() for k in hdr["left"]}
+        lengths.add(int(hdr["left"]["Content-Length"]))
+    assert len(lengths) == 1  # catch, practice and test images alike
+    # 2. ids: per rater (the same trial has a different id for each rater: nothing to compare
+    #    across accounts), opaque, and a rule on them picks the real side no better than a coin
+    assert all(len(set(v)) == len(v) for v in ids_by_trial.values())
+    id_re = re.compile(r"[0-9a-f]{16}")
+    for p in seen:
+        assert id_re.fullmatch(p["next"]["trial_id"])
+        assert all(id_re.fullmatch(p["next"]["images"][side].rsplit("/", 1)[1]) for side in ("left", "right"))
+    rules = {
+        "real has the smaller image id": lambda n: "left" if n["images"]["left"] < n["images"]["right"] else "right",
+        "real is left when the trial id is even": lambda n: "left" if int(n["trial_id"], 16) % 2 == 0 else "right",
+        "real is left when its id's first digit < 8": lambda n: "left" if n["images"]["left"].rsplit("/", 1)[1][0] < "8" else "right",
+        "the larger image is real": lambda n: None,  # every pair ties (asserted above): no rule to score
+    }
+    for name, rule in rules.items():
+        guesses = [(rule(p["next"]), p["real"]) for p in seen]
+        hits = sum(g == r for g, r in guesses if g is not None)
+        n = sum(g is not None for g, _ in guesses)
+        assert n == 0 or _at_chance(hits, n), (name, hits, n)
+    # 3. JSON fields: a catch trial and a test trial look alike in /next and in the answer's reply
+    def shape(d):
+        return {k: (shape(v) if isinstance(v, dict) else type(v).__name__) for k, v in d.items()}
+    by_kind = {}
+    for p in seen:
+        by_kind.setdefault(p["kind"], set()).add((json.dumps(shape(p["next"]), sort_keys=True), p["next_status"],
+                                                  json.dumps(shape(p["answer"]), sort_keys=True), p["answer_status"],
+                                                  p["next"]["practice"]))
+    assert by_kind["catch"] == by_kind["test"] and len(by_kind["test"]) == 1
+    assert next(iter(by_kind["test"]))[-1] is False and next(iter(by_kind["practice"]))[-1] is True
+    text = "\n".join(bodies)
+    assert "kind" not in text and "catch" not in text
+    assert not any(tid in text for tid in plan.trials)  # the study's own names never leave the server
+    assert not any(i.file in text or i.item_id in text for i in plan.items.values())
+
+
+# ---------------------------------------------------------------------------- malformed answers: 4xx, never 5xx
+DEEP = 5000  # far past the JSON parser's recursion limit, well inside the 16 KiB body limit
+
+
+def _hostile_bodies(tid):
+    """(raw body bytes, what it tries) for a rater whose current trial id is ``tid``."""
+    ok = {"trial_id": tid, "choice": "left"}
+    J = lambda d: json.dumps(d).encode()  # ensure_ascii: a lone surrogate travels as \ud800
+    table = [
+        (b"[" * DEEP + b"]" * DEEP, "deep array"), (b'{"a":' * DEEP + b"1" + b"}" * DEEP, "deep object"),
+        (J({**ok, "events": None}).replace(b"null", b"[" * DEEP + b"]" * DEEP), "deep events (the issue's RecursionError)"),
+        (J({**ok, "choice": None}).replace(b"null", b"[" * DEEP + b"]" * DEEP), "deep choice"),
+        (J({**ok, "events": [{"type": "blur", "t": 1, "side": None}]}).replace(b"null", b"[" * 900 + b"]" * 900), "deep side"),
+        (J({**ok, "shown_at": "\ud800"}), "lone surrogate in shown_at (the issue's UnicodeEncodeError)"),
+        (J({**ok, "shown_at": "2026-01-01T00:00:00\udfffZ"}), "surrogate inside a timestamp"),
+        (J({"trial_id": "\ud800", "choice": "left"}), "surrogate trial id"), (J({**ok, "choice": "\udc00"}), "surrogate choice"),
+        (J({**ok, "\ud800": 1}), "surrogate key"), (J({**ok, "events": [{"type": "\ud800", "t": 1}]}), "surrogate event"),
+        (J({**ok, "shown_at": '=HYPERLINK("http://evil.example","x")'}), "formula in shown_at"),
+        (J({**ok, "shown_at": "2026-01-01T00:00:00Z\n"}), "trailing newline"),
+        (J({**ok, "shown_at": "٢٠٢٦-01-01T00:00:00Z"}), "Arabic-Indic digits"),
+        (J({**ok, "shown_at": "2026-13-01T00:00:00Z"}), "month 13"), (J({**ok, "shown_at": "x" * 10000}), "long shown_at"),
+        (J({**ok, "shown_at": 1700000000}), "number shown_at"), (J({**ok, "shown_at": "2026-01-01T00:00:00"}), "no zone"),
+        (J({**ok, "response_ms": "NaN"}).replace(b'"NaN"', b"NaN"), "NaN"),
+        (J({**ok, "response_ms": "I"}).replace(b'"I"', b"-Infinity"), "-Infinity"),
+        (J({**ok, "response_ms": "I"}).replace(b'"I"', b"1e400"), "1e400"),
+        (J({**ok, "response_ms": "I"}).replace(b'"I"', b"9" * 5000), "an int of 5000 digits"),
+        (J({**ok, "blur_count": True}), "bool count"), (J({**ok, "blur_count": 2 ** 80}), "huge count"),
+        (J({**ok, "response_ms": -1}), "negative time"), (J({**ok, "exposure_ms": [1]}), "list time"),
+        (J({**ok, "events": "blur"}), "string events"), (J({**ok, "events": {"type": "blur"}}), "object events"),
+        (J({**ok, "events": [{"type": "blur", "t": 1, "x": 2}]}), "extra event key"),
+        (J({**ok, "events": [{"type": "click", "t": 1}]}), "unknown event type"),
+        (J({**ok, "events": [{"type": "blur", "t": 1}] * 201}), "201 events"), (J({**ok, "events": [[]]}), "list event"),
+        (J({**ok, "events": [{"type": "zoom", "t": 1, "side": "up"}]}), "bad event side"),
+        (J({**ok, "trial_id": ["x"]}), "list trial id"), (J({**ok, "trial_id": "x" * 65}), "long trial id"),
+        (J({**ok, "trial_id": tid + "\n"}), "trial id with newline"), (J({**ok, "trial_id": "../../study.sqlite"}), "path"),
+        (J({**ok, "choice": {"side": "left"}}), "object choice"), (J({**ok, "choice": "LEFT"}), "capital choice"),
+        (J({**ok, "kind": "test"}), "unknown field"), (J({"choice": "left"}), "no trial id"), (J({"trial_id": tid}), "no choice"),
+        (b"\xff\xfe{\x00}\x00", "UTF-16 garbage"), (b'{"trial_id": "\xff"}', "invalid UTF-8"), (b"", "empty body"),
+        (b"null", "null"), (b'"left"', "string"), (b"123", "number"), (b"[]", "array"), (b"{", "truncated"),
+        (b"\x00" * 100, "NUL bytes"), (J(ok) + b"garbage", "trailing garbage"),
+    ]
+    return table
+
+
+def _random_value(rng, depth=0):
+    r = rng.integers(0, 12)
+    if depth > 6 or r < 3:
+        return [None, True, False, 0, -1, 1e300, float(rng.normal()), int(rng.integers(-2 ** 62, 2 ** 62))][rng.integers(0, 8)]
+    if r < 7:
+        alphabet = ["a", "=", "+", "-", "@", "\t", "\r", "\n", "\ud800", "\udfff", "é", "٣", "\x00", "0", "T", ":", "Z", "\"", "\\"]
+        return "".join(alphabet[i] for i in rng.integers(0, len(alphabet), size=rng.integers(0, 30)))
+    if r < 9:
+        return [_random_value(rng, depth + 1) for _ in range(rng.integers(0, 4))]
+    return {str(_random_value(rng, 7)): _random_value(rng, depth + 1) for _ in range(rng.integers(0, 4))}
+
+
+def _field_ok(k, v, tid):
+    """Whether ``v`` is a valid value of answer field ``k`` (an oracle for the fuzzer's draws,
+    written apart from the store's checks)."""
+    num = lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and 0 <= v < 1e9
+    if k == "trial_id":
+        return v == tid
+    if k == "choice":
+        return v in ("left", "right")
+    if k in ("response_ms", "exposure_ms"):
+        return v is None or num(v)
+    if k == "blur_count":
+        return isinstance(v, int) and not isinstance(v, bool) and 0 <= v < 1_000_000
+    if k == "events":
+        return v == [] or v == [{"type": "zoom", "t": 5, "side": "left"}]
+    if k == "shown_at":
+        return v is None or v in ("2026-03-01T10:00:00.000Z", "2026-03-01T10:00:00+01:00")
+    return False
+
+
+def _random_bodies(tid, n, seed=0):
+    """Answers with each field drawn from valid values and hostile ones; some bytes mangled.
+    Returns (body bytes, True | False | None: valid, invalid, or mangled and unknown)."""
+    rng = np.random.default_rng(seed)
+    valid = {"trial_id": [tid], "choice": ["left", "right"], "response_ms": [0, 812.5, None],
+             "exposure_ms": [0, 700, None], "blur_count": [0, 3], "events": [[], [{"type": "zoom", "t": 5, "side": "left"}]],
+             "shown_at": ["2026-03-01T10:00:00.000Z", "2026-03-01T10:00:00+01:00", None]}
+    out = []
+    for _ in range(n):
+        body = {}
+        for k, choices in valid.items():
+            u = rng.random()
+            if u < 0.15 and k not in ("trial_id", "choice"):
+                continue  # optional field left out
+            body[k] = choices[rng.integers(0, len(choices))] if u < 0.75 else _random_value(rng)
+        if rng.random() < 0.05:
+            body["x" + str(_random_value(rng, 7))] = 1  # an unknown field
+        is_valid = all(_field_ok(k, v, tid) for k, v in body.items())
+        raw = json.dumps(body).encode()
+        if rng.random() < 0.1:
+            i = int(rng.integers(0, len(raw)))
+            raw, is_valid = raw[:i] + bytes([int(rng.integers(0, 256))]) + raw[i + 1:], None  # may or may not still parse
+        out.append((raw, is_valid))
+    return out
+
+
+def test_malformed_answers_get_4xx_never_5xx(tmp_path):
+    s = small_study(tmp_path / "st", n_pairs=4, raters_per_pair=1, tokens=["fuzz-rater-0001"], practice=1, catch=1)
+    tok = s.tokens()[0]
+    c = create_app(tmp_path / "st").test_client()
+    tid = c.get(f"/api/{tok}/next").get_json()["trial_id"]
+    for raw, what in _hostile_bodies(tid):
+        r = c.post(f"/api/{tok}/answer", data=raw, content_type="application/json")
+        assert 400 <= r.status_code < 500 and r.get_json()["error"], (what, r.status_code, r.data[:200])
+    assert s.count() == 0
+    created, statuses = 0, {}
+    for raw, is_valid in _random_bodies(tid, 600):
+        r = c.post(f"/api/{tok}/answer", data=raw, content_type="application/json")
+        statuses[r.status_code] = statuses.get(r.status_code, 0) + 1
+        assert r.status_code < 500, (raw[:300], r.data[:300])
+        if is_valid:  # a valid answer is stored once; then the same choice is a duplicate, the other one a conflict
+            assert r.status_code in (200, 201, 409), (raw[:300], r.data[:300])
+        elif is_valid is False:
+            assert 400 <= r.status_code < 500, (raw[:300], r.data[:300])
+        created += r.status_code == 201
+        if r.status_code >= 400:
+            assert "error" in r.get_json()
+    assert created == s.count() == 1 and statuses.get(400, 0) > 100 and statuses.get(200, 0) > 10, statuses
+    row = s.answers(tok)[0]
+    assert row["shown_at"] is None or re.fullmatch(r"2026-03-01T10:00:00(\.000Z|\+01:00)", row["shown_at"])
+    # the issue's two bodies against the real server (waitress): 400 with a message, the server still up
+    with server(tmp_path / "st", free_port()) as url:
+        deep = json.dumps({"trial_id": tid, "choice": "left", "events": None}).replace("null", "[" * DEEP + "]" * DEEP)
+        for body in (deep, json.dumps({"trial_id": tid, "choice": "right", "shown_at": "\ud800"})):
+            r = requests.post(f"{url}/api/{tok}/answer", data=body, headers={"Content-Type": "application/json"}, timeout=30)
+            assert r.status_code == 400 and r.json()["error"]
+        assert requests.get(f"{url}/api/{tok}/next", timeout=30).status_code == 200
+
+
+# ---------------------------------------------------------------------------- exports are spreadsheet-safe
+FORMULA = '=HYPERLINK("http://evil.example/?d="&A1,"click")'
+
+
+def _poison(folder):
+    """Formula text in every text column a study could hold (as a database written before
+    answers were validated, or a plan built from hostile names, would)."""
+    c = sqlite3.connect(folder / "study.sqlite")
+    c.execute("UPDATE answers SET shown_at = ?, events = ?, client = ?", (FORMULA, "+SUM(1)", "@cmd"))
+    c.execute("UPDATE items SET source = '-2+3' WHERE source = 'cape'")
+    c.execute("UPDATE trials SET clothing = '\tshortlong', study_case = '\r=1+1'")
+    c.commit()
+    c.close()
+
+
+def _assert_safe(text, n_rows):
+    rows = list(csv.reader(io.StringIO(text)))
+    assert len(rows) == 1 + n_rows
+    cells = [x for r in rows for x in r]
+    assert not [x for x in cells if x[:1] in ("=", "+", "-", "@", "\t", "\r")], cells
+    assert "'" + FORMULA in cells and "'+SUM(1)" in cells and "'@cmd" in cells and "'-2+3" in cells
+    assert "'\tshortlong" in cells and "'\r=1+1" in cells
+
+
+def test_exports_neutralise_formulas_on_both_paths(tmp_path):
+    s = small_study(tmp_path / "st", n_pairs=3, raters_per_pair=1, tokens=["csv-rater-0001"])
+    tok = s.tokens()[0]
+    for tid, _ in s.plan().raters[tok][:3]:
+        s.record(tok, tid, "left", 500, 500, 0, [], "2026-03-01T10:00:00.000Z")
+    with pytest.raises(AnswerError, match="ISO 8601"):
+        s.record(tok, s.plan().raters[tok][3][0], "left", shown_at=FORMULA)
+    _poison(tmp_path / "st")
+    c = create_app(tmp_path / "st").test_client()
+    r = c.get("/admin/export.csv?key=admin-key-for-tests")
+    assert r.status_code == 200 and r.mimetype == "text/csv"
+    _assert_safe(r.data.decode(), 3)
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    out = tmp_path / "answers.csv"
+    p = subprocess.run([sys.executable, "-m", "cape_lite", "study", "export", "--study", str(tmp_path / "st"), "--out", str(out)],
+                       env=env, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    _assert_safe(out.read_bytes().decode(), 3)  # not read_text(): its universal newlines would turn the CR into LF
+    assert not list(tmp_path.glob(".answers.csv.*"))  # written through a temporary name
+
+
+# ---------------------------------------------------------------------------- the admin's and the organiser's view
+def test_admin_progress_is_a_table_with_json_behind_it(app_study):
+    s, c, _ = app_study
+    tok = s.tokens()[1]
+    s.record(tok, s.next_trial(tok)["trial_id"], "left")
+    r = c.get("/admin/progress?key=admin-key-for-tests")
+    page = r.data.decode()
+    assert r.status_code == 200 and r.mimetype == "text/html"
+    assert page.count("<tr><td>") == len(s.tokens()) and "1 of 24 answers" in page.replace("\n", " ")
+    assert 'href="?key=admin-key-for-tests&amp;format=json"' in page and tok not in page
+    j = c.get("/admin/progress?key=admin-key-for-tests&format=json")
+    assert j.mimetype == "application/json" and j.get_json()["answers"] == 1
+    a = c.get("/admin/progress", headers={"X-Admin-Key": "admin-key-for-tests", "Accept": "application/json"})
+    assert a.mimetype == "application/json" and a.get_json()["expected"] == 24
+    assert c.get("/admin/progress?key=admin-key-for-tests", headers={"Accept": "*/*"}).mimetype == "text/html"
+    bad = c.get("/admin/progress?key=admin-key-for-tests&format=xml")
+    assert bad.status_code == 400 and "format must be" in bad.get_json()["error"]
+    assert c.get("/admin/progress?format=json").status_code == 403
+
+
+def test_rater_links_carry_the_host_and_study_actions_have_their_own_help(app_study, capsys):
+    from cape_lite.study.app import base_url, rater_links
+    from cape_lite.study.cli import main
+    s, _, folder = app_study
+    assert rater_links(s, "http://class-server:8050/") == [f"http://class-server:8050/r/{t}" for t in s.tokens()]
+    assert base_url("127.0.0.1", 8050) == "http://127.0.0.1:8050" and base_url("0.0.0.0", 80).startswith("http://")
+    with pytest.raises(ValueError, match="http://host:port"):
+        rater_links(s, "/r/")
+    assert main(["links", "--study", str(folder), "--base-url", "http://10.0.0.5:9000"]) == 0
+    assert capsys.readouterr().out.split() == [f"http://10.0.0.5:9000/r/{t}" for t in s.tokens()]
+    assert main(["links", "--study", str(folder), "--base-url", "nohost"]) == 2
+    assert "must be like 'http://host:port'" in capsys.readouterr().err
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    h = subprocess.run([sys.executable, "-m", "cape_lite.study", "make", "--help"], env=env, capture_output=True, text=True,
+                       timeout=120)
+    assert h.returncode == 0 and h.stdout.startswith("usage: python -m cape_lite.study make")
+    assert "--base-url" in h.stdout and "--profile" in h.stdout and "--bootstrap" not in h.stdout and "--port" not in h.stdout
+    # the server prints the links too, with its address
+    p, url = start(folder, free_port())
+    try:
+        lines = []
+        while not any(x.startswith("progress:") for x in lines):
+            line = p.stdout.readline()
+            assert line or p.poll() is None, lines
+            lines.append(line.strip())
+        assert [x for x in lines if "/r/" in x] == [f"{url}/r/{t}" for t in s.tokens()]
+    finally:
+        kill9(p)

@@ -415,7 +415,9 @@ class Store:
         neutralised (:func:`csv_safe`). Written atomically to ``path`` if given; returns the text."""
         cols = [c for c in ANSWER_COLUMNS if with_tokens or c != "token"]
         buf = io.StringIO()
-        w = csv.DictWriter(buf, fieldnames=cols, extrasaction="ignore", lineterminator="\n")
+        # every text cell quoted: QUOTE_MINIMAL leaves a lone CR unquoted when lines end in LF, and
+        # a reader then splits the row there
+        w = csv.DictWriter(buf, fieldnames=cols, extrasaction="ignore", lineterminator="\n", quoting=csv.QUOTE_NONNUMERIC)
         w.writeheader()
         for r in self.answers():
             w.writerow({k: csv_safe(v) for k, v in r.items()})
