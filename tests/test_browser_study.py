@@ -43,3 +43,43 @@ def test_browser_rater_answers_reloads_and_continues(tmp_path):
     assert [r["chosen_side"] for r in rows] == ["left", "right", "left"] + ["right" if k % 2 else "left" for k in range(3, len(order))]
     assert all(r["response_ms"] is not None and r["response_ms"] >= 0 for r in rows)
     assert all(r["shown_at"] for r in rows)
+
+
+def test_browser_second_tab_moves_on_and_zoom_enlarges(tmp_path):
+    """Two tabs on one token answer the same pair differently: the second is told that the
+    first answer counts and goes on to the next pair (buttons live, no reload). A click on a
+    small render enlarges it and the page says how small the render is."""
+    require_browser()
+    s = small_study(tmp_path / "st", n_pairs=3, raters_per_pair=1, tokens=["browser-rater-02"], practice=0, catch=1,
+                    size=(60, 90), leaky=True)
+    tok = s.tokens()[0]
+    with server(tmp_path / "st", free_port()) as url, chromium_page() as a:
+        b = a.context.new_page()
+        for page in (a, b):
+            page.goto(f"{url}/r/{tok}")
+            page.wait_for_function("document.getElementById('progress').textContent.startsWith('Pair 1 of')")
+            page.wait_for_selector("#btn-left:not([disabled])", timeout=15000)
+        # zoom: twice the size on the page, with the render's own size said
+        h0 = a.evaluate("document.getElementById('img-left').getBoundingClientRect().height")
+        a.click("#img-left")
+        a.wait_for_function(f"document.getElementById('img-left').getBoundingClientRect().height >= {1.9 * h0}")
+        assert "60×90 px render" in a.inner_text("#cap-left") and "enlarged" in a.inner_text("#cap-left")
+        assert "60×90 px" in a.inner_text("#resnote")
+        a.screenshot(path=str(tmp_path / "rater-zoomed.png"))
+        a.click("#img-left")
+        a.wait_for_function(f"Math.abs(document.getElementById('img-left').getBoundingClientRect().height - {h0}) < 1")
+        assert a.inner_text("#cap-left") == ""
+        # tab A answers left, tab B (still on the same pair) answers right
+        a.click("#btn-left")
+        a.wait_for_function("document.getElementById('progress').textContent.startsWith('Pair 2 of')")
+        b.click("#btn-right")
+        b.wait_for_function("document.getElementById('notice').textContent.includes('Moving on')")
+        assert "already answered 'left'" in b.inner_text("#notice")
+        b.wait_for_function("document.getElementById('progress').textContent.startsWith('Pair 2 of')")
+        b.wait_for_selector("#btn-right:not([disabled])", timeout=15000)
+        b.screenshot(path=str(tmp_path / "rater-second-tab.png"))
+        b.click("#btn-right")  # and B goes on answering as usual
+        b.wait_for_function("document.getElementById('progress').textContent.startsWith('Pair 3 of')")
+        assert b.inner_text("#notice") == ""
+    rows = s.answers(tok)
+    assert [r["chosen_side"] for r in rows] == ["left", "right"] and [r["position"] for r in rows] == [0, 1]

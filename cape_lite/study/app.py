@@ -100,10 +100,10 @@ PAGE = r"""<!doctype html>
  body{font-family:system-ui,sans-serif;margin:0;background:#f4f4f4;color:#222;text-align:center}
  header{padding:10px}#progress{color:#666}
  .pair{display:flex;justify-content:center;align-items:flex-start;gap:24px;flex-wrap:wrap}
- figure{margin:0;background:#fff;padding:8px;border-radius:6px}
+ figure{margin:0;background:#fff;padding:8px;border-radius:6px;display:flex;flex-direction:column;align-items:center}
  figure img{max-height:70vh;max-width:44vw;cursor:zoom-in;display:block;margin:auto}
  figure img.zoom{max-height:none;max-width:none;cursor:zoom-out}
- figcaption{color:#666;font-size:.85em;min-height:1.2em}
+ figcaption{color:#666;font-size:.85em;min-height:1.2em;width:0;min-width:100%}  /* wraps to the image's width */
  button{font-size:1.1em;margin-top:8px;padding:8px 22px;cursor:pointer}
  #feedback{height:1.6em;font-weight:bold}
  #notice{min-height:1.4em;color:#8a5a00}

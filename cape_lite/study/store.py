@@ -366,8 +366,8 @@ class Store:
                             (token, trial_id)).fetchone()
             if old is not None:
                 if old["chosen_side"] != chosen_side:
-                    raise AnswerError(f"this pair was already answered '{old['chosen_side']}' (in another tab or "
-                                      "window?); the first answer counts and cannot be changed", 409)
+                    raise AnswerError(f"This pair was already answered '{old['chosen_side']}' (in another tab or "
+                                      "window?); the first answer counts and cannot be changed.", 409)
                 return {"chose_real": bool(old["chose_real"]), "position": a["position"], "duplicate": True}
             chose_real = int(chosen_side == a["real_side"])
             c.execute("INSERT INTO answers(token, trial_id, position, chosen_side, real_side, chose_real, response_ms, "
