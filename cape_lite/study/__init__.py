@@ -4,7 +4,8 @@
 - :mod:`.plan` — seeded trial plans (practice, test cases 1 and 2, catch trials; per-rater order and sides)
 - :mod:`.build` — matched real/fake fields, the study renders (one camera, light, grey material; cached by hash), ``make_study``
 - :mod:`.store` — the answers in SQLite (WAL, foreign keys, schema version, UNIQUE(rater, trial))
-- :mod:`.app` — the rater web app (Flask + waitress): ``python -m cape_lite study serve``
+- :mod:`.app` — the rater web app (Flask + waitress): ``python -m cape_lite study serve``; nothing it sends a rater carries a label
+- :mod:`.cli` — the study's command line (``make | serve | links | export | analyse``, each with its own ``--help``)
 - :mod:`.stats` — fooling rate (paper), two-level bootstrap, crossed mixed model, exclusion, power
 - :mod:`.judge` — an automated judge on displacement fields and simulated raters
 - :mod:`.widget` — an in-notebook rater (ipywidgets) writing to the same store
