@@ -191,65 +191,6 @@ def _cmd_explore(a) -> int:
     return _guarded(run)
 
 
-def _cmd_study(a) -> int:
-    """study make | serve | export | analyse (chapter 07)."""
-    from pathlib import Path
-
-    def run():
-        from .study import StoreError
-        try:
-            return _study(a, Path(a.study))
-        except (StoreError, FileExistsError, ValueError) as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
-    return _guarded(run)
-
-
-def _study(a, study) -> int:
-    from .study import Store
-    if a.action == "make":
-        from .study import make_study
-        data = None
-        if a.data:
-            from .data.datasets import load
-            data = load(a.data, None)
-        s = make_study(study, a.profile, data=data, seed=a.seed, n_raters=a.raters, overwrite=a.overwrite)
-        print(f"study in {study}: {len(s.tokens())} raters, {s.plan().n_answers()} answers expected")
-        print(f"admin key in {study / 'admin_key.txt'}; rater links (one per person):")
-        for t in s.tokens():
-            print(f"  /r/{t}")
-        return 0
-    if a.action == "serve":
-        from .study import serve
-        Store(study / "study.sqlite")  # refuses a missing or foreign database before binding the port
-        serve(study, host=a.host, port=a.port, threads=a.threads)
-        return 0
-    store = Store(study / "study.sqlite")
-    if a.action == "export":
-        text = store.export_csv(a.out, with_tokens=a.with_tokens)
-        if a.out is None:
-            sys.stdout.write(text)
-        else:
-            print(f"{store.count()} answers written to {a.out}")
-        return 0
-    from .study import summary
-    res = summary(store.answers(), max_catch_fooled=a.max_catch_fooled, n_boot=a.bootstrap, seed=a.seed)
-    p, b = res["paper"], res["bootstrap"]
-    print(f"answers {p['n_answers']} from {p['n_raters']} raters; excluded by catch trials: {res['excluded_raters']}")
-    print(f"fooling rate (mean ± std over raters, as the paper): {100 * p['mean']:.1f} ± {100 * p['std']:.1f} %")
-    print(f"pooled {100 * b['rate']:.1f} %, two-level bootstrap 95 % CI [{100 * b['lo']:.1f}, {100 * b['hi']:.1f}] %")
-    if "mixed" in res:
-        m = res["mixed"]
-        print(f"mixed model (rater × item): {100 * m['rate']:.1f} % [{100 * m['lo']:.1f}, {100 * m['hi']:.1f}], "
-              f"z = {m['z']:.2f} against 50 %, p = {m['p']:.3g}")
-    print(res["by_clothing"].to_string(index=False))
-    if a.json:
-        out = {k: (v.to_dict("records") if hasattr(v, "to_dict") else v) for k, v in res.items()}
-        from ._io import atomic_write_bytes
-        atomic_write_bytes(a.json, json.dumps(out, indent=1).encode())
-    return 0
-
-
 def _cmd_fit(a) -> int:
     def run():
         from .fit.smplify import FitError
@@ -336,23 +277,8 @@ def main(argv=None) -> int:
                    help="leave out the reference rows (first frame, sequence mean)")
     e.add_argument("--retrain", action="store_true", help="retrain even finished runs")
     e.set_defaults(func=_cmd_evaluate)
-    s = sub.add_parser("study", formatter_class=fmt, help="the real-vs-fake user study: make | serve | export | analyse")
-    s.add_argument("action", choices=["make", "serve", "export", "analyse"])
-    s.add_argument("--study", required=True, help="the study's folder (study.sqlite, renders/, plan.json)")
-    s.add_argument("--profile", default=None, help="make: sizes from this profile (default: $CAPE_LITE_PROFILE or course)")
-    s.add_argument("--data", default=None, help="make: a packed dataset .npz (default: the profile's SynthCAPE)")
-    s.add_argument("--raters", type=int, default=None, help="make: number of raters (default: the fewest that cover every pair)")
-    s.add_argument("--seed", type=int, default=0, help="make/analyse: random seed")
-    s.add_argument("--overwrite", action="store_true", help="make: replace an existing study database")
-    s.add_argument("--host", default="127.0.0.1", help="serve: address to bind (0.0.0.0 for a class network)")
-    s.add_argument("--port", type=int, default=8050, help="serve: port")
-    s.add_argument("--threads", type=int, default=8, help="serve: worker threads")
-    s.add_argument("--out", default=None, help="export: CSV file (default: stdout)")
-    s.add_argument("--with-tokens", action="store_true", help="export: include the rater tokens")
-    s.add_argument("--max-catch-fooled", type=float, default=0.0, help="analyse: exclude raters fooled on more than this fraction of catch trials")
-    s.add_argument("--bootstrap", type=int, default=2000, help="analyse: bootstrap replicates")
-    s.add_argument("--json", default=None, help="analyse: also write the results as JSON here")
-    s.set_defaults(func=_cmd_study)
+    from .study.cli import add_parser as add_study_parser  # make | serve | links | export | analyse, each with its --help
+    add_study_parser(sub, fmt)
     x = sub.add_parser("explore", formatter_class=fmt, help="the latent-space explorer as a web page on localhost (trame)")
     x.add_argument("--checkpoint", default=None, help="a cape_lite checkpoint (default: the shipped course generator)")
     x.add_argument("--port", type=int, default=8080, help="port on localhost")

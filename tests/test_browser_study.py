@@ -2,9 +2,13 @@
 continues; every answer is in the database exactly once, with response times and sides."""
 from __future__ import annotations
 
+import pytest
+
 from _browser import chromium_page, free_port, require_browser
 from _study_fixtures import small_study
 from _study_server import server
+
+pytestmark = [pytest.mark.browser]
 
 
 def test_browser_rater_answers_reloads_and_continues(tmp_path):

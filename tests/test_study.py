@@ -390,7 +390,9 @@ def test_judge_table_catches_noise_and_not_real_data():
     by = {r["method"]: r for r in rows}
     assert by["noise"]["fooling_rate"] < 0.1 and by["noise"]["judge_accuracy"] > 0.9
     assert by["real"]["lo"] < 0.5 < by["real"]["hi"] and by["real"]["fooling_rate"] > 0.15
-    assert 0 <= by["PCA"]["fooling_rate"] <= 1 and by["PCA"]["pairs"] == len(te)
+    pca = by["PCA"]
+    assert pca["pairs"] == len(te) and abs(pca["fooling_rate"] * len(te) - round(pca["fooling_rate"] * len(te))) < 1e-9
+    assert pca["lo"] <= pca["fooling_rate"] <= pca["hi"] and pca["hi"] - pca["lo"] > 0.1   # a 24-pair CI is wide
     with pytest.raises(ValueError, match="unknown generator kind"):
         sample_generator("gan", d, tr)
     with pytest.raises(ValueError, match="needs a trained model"):
