@@ -312,3 +312,19 @@ def test_dtype_strings_and_default_betas(body64):
         load_body("openbody-2k", dtype="int8")
     out = body64(None, random_pose(2))
     torch.testing.assert_close(out.vertices, body64(torch.zeros(2, 10, dtype=torch.float64), random_pose(2)).vertices)
+
+
+def test_forward_is_lbs_of_the_canonical_mesh_and_unskin_inverts_it():
+    """The forward's planar skinning and the per-vertex functions are one computation: posing the
+    forward's own canonical mesh (blend shapes and displacements included) with lbs() gives its
+    vertices, and unskin() with the same transforms gives the canonical mesh back."""
+    from cape_lite.body.lbs import blend_transforms, lbs, rigid_transforms, unskin
+    from cape_lite.mesh.geometry import rodrigues
+    body = load_body("openbody-2k", dtype=torch.float64)
+    betas, pose = random_betas(2, seed=3), random_pose(2, seed=4)
+    disp = 0.01 * torch.randn(2, body.num_vertices, 3, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    out = body(betas, pose, displacements=disp)
+    _, A = rigid_transforms(rodrigues(pose.reshape(2, 24, 3)), body.rest_joints(betas), body.parents)
+    torch.testing.assert_close(lbs(out.canonical_vertices, body.weights, A), out.vertices, rtol=0, atol=1e-12)
+    torch.testing.assert_close(unskin(out.vertices, blend_transforms(body.weights, A)), out.canonical_vertices,
+                               rtol=0, atol=1e-10)

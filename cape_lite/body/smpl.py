@@ -1,4 +1,5 @@
-"""The SMPL body model: T(β, θ) = T̄ + B_S(β) + B_P(θ), posed by linear blend skinning.
+"""The SMPL body model: T(β, θ) = T̄ + B_S(β) + B_P(θ), posed by linear blend skinning
+(the skinning math itself is :mod:`cape_lite.body.lbs`; its names are re-exported here).
 
 Taught step by step in ``notebooks/01_smpl_from_scratch.ipynb``; this module is the version
 every later chapter uses. CAPE's clothing layer enters as ``displacements``: added in the
@@ -22,6 +23,8 @@ import torch
 from .._io import atomic_write_bytes, content_hash, atomic_savez
 from ..config import data_path
 from ..mesh.geometry import check_finite, rodrigues
+from .lbs import (blend_transforms, blend_transforms_planar, lbs, pose_features, rigid_transforms, skin, skin_planar,
+                  unskin)
 from .smpl_files import SMPL_KEYS, BodyFileError, read_npz, read_pickle
 from ..mesh.topology import topology
 
@@ -73,73 +76,6 @@ def parts_of(*names: str) -> list[int]:
 # --------------------------------------------------------------------------------------
 # the pure functions of SMPL (notebook 01 rebuilds each of them)
 # --------------------------------------------------------------------------------------
-
-def pose_features(rotmats: torch.Tensor) -> torch.Tensor:
-    """SMPL's pose-blend-shape features: (R_j − I) of joints 1…23, flattened → (B, 207).
-
-    The root is left out: turning the whole body must not change its shape."""
-    eye = torch.eye(3, dtype=rotmats.dtype, device=rotmats.device)
-    return (rotmats[:, 1:] - eye).reshape(rotmats.shape[0], -1)
-
-
-def rigid_transforms(rotmats: torch.Tensor, joints: torch.Tensor, parents) -> tuple[torch.Tensor, torch.Tensor]:
-    """The kinematic chain. rotmats (B, J, 3, 3) local rotations, joints (B, J, 3) rest joint
-    positions → (posed joints (B, J, 3), skinning transforms (B, J, 3, 4)).
-
-    Joint j's world transform is G_j = G_parent · [R_j | J_j − J_parent]; the skinning transform
-    is G_j with the rest joint position taken out, so that it maps rest-pose points to posed
-    points: A_j(x) = R^world_j (x − J_j) + t_j, with t_j = G_j(0) the posed joint. Joints are visited in order (parents
-    precede children); at 24 joints a plain chain of 4 × 4 products beats batching the tree
-    level by level, whose gathers and scatters cost more than they save on the CPU.
-    """
-    B, J = joints.shape[:2]
-    par = [max(p, 0) for p in parents]
-    rel = torch.cat([joints[:, :1], joints[:, 1:] - joints[:, par[1:]]], dim=1)
-    local = torch.cat([rotmats, rel[..., None]], dim=-1)  # (B, J, 3, 4) = [R_j | J_j − J_parent]
-    bottom = local.new_zeros(B, J, 1, 4)
-    bottom[..., 3] = 1
-    local = torch.cat([local, bottom], dim=-2).unbind(1)  # J × (B, 4, 4)
-    G = [local[0]]
-    for j in range(1, J):
-        G.append(G[parents[j]] @ local[j])
-    G = torch.stack(G, dim=1)[..., :3, :]
-    world_R, world_t = G[..., :3], G[..., 3]
-    t = world_t - (world_R @ joints[..., None])[..., 0]
-    return world_t, torch.cat([world_R, t[..., None]], dim=-1)
-
-
-def blend_transforms(weights: torch.Tensor, joint_transforms: torch.Tensor) -> torch.Tensor:
-    """Linear blend skinning's per-vertex transforms: weights (N, J), joint_transforms
-    (B, J, 3, 4) → (B, N, 3, 4), T_i = Σ_j w_ij A_j (one matrix product over the 12 numbers).
-
-    The product is taken column-major (the 12 numbers ordered as the 4 columns of A_j), so the
-    result is a transposed view of a (B, N, 4, 3) tensor whose columns ``[..., k]`` are
-    contiguous (B, N, 3) blocks: :func:`skin` then needs only three fused multiply-adds."""
-    B, J = joint_transforms.shape[:2]
-    cols = joint_transforms.transpose(-1, -2).reshape(B, J, 12)      # (B, J, 4·3): column-major A_j
-    return (weights @ cols).view(B, weights.shape[0], 4, 3).transpose(-1, -2)
-
-
-def skin(points: torch.Tensor, vertex_transforms: torch.Tensor) -> torch.Tensor:
-    """Apply per-vertex blended transforms (B, N, 3, 4) to canonical points (B, N, 3):
-    T[:, :, :, 3] + Σ_l T[:, :, :, l] · x_l — three fused multiply-adds on (B, N, 3) blocks
-    instead of B·N tiny 3 × 3 matrix products (several times faster on a CPU)."""
-    T = vertex_transforms
-    v = torch.addcmul(T[..., 3], T[..., 0], points[..., 0:1])
-    v = torch.addcmul(v, T[..., 1], points[..., 1:2])
-    return torch.addcmul(v, T[..., 2], points[..., 2:3])
-
-
-def unskin(points: torch.Tensor, vertex_transforms: torch.Tensor) -> torch.Tensor:
-    """The exact inverse of :func:`skin`: posed points (B, N, 3) back to the canonical pose."""
-    return torch.linalg.solve(vertex_transforms[..., :3], (points - vertex_transforms[..., 3])[..., None])[..., 0]
-
-
-def lbs(points: torch.Tensor, weights: torch.Tensor, joint_transforms: torch.Tensor) -> torch.Tensor:
-    """Linear blend skinning in one call: :func:`skin` of :func:`blend_transforms`. points
-    (B, N, 3) canonical, weights (N, J), joint_transforms (B, J, 3, 4) → (B, N, 3) posed."""
-    return skin(points, blend_transforms(weights, joint_transforms))
-
 
 @dataclass
 class BodyOutput:
@@ -325,12 +261,8 @@ class BodyModel(torch.nn.Module):
             canonical = canonical + displacements.transpose(1, 2)
         rest_joints = self.rest_joints(betas)
         joints, A = rigid_transforms(rotmats, rest_joints, self.parents)
-        # T_i = Σ_j w_ij A_j as one matrix product (B·12, J) · (J, N) → (B, 3, 4, N)
-        T = (A.reshape(B, -1, 12).transpose(1, 2) @ weights_t).view(B, 3, 4, N)
-        v = torch.addcmul(T[:, :, 3], T[:, :, 0], canonical[:, 0:1])
-        v = torch.addcmul(v, T[:, :, 1], canonical[:, 1:2])
-        v = torch.addcmul(v, T[:, :, 2], canonical[:, 2:3])
-        vertices = v.transpose(1, 2)
+        T = blend_transforms_planar(weights_t, A)                    # (B, 3, 4, N)
+        vertices = skin_planar(canonical, T).transpose(1, 2)
         if transl is not None:
             vertices = vertices + transl[:, None]
             joints = joints + transl[:, None]

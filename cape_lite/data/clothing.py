@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ["CLOTHING_TYPES", "ClothingTypeError", "clothing_index", "clothing_indices", "clothing_one_hot",
+__all__ = ["CLOTHING_TYPES", "ClothingTypeError", "clothing_index", "clothing_indices", "clothing_one_hot", "clothing_rows",
            "clothing_label"]
 
 #: CAPE's clothing types, in the order of the one-hot condition.
@@ -82,4 +82,13 @@ def clothing_one_hot(clothing_types, n: int | None = None) -> torch.Tensor:
     out = torch.from_numpy(clothing_label(clothing_types))
     if n is not None and len(out) == 1:
         out = out.expand(n, -1)
+    return out
+
+
+def clothing_rows(clothing_types, n: int, what: str = "meshes") -> torch.Tensor:
+    """The one-hot condition (n, 4) for ``n`` rows: one type for all, or one per row; any other
+    count is a ValueError naming ``what`` the rows are."""
+    out = clothing_one_hot(clothing_types, n=n)
+    if len(out) != n:
+        raise ValueError(f"{len(out)} clothing types for {n} {what}: give one, or one per {what.rstrip('s')}")
     return out

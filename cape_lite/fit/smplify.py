@@ -22,205 +22,30 @@ Keypoints are (B, 24, 3) rows (x, y, confidence) in pixels, in SMPL's joint orde
 """
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..body.smpl import JOINT_NAMES, BodyModel, rigid_transforms
-from ..data.clothing import clothing_one_hot
-from ..config import FitConfig, data_path, get_profile
+from ..body.smpl import BodyModel, rigid_transforms
+from ..data.clothing import clothing_rows
+from ..config import FitConfig, get_profile
 from ..mesh.geometry import rodrigues
 from ..nn.model import clothed_region_mask
-from ..body.poses import MOTIONS, motion_sequence, pose_condition
+from ..body.poses import pose_condition
+from .keypoints import (BODY25_TO_SMPL, OPENPOSE_BODY25, FitError, check_keypoints, check_masks, load_openpose_json,
+                        openpose_to_smpl)
+from .priors import (ANGLE_PRIOR, POSE_PRIOR_PATH, PosePrior, angle_prior, fit_pose_prior, gmof, load_pose_prior,
+                     prior_poses, smplify_prior)
 from .render import Camera, RenderError, render_silhouette
 from ..sample.generate import load_pretrained
-from .._io import atomic_savez
 
 __all__ = ["FitError", "OPENPOSE_BODY25", "BODY25_TO_SMPL", "openpose_to_smpl", "load_openpose_json",
            "PosePrior", "fit_pose_prior", "load_pose_prior", "POSE_PRIOR_PATH", "gmof", "angle_prior",
            "body_joints", "project_joints", "init_translation", "smplify", "smplify_cape", "FitResult",
            "aligned_vertex_error", "check_keypoints", "check_masks"]
-
-POSE_PRIOR_PATH = data_path("fit", "pose_prior_gmm.npz")
-
-
-class FitError(ValueError):
-    """Bad input to a fit (keypoints, masks, cameras) or a fit that went wrong (NaN)."""
-
-
-# --------------------------------------------------------------------------------------
-# keypoints: SMPL's 24 joints, and OpenPose BODY_25
-# --------------------------------------------------------------------------------------
-
-#: OpenPose's BODY_25 keypoints, in its order.
-OPENPOSE_BODY25 = ("nose", "neck", "right_shoulder", "right_elbow", "right_wrist", "left_shoulder", "left_elbow",
-                   "left_wrist", "mid_hip", "right_hip", "right_knee", "right_ankle", "left_hip", "left_knee",
-                   "left_ankle", "right_eye", "left_eye", "right_ear", "left_ear", "left_big_toe",
-                   "left_small_toe", "left_heel", "right_big_toe", "right_small_toe", "right_heel")
-
-#: BODY_25 index → SMPL joint index, for the keypoints that are joints of SMPL's skeleton (as
-#: SMPLify-X's ``smpl_to_openpose``: neck, shoulders, elbows, wrists, mid-hip = pelvis, hips,
-#: knees, ankles). Nose, eyes, ears, toes and heels are surface points, not joints: SMPLify-X
-#: takes them from SMPL vertex ids that do not exist on other meshes, so they are dropped here.
-#: (OpenPose's hips sit lower and wider than SMPL's hip joints; SMPLify down-weights them.)
-BODY25_TO_SMPL = {1: 12, 2: 17, 3: 19, 4: 21, 5: 16, 6: 18, 7: 20, 8: 0, 9: 2, 10: 5, 11: 8, 12: 1, 13: 4, 14: 7}
-assert all(JOINT_NAMES[s].replace("pelvis", "mid_hip") == OPENPOSE_BODY25[o] for o, s in BODY25_TO_SMPL.items())
-
-
-def openpose_to_smpl(keypoints25) -> torch.Tensor:
-    """OpenPose BODY_25 keypoints (B, 25, 3) (x, y, confidence) → (B, 24, 3) in SMPL's joint
-    order; joints without a BODY_25 counterpart get confidence 0."""
-    kp = torch.as_tensor(np.asarray(keypoints25, dtype=np.float32))
-    if kp.ndim == 2:
-        kp = kp[None]
-    if kp.ndim != 3 or kp.shape[1:] != (25, 3):
-        raise FitError(f"OpenPose BODY_25 keypoints must have shape (B, 25, 3) (x, y, confidence), got {tuple(kp.shape)}")
-    out = torch.zeros(kp.shape[0], 24, 3)
-    for o, s in BODY25_TO_SMPL.items():
-        out[:, s] = kp[:, o]
-    return out
-
-
-def load_openpose_json(path) -> np.ndarray:
-    """The people of an OpenPose ``--write_json`` file → (P, 25, 3) BODY_25 keypoints (x, y,
-    confidence). Raises :class:`FitError` for another layout (e.g. COCO-18) or no person."""
-    p = Path(path)
-    try:
-        d = json.loads(p.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise FitError(f"{p}: not a readable OpenPose JSON file ({e})") from None
-    people = d.get("people") if isinstance(d, dict) else None
-    if not people:
-        raise FitError(f"{p}: no 'people' in the file (expected OpenPose --write_json output with at least one person)")
-    out = []
-    for i, person in enumerate(people):
-        k = np.asarray(person.get("pose_keypoints_2d", []), dtype=np.float32)
-        if k.size != 75:
-            raise FitError(f"{p}: person {i} has {k.size // 3} keypoints; expected BODY_25's 25 (x, y, c) triples "
-                           "(run OpenPose with --model_pose BODY_25)")
-        out.append(k.reshape(25, 3))
-    return np.stack(out)
-
-
-def check_keypoints(keypoints, size=None) -> torch.Tensor:
-    """Validate keypoints (B, 24, 3) (x, y, confidence in [0, 1], SMPL joint order)."""
-    kp = torch.as_tensor(keypoints) if not isinstance(keypoints, torch.Tensor) else keypoints
-    if kp.ndim != 3 or kp.shape[1:] != (24, 3):
-        hint = " (OpenPose BODY_25? convert with fit.openpose_to_smpl)" if kp.ndim == 3 and kp.shape[1] == 25 else ""
-        raise FitError(f"keypoints must have shape (B, 24, 3): (x, y, confidence) per SMPL joint{hint}, got {tuple(kp.shape)}")
-    kp = kp.float()
-    if not torch.isfinite(kp).all():
-        raise FitError("keypoints contain NaN or inf")
-    c = kp[..., 2]
-    if (c < 0).any() or (c > 1).any():
-        raise FitError("keypoint confidences must lie in [0, 1]")
-    vis = (c > 0).sum(1)
-    if (vis == 0).any():
-        raise FitError(f"image {int(torch.nonzero(vis == 0)[0])}: every keypoint is invisible (confidence 0): nothing to fit")
-    torso = c[:, [1, 2, 16, 17]].gt(0).sum(1)
-    if (torso < 2).any():
-        raise FitError(f"image {int(torch.nonzero(torso < 2)[0])}: fewer than two of the hips and shoulders are visible; "
-                       "the camera cannot be initialised")
-    return kp
-
-
-def check_masks(masks, size) -> torch.Tensor:
-    """Validate target silhouettes (B, H, W) with values in [0, 1] at the camera's size."""
-    m = torch.as_tensor(masks) if not isinstance(masks, torch.Tensor) else masks
-    if m.ndim != 3 or tuple(m.shape[1:]) != tuple(size):
-        raise FitError(f"masks must have shape (B, {size[0]}, {size[1]}) (the camera's image size), got {tuple(m.shape)}")
-    m = m.float()
-    if not torch.isfinite(m).all() or (m < 0).any() or (m > 1).any():
-        raise FitError("masks must hold values in [0, 1]")
-    empty = m.flatten(1).sum(1) == 0
-    if empty.any():
-        raise FitError(f"mask {int(torch.nonzero(empty)[0])} is empty: no person to fit")
-    return m
-
-
-# --------------------------------------------------------------------------------------
-# priors and the robust data term
-# --------------------------------------------------------------------------------------
-
-@dataclass
-class PosePrior:
-    """A Gaussian mixture over the 69 body-pose numbers (joints 1–23, axis-angle), used as
-    SMPLify's ``MaxMixturePrior``: −log of the best single weighted component (a bound on the
-    mixture's −log density that is smooth and cheap)."""
-
-    means: torch.Tensor        # (K, 69)
-    precisions: torch.Tensor   # (K, 69, 69)
-    log_weights: torch.Tensor  # (K,) log w_k + ½ log det Λ_k (constant per component)
-
-    def __call__(self, body_pose: torch.Tensor) -> torch.Tensor:
-        """body_pose (B, 69) → (B,) prior cost (0.5 · Mahalanobis − log-weight of the best component)."""
-        d = body_pose[:, None] - self.means.to(body_pose)                     # (B, K, 69)
-        m = torch.einsum("bki,kij,bkj->bk", d, self.precisions.to(body_pose), d)
-        return (0.5 * m - self.log_weights.to(body_pose)).min(1).values
-
-    def save(self, path) -> Path:
-        return atomic_savez(path, means=self.means.numpy(), precisions=self.precisions.numpy(),
-                            log_weights=self.log_weights.numpy())
-
-
-def prior_poses(heldout=("punch", "lunge"), frames: int = 40) -> np.ndarray:
-    """The poses a pose prior is fitted on: every motion of ``poses.MOTIONS`` but ``heldout``
-    (Table 3's unseen-pose motions), at three amplitudes, both sides → (M, 72)."""
-    out = []
-    for name, m in MOTIONS.items():
-        if name in heldout:
-            continue
-        for amp in (0.4, 0.7, 1.0):
-            for side in (("left", "right", "both") if m.sided else ("both",)):
-                out.append(motion_sequence(name, frames, amplitude=amp, side=side))
-    return np.concatenate(out)
-
-
-def fit_pose_prior(n_components: int = 8, seed: int = 0, heldout=("punch", "lunge")) -> PosePrior:
-    """Fit the Gaussian-mixture pose prior with scikit-learn on :func:`prior_poses` (full
-    covariances, regularised by 1e-3 rad² on the diagonal: the motion library leaves many
-    joints still)."""
-    from sklearn.mixture import GaussianMixture
-    x = prior_poses(heldout)[:, 3:]
-    g = GaussianMixture(n_components, covariance_type="full", reg_covar=1e-3, random_state=seed, max_iter=200).fit(x)
-    prec = np.linalg.inv(g.covariances_)
-    logdet = np.linalg.slogdet(prec)[1]
-    return PosePrior(torch.as_tensor(g.means_, dtype=torch.float32), torch.as_tensor(prec, dtype=torch.float32),
-                     torch.as_tensor(np.log(g.weights_) + 0.5 * logdet - 0.5 * 69 * math.log(2 * math.pi), dtype=torch.float32))
-
-
-def load_pose_prior(path=None) -> PosePrior:
-    """The shipped pose prior (``data_samples/fit/pose_prior_gmm.npz``, made by
-    :func:`fit_pose_prior` with its defaults)."""
-    p = Path(path) if path is not None else POSE_PRIOR_PATH
-    if not p.exists():
-        raise FileNotFoundError(f"no pose prior at {p}: make one with cape_lite.fit.smplify.fit_pose_prior().save(path)")
-    with np.load(p, allow_pickle=False) as d:
-        return PosePrior(*(torch.as_tensor(d[k], dtype=torch.float32) for k in ("means", "precisions", "log_weights")))
-
-
-def gmof(r2: torch.Tensor, sigma: float) -> torch.Tensor:
-    """Geman–McClure of squared residuals: σ² r² / (σ² + r²) — quadratic near 0, bounded by σ²."""
-    return sigma ** 2 * r2 / (sigma ** 2 + r2)
-
-
-#: SMPLify's angle prior: the joint-angle components that bend elbows and knees the wrong way,
-#: (joint, axis, sign): penalised as exp(sign · θ)². Signs follow the joint limits of ``poses``
-#: (left elbow bends with −y, right with +y, knees with +x).
-ANGLE_PRIOR = ((18, 1, 1.0), (19, 1, -1.0), (4, 0, -1.0), (5, 0, -1.0))
-
-
-def angle_prior(pose: torch.Tensor) -> torch.Tensor:
-    """pose (B, 72) → (B,) Σ exp(sign · θ)² over elbows and knees (SMPLify's bending prior)."""
-    p = pose.reshape(-1, 24, 3)
-    return sum(torch.exp(s * p[:, j, a]) ** 2 for j, a, s in ANGLE_PRIOR)
-
 
 # --------------------------------------------------------------------------------------
 # joints, projection and the initial translation
@@ -335,6 +160,13 @@ def _kp_term(body, cam, kp, betas, pose, transl, sigma):
     return (kp[..., 2] ** 2 * gmof(r2, sigma)).sum(1), r2
 
 
+def _keypoint_error_px(body, camera, kp, betas, pose, transl):
+    """Each image's mean reprojection error (px) over its visible keypoints: the fit's report."""
+    r = (project_joints(camera, body_joints(body, betas, pose, transl)) - kp[..., :2]).norm(dim=-1)
+    vis = kp[..., 2] > 0
+    return (r * vis).sum(1) / vis.sum(1)
+
+
 def _check_camera(camera, B):
     if not isinstance(camera, Camera):
         raise FitError(f"camera must be a cape_lite.fit.render.Camera, got {type(camera).__name__}")
@@ -403,17 +235,14 @@ def smplify(body: BodyModel, keypoints, camera: Camera, cfg: FitConfig | None = 
             opt.zero_grad()
             pose = torch.cat([orient, body_pose], 1)
             data, _ = _kp_term(body, camera, kp, betas, pose, transl, cfg.rho)
-            loss = (data + cfg.prior_scale * (wp ** 2 * prior(body_pose) + wp ** 2 * cfg.angle_weight * angle_prior(pose)
-                                              + ws ** 2 * (betas ** 2).sum(1))).sum()
+            loss = (data + cfg.prior_scale * smplify_prior(prior, pose, betas, wp, ws, cfg.angle_weight)).sum()
             _finite(loss, stage, step)
             loss.backward()
             opt.step()
             history.append(float(loss.detach()))
     with torch.no_grad():
         pose = torch.cat([orient, body_pose], 1)
-        _, r2 = _kp_term(body, camera, kp, betas, pose, transl, cfg.rho)
-        vis = kp[..., 2] > 0
-        err = (r2.sqrt() * vis).sum(1) / vis.sum(1)
+        err = _keypoint_error_px(body, camera, kp, betas, pose, transl)
     return FitResult(betas.detach(), pose.detach(), transl.detach(), err, history, time.perf_counter() - t0,
                      flipped=flipped)
 
@@ -459,10 +288,10 @@ def smplify_cape(body: BodyModel, keypoints, masks, camera: Camera, clothing_typ
             model = load_pretrained()[0]
         if model.num_vertices != body.num_vertices:
             raise FitError(f"the generator was trained on {model.num_vertices} vertices but the body has {body.num_vertices}")
-        clo = clothing_one_hot(clothing_type)
-        clo = clo.expand(B, -1) if len(clo) == 1 else clo
-        if len(clo) != B:
-            raise FitError(f"{len(clo)} clothing types for {B} images: give one, or one per image")
+        try:
+            clo = clothing_rows(clothing_type, B, "images")
+        except ValueError as e:
+            raise FitError(str(e)) from None
         region = torch.as_tensor(clothed_region_mask(body), dtype=body.dtype)[:, None]
         for p in model.parameters():
             p.requires_grad_(False)
@@ -494,8 +323,7 @@ def smplify_cape(body: BodyModel, keypoints, masks, camera: Camera, clothing_typ
         sil_loss = ((sil - target) ** 2).flatten(1).sum(1) * (scale / target.flatten(1).sum(1).clamp(min=1.0))
         data, _ = _kp_term(body, camera, kp, betas, pose, transl, cfg.rho)
         loss = (cfg.sil_weight * sil_loss + cfg.cape_kp_weight * data
-                + cfg.prior_scale * (wp ** 2 * prior(body_pose) + wp ** 2 * cfg.angle_weight * angle_prior(pose)
-                                     + ws ** 2 * (betas ** 2).sum(1)))
+                + cfg.prior_scale * smplify_prior(prior, pose, betas, wp, ws, cfg.angle_weight))
         if clothing:
             loss = loss + cfg.z_weight * (z ** 2).sum(1)
         loss = loss.sum()
@@ -507,9 +335,7 @@ def smplify_cape(body: BodyModel, keypoints, masks, camera: Camera, clothing_typ
         pose = torch.cat([orient, body_pose], 1)
         if clothing:
             disp = model.decode(z, pose_condition(pose), clo) * region
-        _, r2 = _kp_term(body, camera, kp, betas, pose, transl, cfg.rho)
-        vis = kp[..., 2] > 0
-        err = (r2.sqrt() * vis).sum(1) / vis.sum(1)
+        err = _keypoint_error_px(body, camera, kp, betas, pose, transl)
     return FitResult(betas.detach(), pose.detach(), transl.detach(), err, history, time.perf_counter() - t0,
                      z=None if z is None else z.detach(), disp=None if disp is None else disp.detach(),
                      flipped=init.flipped)

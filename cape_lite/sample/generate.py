@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from ..body.smpl import BodyModel, load_body_cached
-from ..data.clothing import CLOTHING_TYPES, clothing_one_hot
+from ..data.clothing import CLOTHING_TYPES, clothing_one_hot, clothing_rows
 from ..config import data_path, cache_dir
 from ..nn.model import clothed_region_mask
 from ..body.poses import check_poses, pose_condition, MOTIONS, motion_sequence, named_pose
@@ -129,12 +129,10 @@ def dress(body: BodyModel, betas, pose, clothing_type, z=None, n: int = 1, model
                 raise ValueError(f"{len(z)} codes z for {B} poses: give one of either, or as many of each")
     M = len(z)
     clo = clothing_one_hot(clothing_type)
-    if len(clo) == 1:
-        clo = clo.expand(M, -1)
-    elif len(clo) == B and M == B * n and M != B:
+    if len(clo) == B and M == B * n and M != B:       # one type per pose, n outfits of each
         clo = clo.repeat_interleave(n, 0)
-    if len(clo) != M:
-        raise ValueError(f"{len(clo)} clothing types for {M} meshes: give one, or one per pose")
+    else:
+        clo = clothing_rows(clothing_type, M, "meshes")
     if len(betas) == 1:
         betas = betas.expand(M, -1)
     elif len(betas) == B and M != B:
