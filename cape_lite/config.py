@@ -276,7 +276,7 @@ class Profile:
     training; ``model_body``: the body SynthCAPE is stored on and the network is built on."""
 
     name: str
-    body: str              # the body the chapters use by default
+    lesson_body: str       # the body chapters 00–03 draw and check on (the network's is model_body)
     render_size: tuple     # pyvista window (width, height) for static figures
     n_check_samples: int   # random shapes/poses for the from-scratch vs library checks
     bench_repeats: int     # timing repeats in benchmarks
@@ -286,6 +286,9 @@ class Profile:
     synth_frames: int = 8       # frames per sequence
     synth_batch: int = 8        # sequences draped at once
     model_body: str = "openbody-2k"
+    #: where the profile's clothing data comes from: "generate" (SynthCAPE sized by synth_*, cached)
+    #: or "sample" (the shipped SynthCAPE sample: no generation, seconds)
+    dataset: str = "generate"
     study: StudyConfig = StudyConfig()
     sample: SampleConfig = SampleConfig()
     fit: FitConfig = FitConfig()
@@ -294,11 +297,13 @@ class Profile:
         if self.model.body != self.model_body:
             raise ValueError(f"profile {self.name!r}: the network's body {self.model.body!r} must be the "
                              f"data's body {self.model_body!r}")
+        if self.dataset not in ("generate", "sample"):
+            raise ValueError(f"profile {self.name!r}: dataset must be 'generate' or 'sample', got {self.dataset!r}")
 
 
 PROFILES = {
     "ci": Profile(
-        "ci", body="openbody-2k", render_size=(480, 360), n_check_samples=4, bench_repeats=3,
+        "ci", lesson_body="openbody-2k", dataset="sample", render_size=(480, 360), n_check_samples=4, bench_repeats=3,
         synth_sequences=2, synth_frames=6, synth_batch=8,
         # tiny: seconds
         model=ModelConfig(body="openbody-2k", filters=(4, 4, 8, 8), pool_after=(1, 3), reduction=4, nz_cond=8,
@@ -314,7 +319,7 @@ PROFILES = {
     # many short sequences rather than few long ones: each sequence is one garment, and the
     # networks learn garments (notebook 05: 128 × 10 beats 32 × 40 frames at the same cost)
     "course": Profile(
-        "course", body="openbody-7k", render_size=(900, 600), n_check_samples=16, bench_repeats=10,
+        "course", lesson_body="openbody-7k", render_size=(900, 600), n_check_samples=16, bench_repeats=10,
         synth_sequences=128, synth_frames=10, synth_batch=32,
         # a smaller network on the 2k body that trains in minutes on a CPU
         # the release's discriminator (four conv + down-sampling blocks, Kd = 3, the generator's
@@ -329,7 +334,7 @@ PROFILES = {
         train=TrainConfig(epochs=10, batch_size=16, optimizer="adam", lr=3e-3, lr_decay=0.9, disc_lr=1e-3,
                           disc_updates=3, loss_weights=LossWeights(label_smoothing=0.1))),
     "paper": Profile(
-        "paper", body="openbody-7k", render_size=(1200, 800), n_check_samples=64, bench_repeats=20,
+        "paper", lesson_body="openbody-7k", render_size=(1200, 800), n_check_samples=64, bench_repeats=20,
         synth_sequences=150, synth_frames=50, synth_batch=32, model_body="openbody-7k",
         # the official release's network (8 conv layers, filters 64…512, ×2 down-sampling three times, K = 2)
         model=ModelConfig(body="openbody-7k", encoder_residual=False, narrow_decoder=True, encoder_activation="leaky_relu",

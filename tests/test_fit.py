@@ -210,3 +210,13 @@ def test_cli_fit_writes_the_table(tmp_path):
     text = out.read_text()
     assert text.startswith("# Table 3 replica") and "smplify_cape_mean" in text and "\nall,2," in text
     assert main(["fit", "--profile", "ci", "--n", "0", "--out", str(out)]) == 2
+
+
+def test_the_fits_take_the_callers_config_and_never_read_the_environment(body, examples, monkeypatch):
+    """No FitConfig → a TypeError saying where one comes from (a fit never falls back to
+    $CAPE_LITE_PROFILE, which would give a notebook another profile's sizes silently)."""
+    monkeypatch.setenv("CAPE_LITE_PROFILE", "paper")
+    with pytest.raises(TypeError, match="FitConfig"):
+        smplify(body, examples.keypoints, examples.camera, None)
+    with pytest.raises(TypeError, match="FitConfig"):
+        smplify_cape(body, examples.keypoints, examples.masks, examples.camera, examples.clothing, None)

@@ -44,7 +44,7 @@ class SynthSpec:
 
     @staticmethod
     def from_profile(profile=None, seed: int = 0) -> "SynthSpec":
-        p = get_profile(profile) if not hasattr(profile, "synth_frames") else profile
+        p = get_profile(profile)
         return SynthSpec(sequences_per_outfit=p.synth_sequences, frames=p.synth_frames, batch=p.synth_batch, seed=seed,
                          out_body=p.model_body)
 

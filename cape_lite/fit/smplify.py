@@ -31,7 +31,7 @@ import torch.nn.functional as F
 
 from ..body.smpl import BodyModel, rigid_transforms
 from ..data.clothing import clothing_rows
-from ..config import FitConfig, get_profile
+from ..config import FitConfig
 from ..mesh.geometry import rodrigues
 from ..nn.model import clothed_region_mask
 from ..body.poses import pose_condition
@@ -45,7 +45,7 @@ from ..sample.generate import load_pretrained
 __all__ = ["FitError", "OPENPOSE_BODY25", "BODY25_TO_SMPL", "openpose_to_smpl", "load_openpose_json",
            "PosePrior", "fit_pose_prior", "load_pose_prior", "POSE_PRIOR_PATH", "gmof", "angle_prior",
            "body_joints", "project_joints", "init_translation", "smplify", "smplify_cape", "FitResult",
-           "aligned_vertex_error", "check_keypoints", "check_masks"]
+           "aligned_vertex_error", "check_keypoints", "check_masks", "check_fit_config"]
 
 # --------------------------------------------------------------------------------------
 # joints, projection and the initial translation
@@ -174,7 +174,16 @@ def _check_camera(camera, B):
         raise FitError(f"{camera.batch} cameras for {B} images: give one camera per image")
 
 
-def smplify(body: BodyModel, keypoints, camera: Camera, cfg: FitConfig | None = None,
+def check_fit_config(cfg) -> FitConfig:
+    """``cfg`` if it is a :class:`~cape_lite.config.FitConfig`; else a TypeError saying where one
+    comes from. The fits never read ``$CAPE_LITE_PROFILE`` themselves: the caller's profile decides."""
+    if not isinstance(cfg, FitConfig):
+        raise TypeError(f"cfg must be a cape_lite.config.FitConfig (a profile's .fit, e.g. get_profile('course').fit), "
+                        f"got {type(cfg).__name__}")
+    return cfg
+
+
+def smplify(body: BodyModel, keypoints, camera: Camera, cfg: FitConfig,
             prior: PosePrior | None = None) -> FitResult:
     """SMPLify on 2D keypoints, batched: keypoints (B, 24, 3) in pixels (SMPL joint order,
     confidence in [0, 1]); camera a :class:`~cape_lite.fit.render.Camera` of B known cameras (the
@@ -183,7 +192,7 @@ def smplify(body: BodyModel, keypoints, camera: Camera, cfg: FitConfig | None = 
     close together, keeping the better); stages 1… fit everything with the pose/shape weights
     of ``cfg.pose_weights`` / ``cfg.shape_weights`` (SMPLify-X's schedule, scaled). Returns a
     :class:`FitResult`."""
-    cfg = cfg or get_profile().fit
+    cfg = check_fit_config(cfg)
     prior = prior or load_pose_prior()
     kp = check_keypoints(keypoints)
     B = kp.shape[0]
@@ -275,7 +284,7 @@ def smplify_cape(body: BodyModel, keypoints, masks, camera: Camera, clothing_typ
     the SMPLify priors at the last stage's weights and ‖z‖² (z ~ N(0, I)). ``clothing=False``:
     the same silhouette fit of the minimally-clothed body (no z). Returns a :class:`FitResult`
     with ``z`` and ``disp``."""
-    cfg = cfg or get_profile().fit
+    cfg = check_fit_config(cfg)
     prior = prior or load_pose_prior()
     kp = check_keypoints(keypoints)
     B = kp.shape[0]

@@ -18,7 +18,8 @@ import torch
 from ..body.smpl import BodyModel, load_body_cached
 from ..data.clothing import CLOTHING_TYPES
 from ..config import FitConfig, data_path, get_profile
-from .smplify import FitError, aligned_vertex_error, load_pose_prior, project_joints, smplify, smplify_cape
+from .smplify import (FitError, aligned_vertex_error, check_fit_config, load_pose_prior, project_joints, smplify,
+                      smplify_cape)
 from ..nn.model import clothed_region_mask
 from .render import Camera, render_mask
 from ..data.splits import split
@@ -90,12 +91,12 @@ def select_examples(data, n: int, seed: int = 0, split_name: str = "test") -> np
     return np.sort(np.asarray(out, dtype=np.int64))
 
 
-def make_examples(body: BodyModel, data, index, cfg: FitConfig | None = None, seed: int = 0) -> Examples:
+def make_examples(body: BodyModel, data, index, cfg: FitConfig, seed: int = 0) -> Examples:
     """Render dataset frames ``index`` as fitting examples: the true clothed mesh (body +
     displacements) seen by a camera at a random distance (``cfg.distance``) and turn about the
     vertical (``cfg.yaw``), its hard mask at ``cfg.image_size``², and as "detections" the true
     joints projected plus Gaussian pixel noise (``cfg.keypoint_noise_px``)."""
-    cfg = cfg or get_profile().fit
+    cfg = check_fit_config(cfg)
     index = np.asarray(index, dtype=np.int64)
     B = len(index)
     g = torch.Generator().manual_seed(seed)
@@ -121,13 +122,13 @@ def make_examples(body: BodyModel, data, index, cfg: FitConfig | None = None, se
     return Examples(index, names, betas, pose, disp, out.vertices, cam, masks, kp, loose)
 
 
-def fit_examples(body: BodyModel, ex: Examples, cfg: FitConfig | None = None, model=None, prior=None,
+def fit_examples(body: BodyModel, ex: Examples, cfg: FitConfig, model=None, prior=None,
                  batch: int | None = None, ablation: bool = True, progress: bool = True) -> dict:
     """Run SMPLify, SMPLify + CAPE (and, with ``ablation``, the silhouette fit without clothing)
     on ``ex`` in batches of ``batch`` images; returns {'smplify', 'cape', 'silhouette'} → lists
     of :class:`FitResult` per batch, and the per-example errors (m²) under 'errors'."""
     from tqdm.auto import tqdm
-    cfg = cfg or get_profile().fit
+    cfg = check_fit_config(cfg)
     prior = prior or load_pose_prior()
     batch = batch or cfg.batch
     region = clothed_region_mask(body)
@@ -162,7 +163,7 @@ def run_table3(profile=None, n: int | None = None, out=None, progress: bool = Tr
     if data is not None:
         data_name = str(data) if not hasattr(data, "disp") else "given"
         data = load(data, body) if not hasattr(data, "disp") else data
-    elif prof.name == "ci":
+    elif prof.dataset == "sample":
         data, data_name = load_sample(), "synthcape-sample"
     else:
         p, data = make_synthcape(SynthSpec.from_profile(prof), progress=progress)

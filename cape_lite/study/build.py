@@ -117,7 +117,7 @@ def generator_data(info=None, profile=None, progress: bool = False):
     the data generator since it was trained; else the profile's SynthCAPE (``ci``: the shipped
     sample). Returns (data, note) with a note saying which."""
     prof = get_profile(profile)
-    if prof.name == "ci":
+    if prof.dataset == "sample":
         return load_sample(), "the shipped SynthCAPE sample (ci)"
     want = (info or {}).get("dataset_sha256")
     if want:

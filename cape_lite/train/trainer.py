@@ -24,13 +24,12 @@ seeded by ``seed``, saved in every checkpoint); the trainer never reseeds or rea
 A minimal run::
 
     from cape_lite import config
-    from cape_lite.data import splits
-    from cape_lite.data import synthcape
-    from cape_lite.train.trainer import trainer as train
-    from cape_lite.train.trainer import checkpoint
+    from cape_lite.data import splits, synthcape
+    from cape_lite.train import checkpoint
+    from cape_lite.train.trainer import Trainer
     data = synthcape.load_sample()
     idx = splits.split(data)
-    trainer = train.Trainer(config.model_config("ci"), config.train_config("ci"), data, idx["train"],
+    trainer = Trainer(config.model_config("ci"), config.train_config("ci"), data, idx["train"],
                             "runs/ci", val_idx=idx["test"])
     history = trainer.fit()                      # …/log.csv, …/checkpoint.pt
     cape, info = checkpoint.load_checkpoint("runs/ci/checkpoint.pt")
