@@ -43,3 +43,25 @@ def test_stock_kernel(notebook):
     # a kernelspec unknown to the machine fails nbval with NoSuchKernel
     path, nb = notebook
     assert nb["metadata"].get("kernelspec", {}).get("name") == "python3", path.name
+
+
+# what a lesson must not carry: the project's history (issue numbers, commits, versions of the
+# course's own generator or network) — a student needs what is true now; history is git's
+_HISTORY = [
+    (r"\bissue #?\d+", "an issue number"),
+    (r"\bcommit `?[0-9a-f]{7,40}\b", "a commit"),
+    (r"\bSynthCAPE v\d\b|\bv\d of the generator\b|\bthe v\d generator\b|\bv\d-era\b", "a version of the course's data generator"),
+    (r"\bthe course's first (discriminator|network)\b", "an earlier state of the course"),
+]
+
+
+def test_no_project_history_in_the_lessons(notebook):
+    import re
+    path, nb = notebook
+    found = []
+    for i, c in enumerate(nb["cells"]):
+        src = "".join(c["source"])
+        for pat, what in _HISTORY:
+            for m in re.finditer(pat, src, re.I):
+                found.append(f"cell {i}: {what}: {src[max(0, m.start() - 30):m.end() + 30]!r}")
+    assert not found, f"{path.name} tells the project's history:\n" + "\n".join(found)
