@@ -29,7 +29,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
+from tqdm.auto import tqdm
 
+from ..body.lbs import skin, unskin
 from ..body.smpl import BodyModel, parts_of, load_body, JOINT_NAMES
 from ..mesh.geometry import vertex_normals
 from .garments import Garment, make_garment, sample_factors
@@ -84,21 +87,44 @@ class DrapeResult:
     canonical_garment: torch.Tensor | None = None  # (S, T, N, 3) relaxed garment vertices, unposed
 
 
-def _ring_neighbours(faces: np.ndarray, n: int, rings: int) -> list[np.ndarray]:
-    import scipy.sparse as sp
-    i = np.concatenate([faces[:, 0], faces[:, 1], faces[:, 2], faces[:, 1], faces[:, 2], faces[:, 0]])
-    j = np.concatenate([faces[:, 1], faces[:, 2], faces[:, 0], faces[:, 0], faces[:, 1], faces[:, 2]])
-    A = (sp.coo_matrix((np.ones(len(i)), (i, j)), shape=(n, n)).tocsr() + sp.eye(n)) > 0
-    R = A.copy()
-    for _ in range(rings - 1):
-        R = (R @ A) > 0
-    R = R.tocsr()
-    return [R.indices[R.indptr[k]:R.indptr[k + 1]] for k in range(n)]
+def _bending_pairs(faces: np.ndarray) -> np.ndarray:
+    """(P, 2): for every interior edge, the two vertices opposite it in its two triangles (the
+    ends of the distance constraint that resists bending across the edge)."""
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    opp = np.concatenate([faces[:, 2], faces[:, 0], faces[:, 1]])
+    key = np.sort(e, axis=1)
+    order = np.lexsort((key[:, 1], key[:, 0]))
+    key, opp = key[order], opp[order]
+    same = (key[1:] == key[:-1]).all(1)
+    return np.stack([opp[:-1][same], opp[1:][same]], 1)
 
 
 def _top_panel(body: BodyModel, g: Garment) -> np.ndarray:
     """(N,) bool: the top's torso panel; the top is the outer layer wherever top and bottom overlap."""
     return (g.top >= 0.5) & np.isin(body.part_labels, parts_of("torso", "pelvis"))
+
+
+@dataclass
+class _Setup:
+    """What :meth:`Draper.drape` holds fixed over a sequence's frames (vertex-first (N, S, …)
+    where the solver reads it)."""
+    offset: torch.Tensor
+    covered0: torch.Tensor
+    free_v: torch.Tensor
+    cov_v: torch.Tensor
+    k_tether: torch.Tensor
+    k_stretch: torch.Tensor
+    k_compress: torch.Tensor
+    k_bend: torch.Tensor
+    L_edge: torch.Tensor
+    L_bend: torch.Tensor
+    anchor_has: torch.Tensor | None = None
+    anchor_len: torch.Tensor | None = None
+    anchor_rows: torch.Tensor | None = None
+    anchor_skinned: torch.Tensor | None = None
+    fold: dict | None = None
+    interior: torch.Tensor | None = None
+    deg_e: torch.Tensor | None = None
 
 
 class Draper:
@@ -111,23 +137,16 @@ class Draper:
         self.params = params or DrapeParams()
         f = body.faces.cpu().numpy()
         N = body.num_vertices
-        e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-        opp = np.concatenate([f[:, 2], f[:, 0], f[:, 1]])
-        key = np.sort(e, axis=1)
-        order = np.lexsort((key[:, 1], key[:, 0]))
-        key, opp = key[order], opp[order]
-        same = (key[1:] == key[:-1]).all(1)
-        edges = np.unique(key, axis=0)
-        # bending pairs: the two vertices opposite each interior edge
-        bend = np.stack([opp[:-1][same], opp[1:][same]], 1)
+        topo = body.topology
+        edges, bend = topo.edges, _bending_pairs(f)
         dev = body.device
         self.edges = torch.as_tensor(edges, device=dev)
         self.bend = torch.as_tensor(bend, device=dev)
         deg = np.bincount(edges.ravel(), minlength=N) + np.bincount(bend.ravel(), minlength=N)
         self.inv_deg = torch.as_tensor(1.0 / np.maximum(deg, 1), dtype=body.dtype, device=dev)
-        nb = _ring_neighbours(f, N, self.params.sample_rings)
-        K = max(len(x) for x in nb)
-        cand = np.full((N, K), -1, np.int64)
+        # each ray's candidate garment vertices: its k-ring, padded with −1 to one width
+        nb = topo.neighbours(self.params.sample_rings)
+        cand = np.full((N, max(len(x) for x in nb)), -1, np.int64)
         for k, x in enumerate(nb):
             cand[k, :len(x)] = x
         self.cand = torch.as_tensor(cand, device=dev)
@@ -182,7 +201,6 @@ class Draper:
                     m = np.where(members)[0]
                     if len(a) == 0 or len(m) == 0:
                         continue
-                    from scipy.spatial import cKDTree
                     dd, j = cKDTree(r[s, a]).query(r[s, m])
                     idx[s, m, k] = torch.as_tensor(a[j])
                     dist[s, m, k] = torch.as_tensor(dd, dtype=rest0.dtype)
@@ -192,122 +210,145 @@ class Draper:
               progress: bool = True) -> DrapeResult:
         """Drape S garments (one per sequence) on S shapes betas (S, 10) through poses (S, T, 72).
         Returns a :class:`DrapeResult`; frames of a sequence are warm-started one from the next."""
-        from tqdm.auto import tqdm
         body, p = self.body, self.params
-        dt, dev = body.dtype, body.device
         S = len(garments)
-        poses = torch.as_tensor(np.asarray(poses), dtype=dt, device=dev)
+        poses = torch.as_tensor(np.asarray(poses), dtype=body.dtype, device=body.device)
         if poses.ndim != 3 or poses.shape[0] != S or poses.shape[2] != 72:
             raise ValueError(f"poses must have shape ({S}, T, 72) for {S} garments, got {tuple(poses.shape)}")
         check_poses(poses.reshape(-1, 72).cpu().numpy())  # NaN or outside the joint limits: refuse
-        betas = torch.as_tensor(np.asarray(betas), dtype=dt, device=dev).reshape(S, -1)
-        T = poses.shape[1]
-        N = body.num_vertices
-        g = lambda name: torch.as_tensor(np.stack([getattr(x, name) for x in garments]), device=dev)
-        covered0, offset = g("covered"), g("offset").to(dt)
-        # the waistband is pinned only where the bottom is the outer layer: where the top's hem
-        # hangs over it, pinning would hold the shirt to the waist and stop it rising
-        pinned = g("waistband") & (g("top") < 0.5)
-        free = (covered0 & ~pinned)[..., None]
-        on_limb = torch.as_tensor(np.isin(body.part_labels, parts_of("upper_arm", "forearm", "thigh", "shin")), device=dev)  # arms, legs
-        k_tether = torch.where(on_limb, p.sleeve_tether_stiffness, p.tether_stiffness).to(dt).reshape(-1, 1, 1)
-        fac = lambda name: torch.as_tensor([getattr(x.factors, name) for x in garments], dtype=dt, device=dev)
-        k_s, k_c, k_b = (fac(n).reshape(1, S, 1) for n in ("stretch_stiffness", "compression_stiffness", "bending_stiffness"))
+        betas = torch.as_tensor(np.asarray(betas), dtype=body.dtype, device=body.device).reshape(S, -1)
+        T, N = poses.shape[1], body.num_vertices
+        new = lambda *shape, dtype=body.dtype: torch.empty(S, T, *shape, dtype=dtype, device=body.device)  # noqa: E731
+        disp, covered = new(N, 3), new(N, dtype=torch.bool)
+        spikes, clipped = new(dtype=torch.int64), new(dtype=torch.int64)
+        posed_all = new(N, 3) if keep_posed else None
+        canon_all = new(N, 3) if keep_canonical else None
         with torch.no_grad():
-            zero = torch.zeros(S, 72, dtype=dt, device=dev)
-            rest0 = body(betas, zero, displacements=offset[..., None] * vertex_normals(body.shaped(betas), body.faces)).canonical_vertices
-            e, b = self.edges, self.bend
-            ei, ej, bi, bj = e[:, 0], e[:, 1], b[:, 0], b[:, 1]
-            r0 = rest0.transpose(0, 1)  # vertex-first (N, S, 3) inside the solver
-            L_edge = torch.linalg.vector_norm(r0[ej] - r0[ei], dim=-1, keepdim=True)
-            L_bend = torch.linalg.vector_norm(r0[bj] - r0[bi], dim=-1, keepdim=True)
-            free_v = free.transpose(0, 1)
-            if p.long_range:
-                a_idx, a_len = self._anchors(garments, rest0, body.rest_joints(betas))
-                a_idx, a_len = a_idx.transpose(0, 1), a_len.transpose(0, 1)[..., None]  # (N, S, 2), (N, S, 2, 1)
-                a_has = a_idx >= 0
-                a_gather = (a_idx.clamp_min(0) * S + torch.arange(S, device=dev)[None, :, None]).reshape(-1)
-                # the bottom hangs from the waistband's skinned rest position (the pin target, also
-                # under a shirt), the top from its sleeves as they are now
-                a_skinned = (torch.as_tensor(np.stack([x.bottom >= 0.5 for x in garments]), device=dev)
-                             & ~torch.as_tensor(np.stack([_top_panel(self.body, x) for x in garments]), device=dev)
-                             ).transpose(0, 1)[..., None, None]  # (N, S, 1, 1)
-            cov_v = covered0.transpose(0, 1)[..., None]
-            if p.folds:
-                fold = self.fold_setup(garments, r0, L_edge, free, body.rest_joints(betas))
-            inv_deg = self.inv_deg.reshape(-1, 1, 1)
-            down = torch.zeros(1, 1, 3, dtype=dt, device=dev)
-            down[..., 1] = -p.gravity_step
-            disp = torch.empty(S, T, N, 3, dtype=dt, device=dev)
-            covered = torch.empty(S, T, N, dtype=torch.bool, device=dev)
-            spikes = torch.empty(S, T, dtype=torch.int64, device=dev)
-            clipped = torch.empty(S, T, dtype=torch.int64, device=dev)
-            # garment interior: the vertex and all its ring neighbours covered at rest
-            bare = (~covered0).transpose(0, 1).to(dt)  # (N, S)
-            nb_bare = torch.zeros_like(bare).index_add_(0, ei, bare[ej]).index_add_(0, ej, bare[ei])
-            interior = ((nb_bare == 0) & (bare == 0)).transpose(0, 1)  # (S, N)
-            deg_e = torch.bincount(e.reshape(-1), minlength=N).to(dt).clamp_min(1).reshape(1, N, 1)
-            posed_all = torch.empty(S, T, N, 3, dtype=dt, device=dev) if keep_posed else None
-            canon_all = torch.empty(S, T, N, 3, dtype=dt, device=dev) if keep_canonical else None
+            c = self._setup(garments, betas)
             canon_prev = None
             for t in tqdm(range(T), desc="draping", disable=not progress, leave=False):
-                pose = poses[:, t]
-                out = body(betas, pose)
-                vb, canon, A = out.vertices, out.canonical_vertices, out.vertex_transforms_3x4
+                out = body(betas, poses[:, t])
+                vb, A = out.vertices, out.vertex_transforms_3x4
                 nb = vertex_normals(vb, body.faces)
-                n_canon = vertex_normals(canon, body.faces)
-                skin = lambda c: (A[..., :3] @ c[..., None])[..., 0] + A[..., 3]
-                x_skin = skin(canon + offset[..., None] * n_canon)
-                x0 = x_skin if canon_prev is None else skin(canon_prev)
-                xs, vbs, nbs = (t_.transpose(0, 1).contiguous() for t_ in (x_skin, vb, nb))
-                x = x0.transpose(0, 1).contiguous()
-                fixed = torch.where(cov_v, xs, vbs)
-                if p.long_range:
-                    anchor_skinned = xs.reshape(-1, 3).index_select(0, a_gather).reshape(N, S, 2, 3)
-                for _ in range(p.iterations):
-                    x = x + down
-                    delta = torch.zeros(x.shape, dtype=x.dtype, device=x.device)
-                    self._distance_constraints(x, delta, ei, ej, L_edge, k_s, k_c)
-                    self._distance_constraints(x, delta, bi, bj, L_bend, k_b, k_b)
-                    x = x + p.relax * delta * inv_deg
-                    x = torch.where(free_v, x, fixed)  # pins first: anchors must not be dragged
-                    if p.long_range:  # long-range attachments: at most the rest distance from each anchor
-                        anchors = torch.where(a_skinned, anchor_skinned,
-                                              x.reshape(-1, 3).index_select(0, a_gather).reshape(N, S, 2, 3))
-                        for k in range(2):
-                            anchor = anchors[:, :, k]
-                            d = x - anchor
-                            dl = torch.linalg.vector_norm(d, dim=-1, keepdim=True)
-                            over = (dl > a_len[:, :, k]) & a_has[:, :, k, None]
-                            x = torch.where(over, anchor + d * (a_len[:, :, k] / dl.clamp_min(1e-9)), x)
-                    off = (x - xs) * (1 - k_tether)  # tethers: a soft pull and a hard limit
-                    dist = torch.linalg.vector_norm(off, dim=-1, keepdim=True)
-                    x = xs + off * (p.tether / dist.clamp_min(p.tether))
-                    depth = ((x - vbs) * nbs).sum(-1, keepdim=True)  # collision with the body
-                    x = x + (p.collision_margin - depth).clamp_min(0) * nbs
-                    x = torch.where(free_v, x, fixed)
-                canon_prev = torch.linalg.solve(A[..., :3], (x.transpose(0, 1) - A[..., 3])[..., None])[..., 0]
+                rest = out.canonical_vertices + c.offset[..., None] * vertex_normals(out.canonical_vertices, body.faces)
+                x_skin = skin(rest, A)      # the rest garment in this pose: the pins, tethers and anchors
+                x0 = x_skin if canon_prev is None else skin(canon_prev, A)   # the warm start
+                x = self._relax(x0, x_skin, vb, nb, c)
+                canon_prev = unskin(x.transpose(0, 1), A)
                 if p.folds:  # the fold layer rides on the relaxed drape; the warm start does not see it
-                    x = x + self.fold_heights(x, fold) * nbs
-                    depth = ((x - vbs) * nbs).sum(-1, keepdim=True)
-                    x = x + (p.collision_margin - depth).clamp_min(0) * nbs
-                x = x.transpose(0, 1)
-                s, hit = self._sample_on_rays(x, vb, nb, covered0)
-                d = self._unpose_offsets(A[..., :3], s[..., None] * nb)
-                clothed = vb + (A[..., :3] @ d[..., None])[..., 0]  # what the body model gives back from D
-                mag = d.norm(dim=-1, keepdim=True)
-                nbr = torch.zeros_like(d).index_add_(1, ei, d[:, ej]).index_add_(1, ej, d[:, ei]) / deg_e
-                spikes[:, t] = (((d - nbr).norm(dim=-1) > p.spike) & interior).sum(1)
-                clipped[:, t] = (mag[..., 0] > p.clip).sum(1)
-                disp[:, t] = d * (p.clip / mag.clamp_min(p.clip))
-                if p.clip < float(mag.max()):
-                    clothed = vb + (A[..., :3] @ disp[:, t][..., None])[..., 0]
-                covered[:, t] = hit
+                    nbs = nb.transpose(0, 1)
+                    x = x + self.fold_heights(x, c.fold) * nbs
+                    x = x + (p.collision_margin - ((x - vb.transpose(0, 1)) * nbs).sum(-1, keepdim=True)).clamp_min(0) * nbs
+                d, hit, clothed, spikes[:, t], clipped[:, t] = self._displacements(x.transpose(0, 1), vb, nb, A, c)
+                disp[:, t], covered[:, t] = d, hit
                 if keep_posed:
                     posed_all[:, t] = clothed
                 if keep_canonical:
                     canon_all[:, t] = canon_prev
         return DrapeResult(disp, covered, spikes, posed=posed_all, canonical_garment=canon_all, clipped=clipped)
+
+    def _setup(self, garments: list[Garment], betas) -> "_Setup":
+        """Everything about S sequences that no frame changes: masks, stiffnesses, the rest
+        garment's edge and bending lengths, the long-range anchors, the fold layer's constants."""
+        body, p = self.body, self.params
+        dt, dev = body.dtype, body.device
+        S, N = len(garments), body.num_vertices
+        stack = lambda name: torch.as_tensor(np.stack([getattr(x, name) for x in garments]), device=dev)  # noqa: E731
+        factor = lambda name: torch.as_tensor([getattr(x.factors, name) for x in garments], dtype=dt,  # noqa: E731
+                                              device=dev).reshape(1, S, 1)
+        covered0, offset = stack("covered"), stack("offset").to(dt)
+        # the waistband is pinned only where the bottom is the outer layer: where the top's hem
+        # hangs over it, pinning would hold the shirt to the waist and stop it rising
+        free = covered0 & ~(stack("waistband") & (stack("top") < 0.5))
+        on_limb = torch.as_tensor(np.isin(body.part_labels, parts_of("upper_arm", "forearm", "thigh", "shin")), device=dev)
+        zero = torch.zeros(S, 72, dtype=dt, device=dev)
+        rest0 = body(betas, zero, displacements=offset[..., None] * vertex_normals(body.shaped(betas), body.faces)
+                     ).canonical_vertices
+        r0 = rest0.transpose(0, 1)  # vertex-first (N, S, 3) inside the solver
+        e, b = self.edges, self.bend
+        L_edge = torch.linalg.vector_norm(r0[e[:, 1]] - r0[e[:, 0]], dim=-1, keepdim=True)
+        c = _Setup(
+            offset=offset, covered0=covered0, free_v=free.transpose(0, 1)[..., None],
+            cov_v=covered0.transpose(0, 1)[..., None],
+            k_tether=torch.where(on_limb, p.sleeve_tether_stiffness, p.tether_stiffness).to(dt).reshape(-1, 1, 1),
+            k_stretch=factor("stretch_stiffness"), k_compress=factor("compression_stiffness"),
+            k_bend=factor("bending_stiffness"), L_edge=L_edge,
+            L_bend=torch.linalg.vector_norm(r0[b[:, 1]] - r0[b[:, 0]], dim=-1, keepdim=True))
+        if p.long_range:
+            a_idx, a_len = self._anchors(garments, rest0, body.rest_joints(betas))
+            c.anchor_has = a_idx.transpose(0, 1) >= 0                               # (N, S, 2)
+            c.anchor_len = a_len.transpose(0, 1)[..., None]                          # (N, S, 2, 1)
+            c.anchor_rows = (a_idx.transpose(0, 1).clamp_min(0) * S
+                             + torch.arange(S, device=dev)[None, :, None]).reshape(-1)
+            # the bottom hangs from the waistband's skinned rest position (the pin target, also
+            # under a shirt), the top from its sleeves as they are now
+            top_panel = torch.as_tensor(np.stack([_top_panel(body, x) for x in garments]), device=dev)
+            c.anchor_skinned = ((stack("bottom") >= 0.5) & ~top_panel).transpose(0, 1)[..., None, None]  # (N, S, 1, 1)
+        if p.folds:
+            c.fold = self.fold_setup(garments, r0, L_edge, free[..., None], body.rest_joints(betas))
+        # garment interior (for the spike count): the vertex and all its ring neighbours covered at rest
+        bare = (~covered0).transpose(0, 1).to(dt)  # (N, S)
+        nb_bare = torch.zeros_like(bare).index_add_(0, e[:, 0], bare[e[:, 1]]).index_add_(0, e[:, 1], bare[e[:, 0]])
+        c.interior = ((nb_bare == 0) & (bare == 0)).transpose(0, 1)  # (S, N)
+        c.deg_e = torch.bincount(e.reshape(-1), minlength=N).to(dt).clamp_min(1).reshape(1, N, 1)
+        return c
+
+    def _relax(self, x0, x_skin, vb, nb, c: "_Setup"):
+        """One frame's position-based dynamics from the warm start x0 (S, N, 3): ``iterations``
+        Jacobi sweeps of gravity, stretch/compression and bending constraints, the pins, the
+        long-range anchors, the tethers to the skinned rest garment x_skin and the collision
+        with the posed body (vb, nb). Returns vertex-first positions (N, S, 3)."""
+        p = self.params
+        N, S = x0.shape[1], x0.shape[0]
+        ei, ej, bi, bj = self.edges[:, 0], self.edges[:, 1], self.bend[:, 0], self.bend[:, 1]
+        xs, vbs, nbs = (t_.transpose(0, 1).contiguous() for t_ in (x_skin, vb, nb))
+        x = x0.transpose(0, 1).contiguous()
+        fixed = torch.where(c.cov_v, xs, vbs)
+        down = torch.zeros(1, 1, 3, dtype=x.dtype, device=x.device)
+        down[..., 1] = -p.gravity_step
+        inv_deg = self.inv_deg.reshape(-1, 1, 1)
+        if p.long_range:
+            anchor_skinned = xs.reshape(-1, 3).index_select(0, c.anchor_rows).reshape(N, S, 2, 3)
+        for _ in range(p.iterations):
+            x = x + down
+            delta = torch.zeros(x.shape, dtype=x.dtype, device=x.device)
+            self._distance_constraints(x, delta, ei, ej, c.L_edge, c.k_stretch, c.k_compress)
+            self._distance_constraints(x, delta, bi, bj, c.L_bend, c.k_bend, c.k_bend)
+            x = x + p.relax * delta * inv_deg
+            x = torch.where(c.free_v, x, fixed)  # pins first: anchors must not be dragged
+            if p.long_range:  # long-range attachments: at most the rest distance from each anchor
+                anchors = torch.where(c.anchor_skinned, anchor_skinned,
+                                      x.reshape(-1, 3).index_select(0, c.anchor_rows).reshape(N, S, 2, 3))
+                for k in range(2):
+                    anchor = anchors[:, :, k]
+                    d = x - anchor
+                    dl = torch.linalg.vector_norm(d, dim=-1, keepdim=True)
+                    over = (dl > c.anchor_len[:, :, k]) & c.anchor_has[:, :, k, None]
+                    x = torch.where(over, anchor + d * (c.anchor_len[:, :, k] / dl.clamp_min(1e-9)), x)
+            off = (x - xs) * (1 - c.k_tether)  # tethers: a soft pull and a hard limit
+            dist = torch.linalg.vector_norm(off, dim=-1, keepdim=True)
+            x = xs + off * (p.tether / dist.clamp_min(p.tether))
+            depth = ((x - vbs) * nbs).sum(-1, keepdim=True)  # collision with the body
+            x = x + (p.collision_margin - depth).clamp_min(0) * nbs
+            x = torch.where(c.free_v, x, fixed)
+        return x
+
+    def _displacements(self, x, vb, nb, A, c: "_Setup"):
+        """The relaxed garment x (S, N, 3) as CAPE's canonical displacements: re-sampled on each
+        body vertex's normal ray, unposed (singular values floored), spikes counted and clipped.
+        Returns (D (S, N, 3), covered (S, N), the clothed mesh the body model gives back from D,
+        spikes (S,), clipped (S,))."""
+        p = self.params
+        e = self.edges
+        s, hit = self._sample_on_rays(x, vb, nb, c.covered0)
+        d = self._unpose_offsets(A[..., :3], s[..., None] * nb)
+        mag = d.norm(dim=-1, keepdim=True)
+        ring_mean = torch.zeros_like(d).index_add_(1, e[:, 0], d[:, e[:, 1]]).index_add_(1, e[:, 1], d[:, e[:, 0]]) / c.deg_e
+        spikes = (((d - ring_mean).norm(dim=-1) > p.spike) & c.interior).sum(1)
+        clipped = (mag[..., 0] > p.clip).sum(1)
+        d = d * (p.clip / mag.clamp_min(p.clip))
+        clothed = vb + (A[..., :3] @ d[..., None])[..., 0]  # what the body model gives back from D
+        return d, hit, clothed, spikes, clipped
 
     def _unpose_offsets(self, A3, off):
         """Canonical displacements d with A3 · d = off (S, N, 3) for blended transforms A3
