@@ -1,11 +1,8 @@
 """The train and evaluate commands: a tiny run on the shipped sample, resumable, and clear exits."""
-from cape_lite import cli, config
-from cape_lite.train import trainer as train, checkpoint
+from cape_lite import cli
+from cape_lite.train import checkpoint
 from cape_lite.data.synthcape import SAMPLE_PATH
-from cape_lite.data import cape_raw, splits
-from cape_lite.data import synthcape  # noqa: F401
-from cape_lite.body.smpl import body_hash, load_body_cached  # noqa: F401
-from cape_lite.data.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401
+from cape_lite.body.smpl import load_body_cached
 
 
 def test_train_command_runs_resumes_and_exports(tmp_path, capsys):

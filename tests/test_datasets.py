@@ -11,11 +11,9 @@ from cape_lite.data import datasets as ds, cape_raw, splits
 from cape_lite.body.smpl import PARENTS, BodyModel
 from cape_lite.data.datasets import DatasetError
 from cape_lite.body.poses import pose_condition
-from cape_lite import config
-from cape_lite.train import checkpoint
 from cape_lite.data import synthcape  # noqa: F401
-from cape_lite.body.smpl import body_hash, load_body_cached  # noqa: F401
-from cape_lite.data.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401
+from cape_lite.body.smpl import body_hash
+from cape_lite.data.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_label
 
 
 # --------------------------------------------------------------------------------------

@@ -5,12 +5,7 @@ import trimesh
 
 from cape_lite.demo import DRESS_POSES, DRESS_SAMPLES, run_dressing
 from cape_lite.nn.model import CAPE, model_config
-from cape_lite import config
-from cape_lite.data import cape_raw, splits
-from cape_lite.train import checkpoint
-from cape_lite.data import synthcape  # noqa: F401
-from cape_lite.body.smpl import body_hash, load_body_cached  # noqa: F401
-from cape_lite.data.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401
+from cape_lite.data.clothing import CLOTHING_TYPES
 
 
 def test_dressing_writes_pictures_and_meshes(tmp_path):

@@ -1,5 +1,4 @@
 """Table 2: the PCA baseline, CoMA configs, per-vertex errors, the table, and run_table2."""
-import importlib.util
 import math
 
 import numpy as np
@@ -13,12 +12,7 @@ from cape_lite.train.evaluate import (
     evaluate_models, model_reconstructor, pca_reconstructor, per_vertex_errors, summarize)
 from cape_lite.train.table2 import load_table2, save_table2, table2_markdown
 from cape_lite.nn.model import CAPE, clothed_region_mask, model_config
-from cape_lite import config
-from cape_lite.data import cape_raw, splits
-from cape_lite.train import checkpoint
-from cape_lite.data import synthcape  # noqa: F401
-from cape_lite.body.smpl import body_hash, load_body_cached  # noqa: F401
-from cape_lite.data.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401
+from cape_lite.body.smpl import load_body_cached
 
 
 @pytest.fixture(scope="module")

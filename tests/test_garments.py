@@ -1,13 +1,9 @@
 import numpy as np
 import pytest
 
-from cape_lite import load_body, config
+from cape_lite import load_body
 from cape_lite.data.garments import FACTOR_RANGES, GarmentError, make_garment, sample_factors
-from cape_lite.data import cape_raw, splits
-from cape_lite.train import checkpoint
-from cape_lite.data import synthcape  # noqa: F401
-from cape_lite.body.smpl import body_hash, load_body_cached  # noqa: F401
-from cape_lite.data.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_index, clothing_indices, clothing_label  # noqa: F401
+from cape_lite.data.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_index
 
 
 @pytest.fixture(scope="module")

@@ -9,12 +9,7 @@ import cape_lite
 from cape_lite.nn import losses
 from cape_lite.mesh.geometry import mesh_edges
 from cape_lite.nn.model import clothed_region_mask
-from cape_lite import config
-from cape_lite.data import cape_raw, splits
-from cape_lite.train import checkpoint
-from cape_lite.data import synthcape  # noqa: F401
-from cape_lite.body.smpl import body_hash, load_body_cached  # noqa: F401
-from cape_lite.data.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401
+from cape_lite.body.smpl import load_body_cached
 
 f64 = torch.float64
 # a tiny "mesh": 4 vertices, edges of two triangles (0 1 2) and (0 2 3)

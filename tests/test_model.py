@@ -11,11 +11,7 @@ from cape_lite.mesh.graph import ChebConv, ResBlock
 from cape_lite.mesh.mesh_sampling import mesh_sampling
 from cape_lite.nn.model import CAPE, N_CLOTHING, POSE_DIM, ModelConfig, PatchDiscriminator, model_config
 from cape_lite import config
-from cape_lite.data import cape_raw, splits
-from cape_lite.train import checkpoint
-from cape_lite.data import synthcape  # noqa: F401
-from cape_lite.body.smpl import body_hash, load_body_cached  # noqa: F401
-from cape_lite.data.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401
+from cape_lite.body.smpl import load_body_cached
 
 B = 3
 

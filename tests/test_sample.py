@@ -4,17 +4,13 @@ import numpy as np
 import pytest
 import torch
 
-from cape_lite import load_body, config
+from cape_lite import load_body
 from cape_lite.nn.model import CAPE, model_config
 from cape_lite.body.poses import named_pose
 from cape_lite.data.clothing import clothing_one_hot
 from cape_lite.sample.generate import dress
 from _rounding import assert_equal_up_to_rounding, row_tolerance
-from cape_lite.data import cape_raw, splits
-from cape_lite.train import checkpoint
-from cape_lite.data import synthcape  # noqa: F401
-from cape_lite.body.smpl import body_hash, load_body_cached  # noqa: F401
-from cape_lite.data.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401
+from cape_lite.data.clothing import CLOTHING_TYPES
 
 
 @pytest.fixture(scope="module")

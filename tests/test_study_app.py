@@ -294,8 +294,11 @@ def test_a_rater_side_classifier_on_http_responses_is_at_chance(tmp_path):
     assert next(iter(by_kind["test"]))[-1] is False and next(iter(by_kind["practice"]))[-1] is True
     text = "\n".join(bodies)
     assert "kind" not in text and "catch" not in text
-    assert not any(tid in text for tid in plan.trials)  # the study's own names never leave the server
-    assert not any(i.file in text or i.item_id in text for i in plan.items.values())
+    # the study's own names never leave the server: searched as whole tokens, since a fixture id
+    # such as 'c001' is also a string of hex digits and may turn up inside a random opaque id
+    token = lambda name: re.search(rf"(?<![0-9A-Za-z_-]){re.escape(name)}(?![0-9A-Za-z_-])", text)  # noqa: E731
+    assert not any(token(tid) for tid in plan.trials)
+    assert not any(token(i.file) or token(i.item_id) for i in plan.items.values())
 
 
 # ---------------------------------------------------------------------------- malformed answers: 4xx, never 5xx

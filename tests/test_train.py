@@ -9,15 +9,13 @@ import numpy as np
 import pytest
 import torch
 
-from cape_lite.data import datasets, cape_raw, splits
 from cape_lite.nn import model
-from cape_lite.train import trainer as train, checkpoint
+from cape_lite.train import checkpoint
 from cape_lite.train.checkpoint import CheckpointError
 from cape_lite.train.trainer import Trainer, TrainingDiverged
 from cape_lite import config
 from cape_lite.data import synthcape  # noqa: F401
-from cape_lite.body.smpl import body_hash, load_body_cached  # noqa: F401
-from cape_lite.data.clothing import CLOTHING_TYPES, ClothingTypeError, clothing_indices, clothing_label  # noqa: F401
+from cape_lite.body.smpl import load_body_cached
 
 FRAMES = np.array([0, 5, 10, 15, 20, 25, 30, 35])   # 8 frames over all four outfits
 VAL = np.array([2, 13, 40])

@@ -43,7 +43,8 @@ from .render import Camera, RenderError, render_silhouette
 from ..sample.generate import load_pretrained
 
 __all__ = ["FitError", "OPENPOSE_BODY25", "BODY25_TO_SMPL", "openpose_to_smpl", "load_openpose_json",
-           "PosePrior", "fit_pose_prior", "load_pose_prior", "POSE_PRIOR_PATH", "gmof", "angle_prior",
+           "PosePrior", "fit_pose_prior", "load_pose_prior", "POSE_PRIOR_PATH", "gmof", "angle_prior", "ANGLE_PRIOR",
+           "prior_poses",
            "body_joints", "project_joints", "init_translation", "smplify", "smplify_cape", "FitResult",
            "aligned_vertex_error", "check_keypoints", "check_masks", "check_fit_config"]
 

@@ -25,11 +25,12 @@ from ..config import ModelConfig, TrainConfig
 from ..mesh.mesh_sampling import MeshSampling
 from ..nn.model import CAPE
 from ..nn.latent import LatentDensity
+from .state import new_epoch_acc
 
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "READABLE_VERSIONS", "CHECKPOINT_NAME", "RESUMABLE_FIELDS",
-           "CheckpointError", "DISCRIMINATOR_FIELDS", "relevant_train_dict", "relevant_model_dict", "dataset_hash", "index_hash", "body_record", "read_checkpoint", "check_body",
-           "check_resumable", "load_checkpoint", "export_generator", "sampling_state", "attach", "new_epoch_acc",
-           "nets_state", "load_nets_state", "training_state", "restore_training"]
+           "CheckpointError", "DISCRIMINATOR_FIELDS", "relevant_train_dict", "relevant_model_dict", "dataset_hash",
+           "index_hash", "body_record", "read_checkpoint", "check_body", "check_resumable", "load_checkpoint",
+           "export_generator", "sampling_state", "attach", "training_state", "restore_training"]
 
 CHECKPOINT_FORMAT = "cape_lite.checkpoint"  # a file-format tag, not a module path: existing checkpoints carry it
 CHECKPOINT_VERSION = 2
@@ -281,66 +282,44 @@ def attach(checkpoint, sampling: MeshSampling | None = None, latent_density=None
 
 
 # --------------------------------------------------------------------------------------
-# a trainer's state
+# a run's state in its checkpoint (the state itself: train/state.py)
 # --------------------------------------------------------------------------------------
 
-def new_epoch_acc() -> dict:
-    """The running sums of the epoch in progress (its row of the log is their mean)."""
-    return {"n": 0, "seconds": 0.0, "terms": {}}
-
-
-def nets_state(tr) -> dict:
-    """A trainer's networks, optimisers and schedulers, as state dicts."""
-    D = tr.discriminator
-    return {"model": tr.model.state_dict(),
-            "discriminator": None if D is None else D.state_dict(),
-            "optimizer": tr.optimizer.state_dict(), "scheduler": tr.scheduler.state_dict(),
-            "disc_optimizer": None if D is None else tr.disc_optimizer.state_dict(),
-            "disc_scheduler": None if D is None else tr.disc_scheduler.state_dict()}
-
-def load_nets_state(tr, ck: dict):
-    """The inverse of :func:`nets_state`."""
-    tr.model.load_state_dict(ck["model"])
-    tr.optimizer.load_state_dict(ck["optimizer"])
-    tr.scheduler.load_state_dict(ck["scheduler"])
-    if tr.discriminator is not None:
-        tr.discriminator.load_state_dict(ck["discriminator"])
-        tr.disc_optimizer.load_state_dict(ck["disc_optimizer"])
-        tr.disc_scheduler.load_state_dict(ck["disc_scheduler"])
-
-
-def training_state(tr, rngs=None) -> dict:
-    """Everything a trainer's checkpoint holds (format 2): the configs, the data/frames/body
-    identity, the step, the history and the running sums of an epoch cut short, the networks'
-    states, the mesh sampling and every rank's RNG state (``rngs``: gathered already)."""
+def training_state(state, run: dict, rngs: list) -> dict:
+    """Everything a run's checkpoint holds (format 2): the run's identity (``run``: the configs,
+    data, frames, body, number of processes and epoch length, as ``Trainer.run_record()``), the
+    :class:`~cape_lite.train.state.TrainState` (step, history, the running sums of an epoch cut
+    short, the networks, optimisers and schedulers), the mesh sampling and every rank's RNG
+    state (``rngs``: gathered already)."""
     import cape_lite
+    spe = int(run["steps_per_epoch"])
     return {"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION,
             "cape_lite_version": cape_lite.__version__,
-            "model_config": tr.model_config.to_dict(), "train_config": tr.train_config.to_dict(),
-            "dataset_sha256": dataset_hash(tr.data), "train_idx_sha256": index_hash(tr.train_idx),
-            "body": body_record(tr.body), "world_size": tr.world_size,
-            "epoch": tr.epoch, "step": tr.step, "steps_per_epoch": tr.steps_per_epoch,
-            "history": [dict(r) for r in tr.history], "epoch_acc": tr._acc,
+            "model_config": run["model_config"].to_dict(), "train_config": run["train_config"].to_dict(),
+            "dataset_sha256": dataset_hash(run["data"]), "train_idx_sha256": index_hash(run["train_idx"]),
+            "body": body_record(run["body"]), "world_size": run["world_size"],
+            "epoch": state.step // spe, "step": state.step, "steps_per_epoch": spe,
+            "history": [dict(r) for r in state.history], "epoch_acc": state.epoch_acc,
             # the coarse meshes and sampling matrices: loading needs no decimation library
-            "sampling": sampling_state(tr.model.sampling),
-            **nets_state(tr), "rng": {"ranks": rngs if rngs is not None else tr._rng_states()}}
+            "sampling": sampling_state(state.model.sampling),
+            **state.nets(), "rng": {"ranks": rngs}}
 
 
-def restore_training(tr, ck: dict):
-    """Load a checkpoint (format 1 or 2) into a trainer built with the same configs."""
+def restore_training(state, ck: dict, rank: int = 0, path=None):
+    """Load a checkpoint (format 1 or 2) into a :class:`~cape_lite.train.state.TrainState` built
+    with the same configs (``rank``: whose RNG state to take; ``path`` names the file in errors)."""
     try:
-        load_nets_state(tr, ck)
+        state.load_nets(ck)
     except (RuntimeError, KeyError, ValueError, TypeError) as e:
-        raise CheckpointError(f"{tr.checkpoint_path} does not fit this network: {e}") from e
-    tr.step = int(ck["step"])
-    tr.history = [dict(r) for r in ck["history"]]
+        raise CheckpointError(f"{path} does not fit this network: {e}") from e
+    state.step = int(ck["step"])
+    state.history = [dict(r) for r in ck["history"]]
     rng = ck["rng"]
     if "ranks" in rng:
-        tr.generator.set_state(rng["ranks"][tr.rank]["generator"])
-        tr._acc = ck.get("epoch_acc") or new_epoch_acc()
+        state.generator.set_state(rng["ranks"][rank]["generator"])
+        acc = ck.get("epoch_acc") or new_epoch_acc()
     else:  # format 1: ε came from the global torch RNG, saved under 'torch'; the epoch's sums in 'partial'
-        tr.generator.set_state(rng["torch"])
-        tr._acc = ck.get("partial") or new_epoch_acc()
-    tr._acc = {"n": int(tr._acc["n"]), "seconds": float(tr._acc["seconds"]),
-                 "terms": {k: float(v) for k, v in tr._acc["terms"].items()}}
-    tr._saved_step = tr.step
+        state.generator.set_state(rng["torch"])
+        acc = ck.get("partial") or new_epoch_acc()
+    state.epoch_acc = {"n": int(acc["n"]), "seconds": float(acc["seconds"]),
+                       "terms": {k: float(v) for k, v in acc["terms"].items()}}

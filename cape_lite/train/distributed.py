@@ -11,13 +11,15 @@ from __future__ import annotations
 
 import os
 import warnings
+from dataclasses import dataclass, field
 from datetime import timedelta
+from typing import Callable
 
 import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["DistributedError", "DataParallel", "world", "init_distributed"]
+__all__ = ["DistributedError", "Ranks", "world", "init_distributed"]
 
 
 class DistributedError(RuntimeError):
@@ -67,16 +69,22 @@ def init_distributed(backend: str | None = None, timeout_s: float | None = None)
 # the trainer's side of a data-parallel run
 # --------------------------------------------------------------------------------------
 
-class DataParallel:
-    """What :class:`cape_lite.train.trainer.Trainer` does differently when several processes train:
-    each takes its share of a global batch, wraps its step modules in DDP, sums through
-    collectives and gathers every rank's RNG state; a failed collective becomes a
-    :class:`DistributedError` that names the checkpoint to resume from. Expects ``rank``,
-    ``world_size``, ``device``, ``generator``, ``train_config``, ``checkpoint_path``, ``step``
-    and ``_saved_step`` on the instance."""
+@dataclass
+class Ranks:
+    """This process's place in a data-parallel run, and what the trainer does differently when
+    several processes train: each takes its share of a global batch, wraps its step modules in
+    DDP, sums through collectives and gathers every rank's RNG state. A failed collective becomes
+    the :class:`DistributedError` that ``lost(error, what)`` builds (the trainer's: it names the
+    checkpoint to resume from)."""
 
-    def _wrap(self, module: nn.Module):
-        """DDP around a step module when several processes train; ``torch.compile`` when asked."""
+    rank: int
+    world_size: int
+    device: torch.device
+    lost: Callable = field(default=lambda e, what: DistributedError(f"{what} failed: {e}"))
+
+    def wrap(self, module: nn.Module, compile=False) -> nn.Module:
+        """DDP around a step module when several processes train; ``torch.compile`` when asked
+        (``compile``: True for inductor, or a backend's name)."""
         if self.world_size > 1:
             from torch.nn.parallel import DistributedDataParallel as DDP
             with warnings.catch_warnings():
@@ -85,17 +93,17 @@ class DataParallel:
                 warnings.filterwarnings("ignore", category=FutureWarning, message=".*broadcast_buffers.*")
                 module = DDP(module, device_ids=[self.device.index] if self.device.type == "cuda" else None,
                              broadcast_buffers=False)
-        c = self.train_config.compile
-        if c:
-            module = torch.compile(module, backend="inductor" if c is True else c)
+        if compile:
+            module = torch.compile(module, backend="inductor" if compile is True else compile)
         return module
 
-    def _shard(self, idx) -> tuple:
+    def shard(self, idx) -> tuple:
         """This process's contiguous share of a global batch and where it starts in it."""
         parts = np.array_split(np.asarray(idx), self.world_size)
         return parts[self.rank], sum(len(p) for p in parts[:self.rank])
 
-    def _all_reduce(self, t: torch.Tensor, what: str) -> torch.Tensor:
+    def all_reduce(self, t: torch.Tensor, what: str) -> torch.Tensor:
+        """The sum of ``t`` over the processes (``t`` itself in a single process), on the CPU."""
         if self.world_size == 1:
             return t
         import torch.distributed as dist
@@ -103,20 +111,12 @@ class DataParallel:
         try:
             dist.all_reduce(t)
         except RuntimeError as e:
-            raise self._peer_lost(e, what) from e
+            raise self.lost(e, what) from e
         return t.cpu()
 
-    def _peer_lost(self, e, what) -> DistributedError:
-        ck = f"{self.checkpoint_path} (step {self._saved_step})" if self._saved_step is not None else \
-            f"{self.checkpoint_path}, if one was written"
-        return DistributedError(
-            f"rank {self.rank} of {self.world_size}: {what} failed at step {self.step + 1}: another process of the "
-            f"run probably died or lost the network ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}). "
-            f"The last checkpoint is {ck}: relaunch the same {self.world_size} processes with --resume")
-
-    def _rng_states(self) -> list:
-        """Every rank's RNG state (the trainer's generator), gathered to all ranks."""
-        mine = {"generator": self.generator.get_state()}
+    def rng_states(self, generator: torch.Generator) -> list:
+        """Every rank's RNG state (its ε generator), gathered to all ranks."""
+        mine = {"generator": generator.get_state()}
         if self.world_size == 1:
             return [mine]
         import torch.distributed as dist
@@ -124,5 +124,5 @@ class DataParallel:
         try:
             dist.all_gather_object(states, mine)
         except RuntimeError as e:
-            raise self._peer_lost(e, "gathering the RNG states for the checkpoint") from e
+            raise self.lost(e, "gathering the RNG states for the checkpoint") from e
         return states

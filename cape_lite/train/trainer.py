@@ -48,19 +48,19 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch import nn
+
+from tqdm.auto import tqdm
 
 from .._io import atomic_write, write_csv_rows
 from ..body.smpl import load_body_cached
-from .checkpoint import (
-    CHECKPOINT_NAME, check_resumable, load_nets_state, nets_state, new_epoch_acc, read_checkpoint,
-    restore_training, training_state)
+from .checkpoint import CHECKPOINT_NAME, check_resumable, read_checkpoint, restore_training, training_state
 from ..config import ModelConfig, TrainConfig, device as default_device
 from ..data.datasets import check_data_body, frame_indices
-from .distributed import DataParallel, DistributedError, init_distributed, world  # noqa: F401 (re-exported)
+from .distributed import DistributedError, Ranks, init_distributed, world  # noqa: F401 (re-exported)
 from ..mesh.geometry import mesh_edges
-from ..nn.losses import discriminator_gan_loss, generator_loss
 from ..nn.model import CAPE, PatchDiscriminator, clothed_region_mask
+from .state import TrainState, new_epoch_acc
+from .steps import DiscriminatorStep, GeneratorStep, StepContext, discriminator_update, generator_update
 
 __all__ = ["Trainer", "TrainingDiverged", "DistributedError", "LOG_NAME", "init_distributed", "world"]
 
@@ -72,41 +72,10 @@ class TrainingDiverged(RuntimeError):
 
 
 # --------------------------------------------------------------------------------------
-# the step modules (what DDP wraps)
-# --------------------------------------------------------------------------------------
-
-class _GeneratorStep(nn.Module):
-    """The generator's training forward with ε given: z = μ + σ·ε, the reconstruction, μ, log σ².
-    (``CAPE.forward`` draws ε from the global RNG; the trainer draws it from its own generator, for
-    the whole global batch, so that 1 and N processes see the same numbers.) The module DDP wraps."""
-
-    def __init__(self, G: CAPE):
-        super().__init__()
-        self.G = G
-
-    def forward(self, disp, rot, clo, eps):
-        mu, logvar = self.G.encode(disp, rot, clo)
-        z = mu + torch.exp(0.5 * logvar) * eps if logvar is not None else mu
-        return self.G.decode(z, rot, clo), mu, logvar
-
-
-class _DiscriminatorStep(nn.Module):
-    """The discriminator's logits of the real and of the (detached) generated batch: one forward
-    of the module DDP wraps."""
-
-    def __init__(self, D: PatchDiscriminator):
-        super().__init__()
-        self.D = D
-
-    def forward(self, real, fake, rot, clo):
-        return self.D(real, rot, clo), self.D(fake, rot, clo)
-
-
-# --------------------------------------------------------------------------------------
 # the trainer
 # --------------------------------------------------------------------------------------
 
-class Trainer(DataParallel):
+class Trainer:
     """Trains a :class:`~cape_lite.nn.model.CAPE` (and its :class:`~cape_lite.nn.model.PatchDiscriminator`
     when ``model_config.discriminator``) on the frames ``train_idx`` of ``data``. Taught in
     ``notebooks/05_training_and_evaluation.ipynb``.
@@ -152,10 +121,12 @@ class Trainer(DataParallel):
             raise TypeError(f"train_config must be a train.TrainConfig, got {type(train_config).__name__}")
         self.model_config, self.train_config = model_config, train_config
         self.data, self.out_dir = data, Path(out_dir)
-        self.rank, self.world_size = world()
-        if device is None and self.world_size > 1 and torch.cuda.is_available():
+        rank, world_size = world()
+        if device is None and world_size > 1 and torch.cuda.is_available():
             device = torch.device("cuda", torch.cuda.current_device())
         self.device = torch.device(device) if device is not None else default_device()
+        self.ranks = Ranks(rank, world_size, self.device, lost=self._peer_lost)
+        self.rank, self.world_size = rank, world_size
         self.progress, self.callbacks = progress and self.rank == 0, tuple(callbacks)
         self.body = body = load_body_cached(model_config.body)
         check_data_body(data, body)
@@ -176,44 +147,47 @@ class Trainer(DataParallel):
         # the initial weights depend on the seed only, and leave the caller's global RNG alone
         with torch.random.fork_rng(devices=[]):
             torch.random.default_generator.manual_seed(int(tc.seed))
-            self.model = CAPE(model_config)
+            G = CAPE(model_config)
             # with disc_shared_condition D reads G's condition networks (by reference; G alone trains them)
-            self.discriminator = PatchDiscriminator(
-                model_config, condition_nets=self.model.cond if model_config.disc_shared_condition else None) \
+            D = PatchDiscriminator(model_config, condition_nets=G.cond if model_config.disc_shared_condition else None) \
                 if model_config.discriminator else None
-        self.model.set_normalization(data.disp[self.train_idx])  # the training frames' statistics only
-        self.model = self.model.to(self.device)
-        if self.discriminator is not None:
-            self.discriminator = self.discriminator.to(self.device)
-        #: the ε of the re-parameterisation: one draw per global batch, the same in every process
-        self.generator = torch.Generator().manual_seed(int(tc.seed))
-
-        self.optimizer = self._make_optimizer(self.model.parameters(), tc.lr)
-        self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer, gamma=tc.lr_decay)
-        if self.discriminator is not None:
-            self.disc_optimizer = self._make_optimizer(self.discriminator.parameters(), tc.disc_lr)
-            self.disc_scheduler = torch.optim.lr_scheduler.ExponentialLR(self.disc_optimizer, gamma=tc.lr_decay)
-        else:
-            self.disc_optimizer = self.disc_scheduler = None
-        self._g_step, self._d_step = self._wrap(_GeneratorStep(self.model)), (
-            self._wrap(_DiscriminatorStep(self.discriminator)) if self.discriminator is not None else None)
-
+        G.set_normalization(data.disp[self.train_idx])  # the training frames' statistics only
+        G = G.to(self.device)
+        D = D.to(self.device) if D is not None else None
+        opt = self._make_optimizer(G.parameters(), tc.lr)
+        d_opt = self._make_optimizer(D.parameters(), tc.disc_lr) if D is not None else None
+        decay = lambda o: torch.optim.lr_scheduler.ExponentialLR(o, gamma=tc.lr_decay) if o is not None else None  # noqa: E731
+        #: the run's state — what the checkpoint saves; the ε of the re-parameterisation come from
+        #: its generator, one draw per global batch, the same in every process
+        self.state = TrainState(G, D, opt, decay(opt), d_opt, decay(d_opt), torch.Generator().manual_seed(int(tc.seed)))
         mask = torch.as_tensor(clothed_region_mask(body), dtype=torch.bool)
         edges = torch.as_tensor(mesh_edges(body.faces), dtype=torch.long)
         # the loss drops edges leaving the region each call; doing it once here saves that work
-        self.mask = mask.to(self.device)
-        self.edges = edges[mask[edges].all(1)].to(self.device)
+        self.ctx = StepContext(model_config, tc, mask.to(self.device), edges[mask[edges].all(1)].to(self.device),
+                               self.ranks.wrap(GeneratorStep(G), tc.compile),
+                               self.ranks.wrap(DiscriminatorStep(D), tc.compile) if D is not None else None,
+                               self.ranks, self._autocast)
+        self.mask, self.edges = self.ctx.mask, self.ctx.edges
         # zero-copy views of the data: batches are gathered from them, then moved to the device
-        self._disp = torch.from_numpy(np.ascontiguousarray(data.disp, dtype=np.float32))
-        self._rot = torch.from_numpy(np.ascontiguousarray(data.rot, dtype=np.float32))
-        self._clo = torch.from_numpy(np.ascontiguousarray(data.clo_label, dtype=np.float32))
-        self.step, self.history, self._acc = 0, [], new_epoch_acc()
+        self._arrays = tuple(torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))
+                             for a in (data.disp, data.rot, data.clo_label))
         self._order = (None, None)
         self._saved_step, self._last_save = None, time.monotonic()  # the checkpoint's step, when written
         # a second fresh fit() must start from these, not from the weights the first one left
         # (serialised: deepcopy cannot copy the sparse CSR sampling matrices)
         self._initial = io.BytesIO()
-        torch.save(nets_state(self), self._initial)
+        torch.save(self.state.nets(), self._initial)
+
+    # the state's parts under their familiar names (trainer.model, trainer.step, …)
+    model = property(lambda self: self.state.model)
+    discriminator = property(lambda self: self.state.discriminator)
+    optimizer = property(lambda self: self.state.optimizer)
+    disc_optimizer = property(lambda self: self.state.disc_optimizer)
+    scheduler = property(lambda self: self.state.scheduler)
+    disc_scheduler = property(lambda self: self.state.disc_scheduler)
+    generator = property(lambda self: self.state.generator)
+    step = property(lambda self: self.state.step)
+    history = property(lambda self: self.state.history)
 
     # ---- set-up ----
     def _indices(self, idx, name) -> np.ndarray:
@@ -264,8 +238,7 @@ class Trainer(DataParallel):
         t = torch.from_numpy(np.asarray(idx))
         cuda = self.device.type == "cuda"
         # pinned host memory lets the copies overlap the GPU's work (non_blocking)
-        return tuple((a[t].pin_memory() if cuda else a[t]).to(self.device, non_blocking=True)
-                     for a in (self._disp, self._rot, self._clo))
+        return tuple((a[t].pin_memory() if cuda else a[t]).to(self.device, non_blocking=True) for a in self._arrays)
 
     def _autocast(self):
         if self.train_config.amp and self.device.type == "cuda":
@@ -273,6 +246,14 @@ class Trainer(DataParallel):
         return contextlib.nullcontext()
 
     # ---- one step ----
+    def _peer_lost(self, e, what) -> DistributedError:
+        ck = f"{self.checkpoint_path} (step {self._saved_step})" if self._saved_step is not None else \
+            f"{self.checkpoint_path}, if one was written"
+        return DistributedError(
+            f"rank {self.rank} of {self.world_size}: {what} failed at step {self.step + 1}: another process of the "
+            f"run probably died or lost the network ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}). "
+            f"The last checkpoint is {ck}: relaunch the same {self.world_size} processes with --resume")
+
     def _guard(self, values: dict, epoch: int):
         bad = [k for k, v in values.items() if not math.isfinite(v)]
         if bad:
@@ -292,11 +273,13 @@ class Trainer(DataParallel):
     def _step(self, idx, epoch, generator, vote: bool) -> tuple:
         """train_step, and the sum over the processes of their ``vote`` (added to the losses'
         collective: rank 0 tells the others that a checkpoint is due at no extra cost)."""
-        tc, G, D = self.train_config, self.model, self.discriminator
+        st, ctx = self.state, self.ctx
+        G, D = st.model, st.discriminator
         epoch = self.epoch if epoch is None else epoch
-        gen = self.generator if generator is None else generator
+        gen = st.generator if generator is None else generator
+        guard = lambda values: self._guard(values, epoch)  # noqa: E731
         idx = np.asarray(idx)
-        local, start = self._shard(idx)
+        local, start = self.ranks.shard(idx)
         # the shares' losses are means over b frames; weighted by b·W/B, DDP's mean of the
         # gradients is the gradient of the mean over the global batch (b = B/W: weight 1)
         weight = len(local) * self.world_size / len(idx)
@@ -308,59 +291,21 @@ class Trainer(DataParallel):
             eps = eps.to(self.device, non_blocking=True)
         G.train()
         with self._autocast():
-            recon, mu, logvar = self._g_step(disp, rot, clo, eps)
+            recon, mu, logvar = ctx.g_step(disp, rot, clo, eps)
         recon = recon.float()
-        out = {}
+        out, fake_logits = {}, None
         if D is not None:
-            D.train()
-            D.requires_grad_(True)
-            shared = D.cond is None and G.cond is not None and self.model_config.disc_shared_condition
-            if shared:  # D's own loss must not train G's condition networks
-                G.cond.requires_grad_(False)
-            fake_in, real_in = G.normalize(recon.detach()), G.normalize(disp)
-            for _ in range(tc.disc_updates):  # an update ratio > 1 lets a slow D keep up with G
-                with self._autocast():
-                    real_l, fake_l = self._d_step(real_in, fake_in, rot, clo)
-                d_loss = discriminator_gan_loss(real_l.float(), fake_l.float(), tc.loss_weights.label_smoothing)
-                d_val = float(self._all_reduce((d_loss.detach() * share).reshape(1).cpu(), "the discriminator's loss")[0]) \
-                    if self.world_size > 1 else d_loss.item()
-                self._guard({"disc": d_val}, epoch)
-                self.disc_optimizer.zero_grad(set_to_none=True)
-                # scaled by γ_gan as the release's loss_d (Adam barely notices; SGD's step does)
-                (d_loss * (weight * tc.loss_weights.gan)).backward()
-                self.disc_optimizer.step()
-            if shared:
-                G.cond.requires_grad_(True)
-            out["disc"] = d_val
+            out["disc"] = discriminator_update(st, ctx, G.normalize(disp), G.normalize(recon.detach()), rot, clo,
+                                               weight, share, guard)
             # the generator's step needs gradients through D, not of D's own weights (the bare
             # network, not DDP's wrapper: D's weights get no gradient here to average)
             D.requires_grad_(False)
             with self._autocast():
                 fake_logits = D(G.normalize(recon), rot, clo).float()
-        else:
-            fake_logits = None
-        # the losses are taken on standardised displacements (units of the data's std, as the
-        # release's normalised data): in metres an L1 of ~3e-3 would leave γ_kl·KL dominant and
-        # collapse the posterior; the discriminator sees the same units
-        terms = generator_loss(G.normalize(recon), G.normalize(disp), mu.float(), None if logvar is None else logvar.float(),
-                               self.edges, self.mask, fake_logits=fake_logits, weights=tc.loss_weights)
-        # one device sync (and one collective) for all terms
-        stacked = torch.stack([terms[k].detach().float() for k in terms])
-        if self.world_size > 1:
-            reduced = self._all_reduce(torch.cat([(stacked * share).cpu(), torch.tensor([float(vote)])]),
-                                       "the losses' average")
-            values, votes = dict(zip(terms, reduced[:-1].tolist())), float(reduced[-1])
-        else:
-            values, votes = dict(zip(terms, stacked.tolist())), float(vote)
-        self._guard(values, epoch)
-        self.optimizer.zero_grad(set_to_none=True)
-        (terms["total"] * weight if weight != 1.0 else terms["total"]).backward()
-        if tc.grad_clip is not None:  # the release clips the generator's gradients at global norm 5
-            torch.nn.utils.clip_grad_norm_(G.parameters(), tc.grad_clip)
-        self.optimizer.step()
+        values, due = generator_update(st, ctx, recon, disp, mu, logvar, fake_logits, weight, share, vote, guard)
         if D is not None:
             D.requires_grad_(True)
-        return {**values, **out}, votes > 0
+        return {**values, **out}, due
 
     @torch.no_grad()
     def validate(self, idx=None) -> float:
@@ -370,7 +315,7 @@ class Trainer(DataParallel):
         idx = self.val_idx if idx is None else self._indices(idx, "idx")
         if idx is None or len(idx) == 0:
             raise ValueError("validate needs frames: pass val_idx to the Trainer or idx here")
-        idx = np.array_split(idx, self.world_size)[self.rank]
+        idx = self.ranks.shard(idx)[0]
         G = self.model
         was_training = G.training
         G.eval()
@@ -384,8 +329,8 @@ class Trainer(DataParallel):
             count += err.numel()
         G.train(was_training)
         if self.world_size > 1:
-            total, count = self._all_reduce(torch.tensor([total, float(count)], dtype=torch.float64),
-                                            "the validation's sums").tolist()
+            total, count = self.ranks.all_reduce(torch.tensor([total, float(count)], dtype=torch.float64),
+                                                 "the validation's sums").tolist()
         return total / count
 
     @torch.no_grad()
@@ -399,7 +344,7 @@ class Trainer(DataParallel):
             raise ValueError("this model has no discriminator (discriminator=False)")
         if idx is None or len(idx) == 0:
             raise ValueError("discriminator_accuracy needs frames: pass val_idx to the Trainer or idx here")
-        idx = np.array_split(idx, self.world_size)[self.rank]
+        idx = self.ranks.shard(idx)[0]
         G, D = self.model, self.discriminator
         was_g, was_d = G.training, D.training
         G.eval()
@@ -414,28 +359,35 @@ class Trainer(DataParallel):
         G.train(was_g)
         D.train(was_d)
         if self.world_size > 1:
-            right, count = self._all_reduce(torch.tensor([right, count], dtype=torch.float64),
-                                            "the discriminator's accuracy").tolist()
+            right, count = self.ranks.all_reduce(torch.tensor([right, count], dtype=torch.float64),
+                                                 "the discriminator's accuracy").tolist()
         return right / count
 
     def save_checkpoint(self) -> Path:
         """Write ``out_dir/checkpoint.pt`` atomically (the previous one survives an interruption);
         under several processes every rank must call it (the RNG states are gathered) and rank 0
         writes."""
-        state = training_state(self)
+        state = training_state(self.state, self.run_record(), self.ranks.rng_states(self.state.generator))
         self._saved_step, self._last_save = self.step, time.monotonic()
         if self.rank != 0:
             return self.checkpoint_path
         return atomic_write(self.checkpoint_path, lambda f: torch.save(state, f))
 
+    def run_record(self) -> dict:
+        """What identifies this run in its checkpoint (a resumption must match it): the configs,
+        the data, frames and body, the number of processes and the epoch length."""
+        return {"model_config": self.model_config, "train_config": self.train_config, "data": self.data,
+                "train_idx": self.train_idx, "body": self.body, "world_size": self.world_size,
+                "steps_per_epoch": self.steps_per_epoch}
+
     def _fresh(self):
         self._initial.seek(0)
-        load_nets_state(self, torch.load(self._initial, map_location=self.device, weights_only=True))
-        self.generator.manual_seed(int(self.train_config.seed))
-        self.step, self.history, self._acc, self._saved_step = 0, [], new_epoch_acc(), None
+        self.state.load_nets(torch.load(self._initial, map_location=self.device, weights_only=True))
+        self.state.generator.manual_seed(int(self.train_config.seed))
+        self.state.step, self.state.history, self.state.epoch_acc, self._saved_step = 0, [], new_epoch_acc(), None
 
     def _row(self, epoch: int, complete: bool) -> dict:
-        acc = self._acc
+        acc = self.state.epoch_acc
         row = {"epoch": epoch + 1, "step": self.step, "complete": int(complete)}
         row.update({k: v / max(acc["n"], 1) for k, v in acc["terms"].items()})
         if self.val_idx is not None and len(self.val_idx):
@@ -466,13 +418,13 @@ class Trainer(DataParallel):
         the checkpoint intervals excepted), dataset, frames, body or number of processes; without
         a checkpoint it starts afresh. ``resume=False`` starts afresh and overwrites the
         checkpoint and log."""
-        from tqdm.auto import tqdm
         self._saved_step = None
         if resume and self.checkpoint_path.exists():
             ck = read_checkpoint(self.checkpoint_path)
             check_resumable(ck, self.checkpoint_path, self.model_config, self.train_config, self.data,
                             self.train_idx, self.body, world_size=self.world_size)
-            restore_training(self, ck)
+            restore_training(self.state, ck, self.rank, self.checkpoint_path)
+            self._saved_step = self.step
         else:
             self._fresh()
         self._last_save = time.monotonic()
@@ -488,7 +440,7 @@ class Trainer(DataParallel):
                 if self.history and not self.history[-1].get("complete", 1):
                     self.history.pop()  # the cut-short epoch's row is replaced once the epoch goes on
                 if b == 0:
-                    self._acc = new_epoch_acc()
+                    self.state.epoch_acc = new_epoch_acc()
                 idx = self.batch_at(self.step)
                 t0 = time.perf_counter()
                 try:
@@ -499,8 +451,8 @@ class Trainer(DataParallel):
                     if self.world_size > 1:
                         raise self._peer_lost(e, "a collective of the training step") from e
                     raise
-                self.step += 1
-                acc = self._acc
+                self.state.step += 1
+                acc = self.state.epoch_acc
                 acc["terms"] = {k: acc["terms"].get(k, 0.0) + v * len(idx) for k, v in values.items()}
                 acc["n"] += len(idx)
                 acc["seconds"] += time.perf_counter() - t0
@@ -532,10 +484,7 @@ class Trainer(DataParallel):
         tc = self.train_config
         row = self._row(epoch, complete=True)
         self.history.append(row)
-        self.scheduler.step()
-        if self.disc_scheduler is not None:
-            self.disc_scheduler.step()
-        self._acc = new_epoch_acc()
+        self.state.end_epoch()
         if self.rank == 0:
             write_csv_rows(self.log_path, self.history)
         if writer is not None:
