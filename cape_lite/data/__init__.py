@@ -7,5 +7,5 @@
 - :mod:`.datasets` — the packed format shared by SynthCAPE and real CAPE; torch datasets.
 - :mod:`.splits` — splits by whole sequence.
 - :mod:`.cape_raw` — reading the real CAPE data when a user has it.
-- :mod:`.detail` — measures that see detail (spectral bands, normals, spikes).
+- :mod:`.detail` — measures that see detail (spectral bands, normals, spikes), one function each.
 """
