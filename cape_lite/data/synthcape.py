@@ -24,7 +24,8 @@ from .garments import sample_factors, make_garment
 from .drape import Draper, DrapeParams, quality_report
 from .detail import detail_measures, format_detail_measures
 
-__all__ = ["SYNTH_VERSION", "SynthSpec", "synthesize", "synthcape_path", "make_synthcape", "load_sample", "SAMPLE_PATH"]
+__all__ = ["SYNTH_VERSION", "SynthSpec", "synthesize", "synthcape_path", "make_synthcape", "load_sample", "SAMPLE_PATH",
+           "transfer_weights"]
 
 SYNTH_VERSION = 3  # bump whenever drape/garments/poses change what a spec generates (3: the fold layer)
 
@@ -49,8 +50,10 @@ class SynthSpec:
                          out_body=p.model_body)
 
 
-def _transfer_weights(src: BodyModel, dst: BodyModel):
-    """Barycentric weights of each dst template vertex's closest point on the src template."""
+def transfer_weights(src: BodyModel, dst: BodyModel):
+    """How a field on ``src`` is carried to ``dst`` (the drape is simulated on one body and stored
+    on another): each dst template vertex's closest point on the src template, as (N_dst, 3)
+    src vertex indices and barycentric weights; ``(w[..., None] * f[..., idx, :]).sum(-2)``."""
     return barycentric_closest_points(src.v_template.double().cpu().numpy(), src.faces.cpu().numpy(),
                                       dst.v_template.double().cpu().numpy())
 
@@ -83,7 +86,7 @@ def synthesize(spec: SynthSpec, progress: bool = True, params=None) -> dict:
     torch.manual_seed(spec.seed)
     sim = load_body_cached(spec.sim_body)
     out = load_body_cached(spec.out_body) if spec.out_body != spec.sim_body else sim
-    tidx, tw = _transfer_weights(sim, out) if out is not sim else (None, None)
+    tidx, tw = transfer_weights(sim, out) if out is not sim else (None, None)
     plan = _sequence_plan(spec)
     draper = Draper(sim, params)
     T = spec.frames

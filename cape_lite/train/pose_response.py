@@ -1,0 +1,148 @@
+"""Does the clothing follow the pose? CAPE's title claim and its Fig. 6 ("local deformation
+changes along with pose"), measured against the drape's own answer.
+
+For fresh outfits of every clothing type, the drape (:class:`cape_lite.data.drape.Draper`, the
+generator of SynthCAPE) carries each garment from the A-pose along a *ramp* to another pose and
+holds it there, so that it settles; its change of displacements ΔD = D(end) − D(start) is the
+ground truth. The model encodes the start frame (μ) and decodes that code under both poses. Per
+ramp, clothing type and region (every vertex covered at both ends, the garment's hem, elbows,
+knees, armpits):
+
+* ``data_mm`` / ``model_mm``: mean |ΔD| per vertex (mm) of the drape and of the model;
+* ``ratio``: model_mm / data_mm — 1 when the model moves the clothing as much as the drape;
+* ``correlation``: Σ ⟨ΔD_model, ΔD_data⟩ / (‖ΔD_model‖ ‖ΔD_data‖) over the region's vertices (the
+  cosine of the two stacked change fields, uncentred): 1 when the model moves it the same way.
+
+The drape of a held pose still carries the ramp's history for a few frames (its frames are
+warm-started); the hold is what lets it settle. Taught in notebook 06 (Fig. 6).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ..body.poses import NAMED_POSES
+from ..body.smpl import JOINT_NAMES, load_body_cached
+from ..data.clothing import CLOTHING_TYPES
+from ..data.drape import Draper
+from ..data.garments import make_garment, sample_factors
+from ..data.synthcape import transfer_weights
+from ..sample.generate import dress, encode
+
+__all__ = ["RAMPS", "REGIONS", "ramp_poses", "ramp_targets", "pose_response"]
+
+
+def _end_pose(**joints) -> np.ndarray:
+    """The A-pose with some joints' axis-angle rotations replaced (radians)."""
+    p = NAMED_POSES["a-pose"].copy().reshape(24, 3)
+    for name, rot in joints.items():
+        p[JOINT_NAMES.index(name)] = rot
+    return p.reshape(72)
+
+
+#: ramp name → the pose it ends in (each starts in the A-pose)
+RAMPS = {
+    "arms up": NAMED_POSES["arms-up"].reshape(72).copy(),
+    # the squat's legs and spine with the A-pose's arms: the ramp moves what a squat moves
+    "squat": _end_pose(**{name: NAMED_POSES["squat"][j] for j, name in enumerate(JOINT_NAMES)
+                          if name not in ("left_shoulder", "right_shoulder") and NAMED_POSES["squat"][j].any()}),
+    "elbow curl": _end_pose(left_elbow=(0, -1.6, 0), right_elbow=(0, 1.6, 0)),
+    "forward bend": _end_pose(spine1=(0.35, 0, 0), spine2=(0.3, 0, 0), spine3=(0.2, 0, 0)),
+    "leg swing": _end_pose(left_hip=(-0.9, 0, 0)),
+    "torso twist": _end_pose(spine1=(0, 0.25, 0), spine2=(0, 0.25, 0), spine3=(0, 0.2, 0)),
+}
+
+#: named regions: (joints, radius m) — vertices of the rest body within the radius of the joints
+REGIONS = {"elbows": (("left_elbow", "right_elbow"), 0.08), "knees": (("left_knee", "right_knee"), 0.09),
+           "armpits": (("left_shoulder", "right_shoulder"), 0.10)}
+
+
+def ramp_poses(end, frames: int = 16, hold: int = 6) -> np.ndarray:
+    """(frames, 72): the A-pose carried linearly (in axis-angle) to ``end`` over ``frames − hold``
+    frames, then held for ``hold`` frames."""
+    if not 0 <= hold < frames - 1:
+        raise ValueError(f"hold must be in [0, frames − 1) so that the ramp has two frames at least, got hold={hold}, "
+                         f"frames={frames}")
+    start, end = NAMED_POSES["a-pose"].reshape(72), np.asarray(end, np.float64).reshape(72)
+    t = np.clip(np.arange(frames) / (frames - hold - 1), 0, 1)[:, None]
+    return (1 - t) * start + t * end
+
+
+def ramp_targets(out_body, types=CLOTHING_TYPES, outfits_per_type: int = 2, ramps=None, frames: int = 16,
+                 hold: int = 6, seed: int = 0, sim_body=None, progress: bool = False) -> dict:
+    """The drape's ground truth: fresh outfits (``outfits_per_type`` of each type, factors drawn
+    with ``seed``, average shape) draped on ``sim_body`` (default the out body) through every
+    ramp and transferred to ``out_body`` as SynthCAPE is. Returns {'types': [S], 'hem': (S, N)
+    bool, ramp: {'pose': (2, 72), 'disp': (S, 2, N, 3) start and end, 'covered': (S, 2, N)}}."""
+    ramps = RAMPS if ramps is None else ramps
+    sim = sim_body if sim_body is not None else out_body
+    rng = np.random.default_rng(seed)
+    kinds = [t for t in types for _ in range(outfits_per_type)]
+    garments = [make_garment(sim, np.zeros(10), sample_factors(t, rng)) for t in kinds]
+    idx, w = transfer_weights(sim, out_body) if sim is not out_body else (None, None)
+    to_out = (lambda a: np.einsum("nk,...nkc->...nc", w, a[..., idx, :])) if idx is not None else (lambda a: a)
+    hem = np.stack([g.hem for g in garments]).astype(np.float64)[..., None]
+    out = {"types": kinds, "hem": to_out(hem)[..., 0] >= 0.5}
+    draper = Draper(sim)
+    for name, end in ramps.items():
+        poses = ramp_poses(end, frames, hold)
+        r = draper.drape(garments, np.zeros((len(garments), 10)), np.repeat(poses[None], len(garments), 0), progress=progress)
+        ends = [0, frames - 1]
+        D = r.disp[:, ends].double().cpu().numpy()
+        cov = r.covered[:, ends].cpu().numpy().astype(np.float64)[..., None]
+        out[name] = {"pose": poses[ends], "disp": to_out(D), "covered": to_out(cov)[..., 0] >= 0.5}
+    return out
+
+
+def _region_masks(body, hem) -> dict:
+    """name → (N,) or (S, N) bool vertex masks (the hem is per garment)."""
+    with torch.no_grad():
+        J = body.rest_joints(torch.zeros(1, body.num_betas, dtype=body.dtype))[0].cpu().numpy()
+    v = body.v_template.detach().cpu().numpy()
+    masks = {"covered": None, "hem": hem}
+    for name, (joints, radius) in REGIONS.items():
+        m = np.zeros(len(v), bool)
+        for j in joints:
+            c = J[JOINT_NAMES.index(j)]
+            near = np.linalg.norm(v - c, axis=1) < radius
+            m |= near & (v[:, 1] < c[1]) if name == "armpits" else near
+        masks[name] = m
+    return masks
+
+
+def pose_response(model, targets: dict | None = None, body=None, **target_kw) -> list:
+    """Rows {'ramp', 'clothing', 'region', 'vertices', 'data_mm', 'model_mm', 'ratio',
+    'correlation'} per ramp × clothing type × region, and per ramp over every type
+    (``clothing='all'``). ``targets`` from :func:`ramp_targets` (made here with ``target_kw`` when
+    None, on the model's body). The model encodes each outfit's start frame (μ) and decodes it
+    under the ramp's start and end poses."""
+    body = body if body is not None else load_body_cached(model.config.body)
+    if targets is None:
+        targets = ramp_targets(body, **target_kw)
+    kinds = targets["types"]
+    S = len(kinds)
+    regions = _region_masks(body, targets["hem"])
+    rows = []
+    for name in (k for k in targets if k not in ("types", "hem")):
+        t = targets[name]
+        D = t["disp"]                                              # (S, 2, N, 3)
+        mu, _ = encode(model, D[:, 0], np.repeat(t["pose"][:1], S, 0), kinds)
+        pose = np.repeat(t["pose"][None], S, 0).reshape(2 * S, 72)
+        dec = dress(body, torch.zeros(10), pose, [k for k in kinds for _ in range(2)], z=mu.repeat_interleave(2, 0),
+                    model=model).disp.double().numpy().reshape(S, 2, -1, 3)
+        d_data, d_model = D[:, 1] - D[:, 0], dec[:, 1] - dec[:, 0]
+        both = t["covered"][:, 0] & t["covered"][:, 1]              # (S, N)
+        for clothing in list(dict.fromkeys(kinds)) + ["all"]:
+            rows_s = [s for s in range(S) if clothing in ("all", kinds[s])]
+            for region, m in regions.items():
+                sel = both[rows_s] if m is None else both[rows_s] & (m[rows_s] if m.ndim == 2 else m[None])
+                a, b = d_model[rows_s][sel], d_data[rows_s][sel]
+                if len(a) == 0:
+                    continue
+                data_mm, model_mm = 1000 * np.linalg.norm(b, axis=1).mean(), 1000 * np.linalg.norm(a, axis=1).mean()
+                denom = np.linalg.norm(a) * np.linalg.norm(b)
+                rows.append({"ramp": name, "clothing": clothing, "region": region, "vertices": int(sel.sum()),
+                             "data_mm": float(data_mm), "model_mm": float(model_mm),
+                             "ratio": float(model_mm / data_mm) if data_mm > 0 else float("nan"),
+                             "correlation": float((a * b).sum() / denom) if denom > 0 else float("nan")})
+    return rows
