@@ -9,7 +9,7 @@ import torch
 from cape_lite import load_pretrained
 from cape_lite.body.poses import NAMED_POSES
 from cape_lite.body.smpl import load_body_cached
-from cape_lite.train import pose_response as pr
+from cape_lite.sample import pose_response as pr
 
 RAMPS = {k: pr.RAMPS[k] for k in ("arms up", "elbow curl")}
 

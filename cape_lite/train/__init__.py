@@ -7,5 +7,4 @@
 - :mod:`.distributed` — data-parallel runs under ``torchrun``.
 - :mod:`.evaluate` — per-vertex error, detail measures, the clothing-type judge.
 - :mod:`.table2` — the paper's Table 2 with seeds and confidence intervals.
-- :mod:`.pose_response` — does the clothing follow the pose? The model's ΔD against the drape's.
 """

@@ -27,7 +27,7 @@ from ..data.clothing import CLOTHING_TYPES
 from ..data.drape import Draper
 from ..data.garments import make_garment, sample_factors
 from ..data.synthcape import transfer_weights
-from ..sample.generate import dress, encode
+from .generate import dress, encode
 
 __all__ = ["RAMPS", "REGIONS", "ramp_poses", "ramp_targets", "pose_response"]
 
