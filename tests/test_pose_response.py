@@ -17,17 +17,18 @@ RAMPS = {k: pr.RAMPS[k] for k in ("arms up", "elbow curl")}
 @pytest.fixture(scope="module")
 def targets():
     body = load_body_cached("openbody-2k")
-    return body, pr.ramp_targets(body, types=("shortlong", "longlong"), outfits_per_type=1, ramps=RAMPS, frames=8, hold=3)
+    return body, pr.ramp_targets(body, types=("shortlong", "longlong"), outfits_per_type=1, ramps=RAMPS, frames=9, hold=3)
 
 
 def test_ramps_start_in_the_a_pose_and_hold_their_end():
     for end in pr.RAMPS.values():
-        p = pr.ramp_poses(end, frames=10, hold=4)
+        p = pr.ramp_poses(end, frames=10, hold=3)
         assert p.shape == (10, 72)
-        np.testing.assert_allclose(p[0], NAMED_POSES["a-pose"].reshape(72))
-        np.testing.assert_allclose(p[5:], np.repeat(end.reshape(1, 72), 5, 0))
+        np.testing.assert_allclose(p[:3], np.repeat(NAMED_POSES["a-pose"].reshape(1, 72), 3, 0))
+        np.testing.assert_allclose(p[7:], np.repeat(end.reshape(1, 72), 3, 0))
+        assert not np.allclose(p[4], p[3]) and not np.allclose(p[5], p[6])     # the ramp moves in between
     with pytest.raises(ValueError, match="hold"):
-        pr.ramp_poses(pr.RAMPS["squat"], frames=4, hold=3)
+        pr.ramp_poses(pr.RAMPS["squat"], frames=5, hold=3)
 
 
 def _fake(monkeypatch, targets, copy: bool):

@@ -13,8 +13,10 @@ knees, armpits):
 * ``correlation``: Σ ⟨ΔD_model, ΔD_data⟩ / (‖ΔD_model‖ ‖ΔD_data‖) over the region's vertices (the
   cosine of the two stacked change fields, uncentred): 1 when the model moves it the same way.
 
-The drape of a held pose still carries the ramp's history for a few frames (its frames are
-warm-started); the hold is what lets it settle. Taught in notebook 06 (Fig. 6).
+The drape's frames are warm-started, so a frame carries its sequence's history for a few frames:
+each ramp holds the A-pose before it and its end pose after it, and the two settled frames are
+compared (a drape compared from its very first frame also counts its settling — about 5 mm mean on
+the course body, as much as the pose's own effect). Taught in notebook 06 (Fig. 6).
 """
 from __future__ import annotations
 
@@ -57,18 +59,19 @@ REGIONS = {"elbows": (("left_elbow", "right_elbow"), 0.08), "knees": (("left_kne
            "armpits": (("left_shoulder", "right_shoulder"), 0.10)}
 
 
-def ramp_poses(end, frames: int = 16, hold: int = 6) -> np.ndarray:
-    """(frames, 72): the A-pose carried linearly (in axis-angle) to ``end`` over ``frames − hold``
-    frames, then held for ``hold`` frames."""
-    if not 0 <= hold < frames - 1:
-        raise ValueError(f"hold must be in [0, frames − 1) so that the ramp has two frames at least, got hold={hold}, "
-                         f"frames={frames}")
+def ramp_poses(end, frames: int = 20, hold: int = 6) -> np.ndarray:
+    """(frames, 72): the A-pose held for ``hold`` frames, carried linearly (in axis-angle) to
+    ``end`` over the frames between, and ``end`` held for the last ``hold`` frames. The drape is
+    compared at frame ``hold − 1`` (settled in the A-pose) and at the last frame (settled at the end)."""
+    if hold < 1 or frames - 2 * hold < 1:
+        raise ValueError(f"hold must be ≥ 1 and leave a ramp between the two holds (frames − 2·hold ≥ 1), got "
+                         f"hold={hold}, frames={frames}")
     start, end = NAMED_POSES["a-pose"].reshape(72), np.asarray(end, np.float64).reshape(72)
-    t = np.clip(np.arange(frames) / (frames - hold - 1), 0, 1)[:, None]
+    t = np.clip((np.arange(frames) - (hold - 1)) / (frames - 2 * hold + 1), 0, 1)[:, None]
     return (1 - t) * start + t * end
 
 
-def ramp_targets(out_body, types=CLOTHING_TYPES, outfits_per_type: int = 2, ramps=None, frames: int = 16,
+def ramp_targets(out_body, types=CLOTHING_TYPES, outfits_per_type: int = 2, ramps=None, frames: int = 20,
                  hold: int = 6, seed: int = 0, sim_body=None, progress: bool = False) -> dict:
     """The drape's ground truth: fresh outfits (``outfits_per_type`` of each type, factors drawn
     with ``seed``, average shape) draped on ``sim_body`` (default the out body) through every
@@ -87,7 +90,7 @@ def ramp_targets(out_body, types=CLOTHING_TYPES, outfits_per_type: int = 2, ramp
     for name, end in ramps.items():
         poses = ramp_poses(end, frames, hold)
         r = draper.drape(garments, np.zeros((len(garments), 10)), np.repeat(poses[None], len(garments), 0), progress=progress)
-        ends = [0, frames - 1]
+        ends = [hold - 1, frames - 1]  # both settled: a drape's first frames still carry its start
         D = r.disp[:, ends].double().cpu().numpy()
         cov = r.covered[:, ends].cpu().numpy().astype(np.float64)[..., None]
         out[name] = {"pose": poses[ends], "disp": to_out(D), "covered": to_out(cov)[..., 0] >= 0.5}
