@@ -17,7 +17,7 @@ if not os.environ.get("DISPLAY") and "VTK_DEFAULT_OPENGL_WINDOW" not in os.envir
     os.environ["VTK_DEFAULT_OPENGL_WINDOW"] = "vtkOSOpenGLRenderWindow"
 
 __all__ = ["to_polydata", "render_meshes", "side_by_side", "Picture", "SKIN", "part_colors", "VIEWS", "NEUTRAL",
-           "NEUTRAL_MATERIAL", "render_grid", "render_frames", "render_neutral"]
+           "NEUTRAL_MATERIAL", "render_grid", "render_frames", "render_neutral", "camera_framing", "clothing_rgb"]
 
 SKIN = "#d9b8a0"
 # head, neck, torso, pelvis, upper arm, forearm, hand, thigh, shin, foot
@@ -217,7 +217,10 @@ def _picture(pl, path=None) -> "Picture":
     return pic
 
 
-def _frame_camera(pl, pts, W, H, view="front", pad=1.06):
+def camera_framing(pts, W, H, view="front", pad=1.06):
+    """The camera (position, focal point, view-up; a 30° view angle) that frames the points
+    ``pts`` (M, 3) seen from ``view`` (a key of ``VIEWS``) in a W × H picture with a margin of
+    ``pad``: what every chapter-06 picture uses, and the explorer's views (pyvista and vtk.js)."""
     t = np.tan(np.radians(15))
     d = np.asarray(VIEWS[view], dtype=float)
     d /= np.linalg.norm(d)
@@ -228,7 +231,11 @@ def _frame_camera(pl, pts, W, H, view="front", pad=1.06):
     rel = pts - c
     half_w, half_h, depth = np.abs(rel @ right).max(), np.abs(rel @ up).max(), np.abs(rel @ d).max()
     dist = max(pad * half_h / t, pad * half_w / (t * W / H)) + 0.5 * depth
-    pl.camera_position = [tuple(c + dist * d), tuple(c), tuple(up)]
+    return tuple(c + dist * d), tuple(c), tuple(up)
+
+
+def _frame_camera(pl, pts, W, H, view="front", pad=1.06):
+    pl.camera_position = list(camera_framing(pts, W, H, view, pad))
     pl.camera.view_angle = 30
 
 

@@ -1,97 +1,86 @@
-"""The latent explorer's controls in JupyterLab: ipywidgets sliders, menus and buttons beside
-pyvista's trame view, wired to a :class:`cape_lite.sample.explore.LatentExplorer` (which inherits this
-class); callbacks only set the state and request an update. A saved notebook keeps a static PNG
-of the explorer next to the widget (:meth:`ExplorerWidgets._repr_mimebundle_`). Taught in
+"""The latent explorer in JupyterLab: ipywidgets controls beside the explorer's vtk.js views,
+which a small trame server in the kernel serves to an iframe (each update sends the changed
+points, normals and scalars; the browser draws, rotates and zooms). :class:`ExplorerWidgets`
+takes a :class:`cape_lite.sample.explore.LatentExplorer`, reads its ``state`` and calls its
+``set``/``reset``/``random``/``request``; it listens for its updates. A saved notebook keeps a
+static PNG of the explorer next to the widget (:func:`mimebundle`). Taught in
 ``notebooks/06_sampling_and_latent_space.ipynb``.
+
+ipywidgets and trame are imported when the widget is built (optional: only Jupyter needs them).
 """
 from __future__ import annotations
 
 import base64
+import html as _html
+import socket
 
-import numpy as np
-
-from ..data.clothing import CLOTHING_TYPES
 from ..body.poses import MOTIONS, NAMED_POSES
+from ..data.clothing import CLOTHING_TYPES
+from .explore_state import ExplorerError
+from .explore_view import answer_session_manager, faces_cells, vtk_views
 
-__all__ = ["ExplorerWidgets"]
+__all__ = ["ExplorerWidgets", "status_html", "mimebundle"]
+
+
+def status_html(status: dict) -> str:
+    """The status line: the state in words, a refused input in red, the timings behind a
+    'details' toggle, and a machine-readable ``.cape-state`` span (``data-updates``,
+    ``data-settled``) for tests and tools."""
+    out = (f"<span class='cape-state' data-updates='{status['updates']}' data-settled='{int(status['settled'])}'></span>"
+           f"<span class='cape-text'>{_html.escape(status['text'])}</span>")
+    if status["message"]:
+        out += f"<div class='cape-error' style='color:#b00020'><b>not applied:</b> {_html.escape(status['message'])}</div>"
+    return out + (f"<details class='cape-details'><summary>timings</summary>"
+                  f"<span class='cape-timings'>{_html.escape(status['details'])}</span></details>")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 class ExplorerWidgets:
-    """The ipywidgets layer of :class:`cape_lite.sample.explore.LatentExplorer` (its state, decoding and
-    view live there)."""
+    """The ipywidgets controls and the vtk.js view of one explorer ``ex``."""
 
-    def _status_text(self):
-        t = self.timings
-        # a machine-readable state for tests and tools: the update count and whether it has settled
-        state = f"<span class='cape-state' data-updates='{self.n_updates}' data-settled='{int(self.settled)}'></span>"
-        if self.message:
-            return state + f"<span style='color:#b00020'><b>not applied:</b> {self.message}</span>"
-        return state + (f"decode {t.get('decode_ms', 0):.0f} ms · pose {t.get('pose_ms', 0):.0f} ms · "
-                f"push {t.get('push_ms', 0):.0f} ms · render {t.get('render_ms', 0):.0f} ms · total {t.get('total_ms', 0):.0f} ms "
-                f"(update {self.n_updates}, decodes {self.n_decodes})")
-
-    def _show_status(self):
-        if self._controls is not None:
-            self._controls["status"].value = self._status_text()
-            self._sync_controls()
-
-    def _sync_controls(self):
-        """Show the state set from Python (set/reset/random) in the widgets, without firing them.
-        A widget that already shows the state is left alone: writing it again would send the
-        kernel's (float32-rounded) copy of a value the browser may already have moved on from,
-        a needless message per update while a slider is dragged."""
-        c = self._controls
-        if getattr(self, "_guard", False):
-            return
-        self._guard = True
-
-        def show(widget, value):
-            if isinstance(value, float) and isinstance(widget.value, float):
-                if abs(widget.value - value) <= 1e-6:
-                    return
-            elif widget.value == value:
-                return
-            widget.value = value
-        try:
-            for k in range(self.n_axes):
-                show(c[f"z{k}"], float(self.sliders[k]))
-            for k in range(3):
-                show(c[f"beta{k}"], float(self.betas[k]))
-            show(c["clothing"], self.clothing)
-            show(c["temperature"], float(self.temperature))
-            show(c["frame"], self.frame)
-            show(c["motion"], self.motion if self.pose_name is None else "(named pose)")
-            if self.pose_name in NAMED_POSES:
-                show(c["pose"], self.pose_name)
-        finally:
-            self._guard = False
-
-    def controls(self):
-        """The ipywidgets controls (built once): a dict of name → widget."""
-        if self._controls is not None:
-            return self._controls
-        import ipywidgets as w
-        lay = w.Layout(width="330px")
-        c = {}
-        ex = self.posterior["explained"]
-        for k in range(self.n_axes):
-            c[f"z{k}"] = w.FloatSlider(value=0.0, min=-3, max=3, step=0.05, description=f"axis {k + 1}",
-                                       tooltip=f"{100 * ex[k]:.0f} % of the posterior variance", layout=lay,
-                                       continuous_update=True, readout_format=".2f")
-        c["clothing"] = w.Dropdown(options=list(CLOTHING_TYPES), value=self.clothing, description="clothing", layout=lay)
-        c["motion"] = w.Dropdown(options=["(named pose)"] + sorted(MOTIONS), value=self.motion if self.pose_name is None
-                                 else "(named pose)", description="motion", layout=lay)
-        c["frame"] = w.IntSlider(value=self.frame, min=0, max=self.n_frames - 1, description="frame", layout=lay)
-        c["pose"] = w.Dropdown(options=sorted(NAMED_POSES), value=self.pose_name or "a-pose", description="pose", layout=lay)
-        for k in range(3):
-            c[f"beta{k}"] = w.FloatSlider(value=float(self.betas[k]), min=-2.5, max=2.5, step=0.05,
-                                          description=f"β{k + 1}", layout=lay)
-        c["temperature"] = w.FloatSlider(value=self.temperature, min=0, max=2, step=0.05, description="T", layout=lay)
-        c["reset"] = w.Button(description="reset", layout=w.Layout(width="110px"))
-        c["random"] = w.Button(description="random z", layout=w.Layout(width="110px"))
-        c["status"] = w.HTML(self._status_text(), layout=w.Layout(width="340px"))
-        self._controls = c
+    def __init__(self, ex):
+        self.ex = ex
+        self.controls = self._build_controls()
+        self.server = self._widget = None
         self._guard = False
+        ex.listeners.append(self._on_update)
+
+    # ---- controls --------------------------------------------------------------------
+    def _build_controls(self) -> dict:
+        import ipywidgets as w
+        ex, s = self.ex, self.ex.state
+        lay, style = w.Layout(width="400px"), {"description_width": "170px"}
+        c = {}
+        for k in range(ex.n_axes):
+            c[f"z{k}"] = w.FloatSlider(value=float(s.sliders[k]), min=-3, max=3, step=0.05, description=ex.axis_labels[k],
+                                       tooltip="position along this principal axis of the posterior, in posterior stds",
+                                       layout=lay, style=style, continuous_update=True, readout_format=".2f")
+        c["reset"] = w.Button(description="reset (mean z)", layout=w.Layout(width="130px"))
+        c["random"] = w.Button(description="random z", layout=w.Layout(width="130px"))
+        c["temperature"] = w.FloatSlider(value=s.temperature, min=0, max=2, step=0.05, layout=lay, style=style,
+                                         description="T (scales the draw)",
+                                         tooltip="temperature: scales the random draw's offset from its mixture mean")
+        c["clothing"] = w.Dropdown(options=list(CLOTHING_TYPES), value=s.clothing, description="clothing", layout=lay,
+                                   style=style)
+        c["motion"] = w.Dropdown(options=["(named pose)"] + sorted(MOTIONS), description="motion", layout=lay, style=style,
+                                 value=s.motion if s.pose_name is None else "(named pose)")
+        c["frame"] = w.IntSlider(value=s.frame, min=0, max=s.n_frames - 1, description="frame", layout=lay, style=style)
+        c["pose"] = w.Dropdown(options=sorted(NAMED_POSES), value=s.pose_name or "a-pose", description="pose",
+                               layout=lay, style=style)
+        for k in range(3):
+            c[f"beta{k}"] = w.FloatSlider(value=float(s.betas[k]), min=-2.5, max=2.5, step=0.05, layout=lay, style=style,
+                                          description=f"β{k + 1} (body shape)", readout_format=".2f")
+        c["status"] = w.HTML(status_html(ex.status()), layout=w.Layout(width="400px"))
+        self._wire(c)
+        return c
+
+    def _wire(self, c):
+        ex = self.ex
 
         def guarded(fn):
             def cb(change=None):
@@ -99,68 +88,82 @@ class ExplorerWidgets:
                     return
                 try:
                     fn(change)
-                except ValueError as e:  # the explorer's refusals: ExplorerError, PoseError, ClothingTypeError
-                    self.message = str(e)
+                except ExplorerError as e:   # a refused input: a message, the last good state stays
+                    ex.message = str(e)
                     self._show_status()
             return cb
 
-        def on_slider(_):
-            self.sliders = np.array([c[f"z{k}"].value for k in range(self.n_axes)], np.float32)
-            self.request()
-
-        def on_beta(_):
-            self.set(betas=[c[f"beta{k}"].value for k in range(3)], now=False)
-            self.request()
+        def on_pose(_):
+            self._show(c["motion"], "(named pose)")
+            ex.set(pose=c["pose"].value, now=False)
 
         def on_motion(_):
             if c["motion"].value == "(named pose)":
-                self.set(pose=c["pose"].value, now=False)
+                ex.set(pose=c["pose"].value, now=False)
             else:
-                self.set(motion=c["motion"].value, now=False)
-            self.request()
-
-        def on_pose(_):
-            c["motion"].value = "(named pose)"
-            self.set(pose=c["pose"].value, now=False)
-            self.request()
+                ex.set(motion=c["motion"].value, now=False)
 
         def on_frame(_):
-            if self.pose_name is not None:
-                self._guard = True
-                c["motion"].value = self.motion
-                self._guard = False
-            self.set(frame=c["frame"].value, pose=None, now=False)
-            self.request()
+            self._show(c["motion"], ex.state.motion)
+            ex.set(frame=c["frame"].value, pose=None, now=False)
 
-        def zero_sliders():
-            self._guard = True
-            for k in range(self.n_axes):
-                c[f"z{k}"].value = 0.0
-            self._guard = False
-
-        def on_reset(_):
-            zero_sliders()
-            self.reset()
-
-        def on_random(_):
-            zero_sliders()
-            self.random()
-
-        for k in range(self.n_axes):
-            c[f"z{k}"].observe(guarded(on_slider), "value")
+        for k in range(ex.n_axes):
+            c[f"z{k}"].observe(guarded(lambda _: ex.set(sliders=[c[f"z{j}"].value for j in range(ex.n_axes)],
+                                                        now=False)), "value")
         for k in range(3):
-            c[f"beta{k}"].observe(guarded(on_beta), "value")
-        c["clothing"].observe(guarded(lambda _: (self.set(clothing=c["clothing"].value, now=False), self.request())), "value")
+            c[f"beta{k}"].observe(guarded(lambda _: ex.set(betas=[c[f"beta{j}"].value for j in range(3)], now=False)),
+                                  "value")
+        c["clothing"].observe(guarded(lambda _: ex.set(clothing=c["clothing"].value, now=False)), "value")
+        c["temperature"].observe(guarded(lambda _: ex.set(temperature=c["temperature"].value, now=False)), "value")
         c["motion"].observe(guarded(on_motion), "value")
         c["pose"].observe(guarded(on_pose), "value")
         c["frame"].observe(guarded(on_frame), "value")
-        c["temperature"].observe(guarded(lambda _: self.set(temperature=c["temperature"].value, now=False)), "value")
-        c["reset"].on_click(guarded(on_reset))
-        c["random"].on_click(guarded(on_random))
-        return c
+        c["reset"].on_click(guarded(lambda _: ex.reset()))
+        c["random"].on_click(guarded(lambda _: ex.random()))
 
+    def _show(self, widget, value):
+        """Show ``value`` in ``widget`` without firing it (skipped when it already shows it:
+        writing back the kernel's float32-rounded copy of a value the browser may already have
+        moved on from would be a needless message per update while a slider is dragged)."""
+        if isinstance(value, float) and isinstance(widget.value, float):
+            if abs(widget.value - value) <= 1e-6:
+                return
+        elif widget.value == value:
+            return
+        self._guard = True
+        try:
+            widget.value = value
+        finally:
+            self._guard = False
+
+    def _sync(self):
+        """Show the state set from Python (set/reset/random) in the widgets."""
+        c, s = self.controls, self.ex.state
+        for k in range(self.ex.n_axes):
+            self._show(c[f"z{k}"], float(s.sliders[k]))
+        for k in range(3):
+            self._show(c[f"beta{k}"], float(s.betas[k]))
+        self._show(c["clothing"], s.clothing)
+        self._show(c["temperature"], float(s.temperature))
+        self._show(c["frame"], s.frame)
+        self._show(c["motion"], s.motion if s.pose_name is None else "(named pose)")
+        if s.pose_name in NAMED_POSES:
+            self._show(c["pose"], s.pose_name)
+
+    def _show_status(self):
+        self.controls["status"].value = status_html(self.ex.status())
+
+    def _on_update(self, ex):
+        self._sync()
+        self._show_status()
+        if self.server is not None and ex.last_frame is not None:
+            with self.server.state as state:
+                state.cape_geo = ex.last_frame.payload()
+                state.cape_caption = ex.caption()
+
+    # ---- the view ----------------------------------------------------------------------
     def widget(self):
-        """The app (built once per explorer): controls on the left, pyvista's trame view on the right."""
+        """Controls on the left, the vtk.js views (an iframe of the kernel's trame server) on the right."""
         if self._widget is not None:
             return self._widget
         import ipywidgets as w
@@ -171,38 +174,66 @@ class ExplorerWidgets:
             kernel = None
         if kernel is None:
             raise RuntimeError("the interactive explorer needs a Jupyter kernel (JupyterLab); outside Jupyter use "
-                                "`python -m cape_lite explore` or .snapshot()")
-        try:
-            import trame_pyvista  # noqa: F401  (registers the trame backends)
-        except ImportError:
-            pass
-        c = self.controls()
-        W, H = self.window_size
-        view = self._plotter.show(jupyter_backend="trame", return_viewer=True, auto_close=False, jupyter_kwargs=dict(
-            mode="server", collapse_menu=True, add_menu=False, width=f"{W + 20}px", height=f"{H + 20}px"))
-        self._view = getattr(view, "viewer", None)
-        server = getattr(self._view, "server", None)
-        if server is not None:
-            server.controller.on_client_connected.add(self._greet_client)
-        if hasattr(view, "layout"):  # a fixed size: the iframe would otherwise shrink to fit the HBox
-            view.layout.width = view.layout.min_width = f"{W + 24}px"
-            view.layout.height = f"{H + 24}px"
-        left = w.VBox([w.HTML("<b>CAPE latent explorer</b> — sliders: principal axes of the posterior (in stds)")] +
-                      [c[f"z{k}"] for k in range(self.n_axes)] + [w.HBox([c["reset"], c["random"]]), c["temperature"],
-                      c["clothing"], c["motion"], c["frame"], c["pose"], c["beta0"], c["beta1"], c["beta2"], c["status"]])
+                               "`python -m cape_lite explore` or .snapshot()")
+        W, H = self.ex.window_size
+        src = self._start_server()
+        view = w.HTML(f"<iframe src='{src}' class='cape-view-frame' style='width:{W}px; height:{H}px; border:0'></iframe>",
+                      layout=w.Layout(width=f"{W + 8}px", min_width=f"{W + 8}px", height=f"{H + 8}px"))
+        c = self.controls
+        head = w.HTML("<b>CAPE latent explorer</b><br><small>sliders: the posterior's principal axes (PC), in stds; "
+                      "drag in either view to rotate, scroll to zoom (the views are linked)</small>")
+        left = w.VBox([head] + [c[f"z{k}"] for k in range(self.ex.n_axes)] +
+                      [w.HBox([c["reset"], c["random"]]), c["temperature"], c["clothing"], c["motion"], c["frame"],
+                       c["pose"], c["beta0"], c["beta1"], c["beta2"], c["status"]])
         self._widget = w.HBox([left, view])
         self._widget.add_class("cape-latent-explorer")
         return self._widget
 
-    def _repr_mimebundle_(self, include=None, exclude=None):
-        png = base64.b64encode(self.snapshot()._repr_png_()).decode()
-        try:
-            bundle = self.widget()._repr_mimebundle_(include=include, exclude=exclude) or {}
-        except Exception as e:  # no trame/jupyter frontend: the picture alone
-            self.message = f"interactive view unavailable: {e}"
-            bundle = {"text/plain": repr(self)}
-        if isinstance(bundle, tuple):
-            bundle = bundle[0]
-        bundle = dict(bundle)
-        bundle["image/png"] = png
-        return bundle
+    def _start_server(self) -> str:
+        """A trame server on the kernel's event loop serving the two vtk.js views; its URL."""
+        from trame.app import get_server
+        from trame.ui.html import DivLayout
+        ex = self.ex
+        self.server = server = get_server(f"cape-explore-{id(self)}", client_type="vue3")
+        server.state.update(cape_geo=ex.last_frame.payload(), cape_polys=faces_cells(ex.maker.faces),
+                            cape_caption=ex.caption(), trame__title="CAPE latent explorer")
+        with DivLayout(server) as layout:
+            layout.root.style = "width:100vw; height:100vh; margin:0; overflow:hidden"
+            vtk_views("cape_geo", "cape_polys", ex.camera, ex.show_disp)
+        answer_session_manager(server)
+        port = _free_port()
+        server.start(exec_mode="task", port=port, host="127.0.0.1", open_browser=False, show_connection_info=False,
+                     disable_logging=True, timeout=0)
+        import pyvista as pv
+        proxy = pv.global_theme.trame   # a JupyterHub behind jupyter-server-proxy: pyvista's settings
+        if proxy.server_proxy_enabled:
+            return f"{proxy.server_proxy_prefix or ''}{port}/index.html"
+        return f"http://127.0.0.1:{port}/index.html"
+
+    def close(self):
+        if self.ex.listeners and self._on_update in self.ex.listeners:
+            self.ex.listeners.remove(self._on_update)
+        server, self.server, self._widget = self.server, None, None
+        if server is not None:
+            try:
+                import asyncio
+                asyncio.get_running_loop().create_task(server.stop())
+            except Exception:  # no loop (a closed kernel): the server goes with the process
+                pass
+
+
+def mimebundle(ex, include=None, exclude=None) -> dict:
+    """The explorer in a notebook: the live widget and a static PNG of its state (what a saved
+    notebook, or one run under nbval, shows instead of an empty box)."""
+    png = base64.b64encode(ex.snapshot()._repr_png_()).decode()
+    try:
+        bundle = ex.widget()._repr_mimebundle_(include=include, exclude=exclude) or {}
+    except Exception as e:  # no trame/jupyter frontend: the picture alone
+        ex.message = f"interactive view unavailable: {e}"
+        bundle = {"text/plain": repr(ex)}
+    if isinstance(bundle, tuple):
+        bundle = bundle[0]
+    bundle = dict(bundle)
+    bundle["image/png"] = png
+    return bundle
+

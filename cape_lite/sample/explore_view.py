@@ -1,0 +1,210 @@
+"""The latent explorer's pictures: a :class:`Frame` (the arrays one state shows: the posed,
+dressed body with garment colours and the canonical body coloured by |D|), drawn either in the
+browser by vtk.js (:func:`vtk_views`: two trame ``VtkView``\\ s with linked cameras, fed only the
+changed points, normals and scalars of each frame) or off-screen by pyvista (:class:`Snapshot`:
+the PNG of ``.snapshot()`` and of a saved notebook). Taught in
+``notebooks/06_sampling_and_latent_space.ipynb``.
+
+Why in the browser: a server-rendered (OSMesa) frame of the two views costs 250–500 ms on a
+2-core machine, plus the JPEG's trip; vtk.js redraws the same 2k-vertex meshes in a few ms, and
+rotating or zooming never leaves the browser.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..viz import NEUTRAL_MATERIAL, Picture, camera_framing, to_polydata
+
+__all__ = ["Frame", "vertex_normals", "Snapshot", "vtk_views", "faces_cells", "answer_session_manager", "DISP_RANGE_MM",
+           "VIEWER_JS"]
+
+DISP_RANGE_MM = (0.0, 40.0)   # the |D| colour scale
+
+
+def vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Unit area-weighted vertex normals (N, 3) of the triangle mesh (v, f)."""
+    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    out = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(out, f[:, k], n)
+    return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
+
+
+@dataclass
+class Frame:
+    """What one explorer state shows: posed vertices and normals (N, 3), per-vertex garment
+    colours (N, 3) uint8, canonical (zero-pose) vertices and normals, |D| in mm (N,)."""
+    posed: np.ndarray
+    posed_normals: np.ndarray
+    rgb: np.ndarray
+    canonical: np.ndarray
+    canonical_normals: np.ndarray
+    disp_mm: np.ndarray
+
+    def payload(self) -> dict:
+        """The browser's copy: flat float32 lists (only what changes from frame to frame)."""
+        f32 = lambda a: np.asarray(a, np.float32).ravel().tolist()  # noqa: E731
+        return {"p": f32(self.posed), "n": f32(self.posed_normals), "c": self.rgb.ravel().tolist(),
+                "q": f32(self.canonical), "m": f32(self.canonical_normals), "d": f32(self.disp_mm)}
+
+
+def view_cameras(span: np.ndarray, W: int, H: int) -> dict:
+    """One camera for both views (they are linked): it frames ``span`` (points of the tallest
+    bodies and widest poses the explorer may show) in a W × H view."""
+    pos, focal, up = camera_framing(span, W, H, "front", pad=1.04)
+    as_list = lambda v: [float(x) for x in v]  # noqa: E731
+    return {"position": as_list(pos), "focalPoint": as_list(focal), "viewUp": as_list(up), "viewAngle": 30}
+
+
+# The browser side: link the two views' cameras (each interaction copies the moved camera to the
+# other view) and set the initial camera once both views exist.
+VIEWER_JS = r"""
+window.capeViews = window.capeViews || {names: [], camera: null, ready: false};
+window.capeLink = function (src) {
+  const refs = (window.trame && window.trame.refs) || {};
+  const a = refs[src];
+  if (!a) return;
+  const cam = a.getCamera();
+  for (const n of window.capeViews.names) {
+    if (n !== src && refs[n]) { refs[n].getCamera(); refs[n].setCamera(cam); }
+  }
+};
+window.capeInitViews = function (names, camera) {
+  window.capeViews.names = names; window.capeViews.camera = camera;
+  const tryInit = (k) => {
+    const refs = (window.trame && window.trame.refs) || {};
+    if (names.every(n => refs[n])) {
+      for (const n of names) { refs[n].getCamera(); refs[n].setCamera(camera); }
+      window.capeViews.ready = true;
+      document.body.dataset.capeViews = 'ready';
+    } else if (k < 200) { setTimeout(() => tryInit(k + 1), 50); }
+  };
+  tryInit(0);
+};
+"""
+
+
+def vtk_views(geo: str, polys: str, camera: dict, show_disp: bool = True, height: str = "100%"):
+    """The two vtk.js views (built inside a trame layout): the posed body with garment colours
+    on the left, the canonical body coloured by |D| on the right, cameras linked. ``geo`` names
+    the state variable holding :meth:`Frame.payload`, ``polys`` the one holding the faces as a
+    vtk cell array (sent once). The cameras start at ``camera``."""
+    from trame.widgets import client, html
+    from trame.widgets import vtk as vtkw
+
+    names = ["cape_view_body"] + (["cape_view_disp"] if show_disp else [])
+    client.Script(VIEWER_JS)
+    prop = {k: v for k, v in NEUTRAL_MATERIAL.items() if k in ("ambient", "diffuse", "specular")}
+    prop.update(specularPower=NEUTRAL_MATERIAL["specular_power"], interpolation=2)
+    with html.Div(style=f"display:flex; width:100%; height:{height}; background:white", classes="cape-views"):
+        with html.Div(style="flex:1; position:relative; min-width:0", classes="cape-view-body"):
+            with vtkw.VtkView(ref=names[0], background=([1, 1, 1],), interactor_events=("['Animation', 'EndAnimation']",),
+                              Animation=f"window.capeLink('{names[0]}')", EndAnimation=f"window.capeLink('{names[0]}')"):
+                with vtkw.VtkGeometryRepresentation(property=(_js(prop),), mapper=(_js({"colorMode": 0, "scalarMode": 1, "scalarVisibility": True}),)):
+                    with vtkw.VtkPolyData("cape_body", points=(f"{geo}.p",), polys=(polys,), connectivity="manual"):
+                        with vtkw.VtkPointData():
+                            vtkw.VtkDataArray(registration="setNormals", name="Normals", type="Float32Array",
+                                              number_of_components=3, values=(f"{geo}.n",))
+                            vtkw.VtkDataArray(registration="setScalars", name="colour", type="Uint8Array",
+                                              number_of_components=3, values=(f"{geo}.c",))
+            html.Div("{{ cape_caption }}", classes="cape-caption",
+                     style="position:absolute; top:6px; left:10px; font:13px sans-serif; color:#222; pointer-events:none")
+        if show_disp:
+            with html.Div(style="flex:1; position:relative; min-width:0", classes="cape-view-disp"):
+                with vtkw.VtkView(ref=names[1], background=([1, 1, 1],), interactor_events=("['Animation', 'EndAnimation']",),
+                                  Animation=f"window.capeLink('{names[1]}')", EndAnimation=f"window.capeLink('{names[1]}')"):
+                    with vtkw.VtkGeometryRepresentation(color_map_preset="Viridis (matplotlib)",
+                                                        color_data_range=(_js(list(DISP_RANGE_MM)),),
+                                                        property=(_js({"ambient": 0.2, "diffuse": 0.85, "interpolation": 2}),),
+                                                        mapper=(_js({"colorByArrayName": "D", "scalarMode": 1,
+                                                                     "interpolateScalarsBeforeMapping": True,
+                                                                     "scalarVisibility": True}),)):
+                        with vtkw.VtkPolyData("cape_disp", points=(f"{geo}.q",), polys=(polys,), connectivity="manual"):
+                            with vtkw.VtkPointData():
+                                vtkw.VtkDataArray(registration="setNormals", name="Normals", type="Float32Array",
+                                                  number_of_components=3, values=(f"{geo}.m",))
+                                vtkw.VtkDataArray(registration="setScalars", name="D", type="Float32Array",
+                                                  values=(f"{geo}.d",))
+                html.Div("canonical pose: size of the clothing offset D", classes="cape-caption",
+                         style="position:absolute; top:6px; left:10px; font:13px sans-serif; color:#222; pointer-events:none")
+                lo, hi = DISP_RANGE_MM
+                with html.Div(classes="cape-colour-bar", style="position:absolute; right:10px; top:25%; height:50%; width:46px; display:flex;"
+                               "flex-direction:column; font:11px sans-serif; color:#222; padding-left:18px;"
+                               "background:linear-gradient(to top,#440154,#3b528b,#21918c,#5ec962,#fde725) no-repeat 0 0/14px 100%"):
+                    html.Span(f"{hi:.0f} mm")
+                    html.Span(style="flex:1")
+                    html.Span(f"{lo:.0f}")
+    client.ClientTriggers(ref="cape_view_triggers", mounted=f"window.capeInitViews({_js(names)}, {_js(camera)})")
+    return names
+
+
+def _js(x) -> str:
+    import json
+    return json.dumps(x).replace('"', "'")
+
+
+def answer_session_manager(server):
+    """Answer the trame page's first request, ``POST /paraview/`` (it asks a session manager where
+    to connect, and without one logs a 405 and falls back), with this server's own websocket."""
+    from aiohttp import web
+
+    async def here(request):
+        scheme = "wss" if request.secure else "ws"
+        return web.json_response({"sessionURL": f"{scheme}://{request.host}/ws"})
+
+    server.controller.on_server_bind.add(lambda wslink_server: wslink_server.app.router.add_post("/paraview/", here))
+
+
+def faces_cells(faces: np.ndarray) -> list:
+    """Faces (F, 3) as a vtk cell array [3, a, b, c, 3, …] (what VtkPolyData's ``polys`` takes)."""
+    f = np.asarray(faces, np.int64)
+    return np.hstack([np.full((len(f), 1), 3), f]).ravel().tolist()
+
+
+class Snapshot:
+    """The off-screen pyvista picture of a :class:`Frame` (built on first use, updated in place):
+    the same two views, for ``.snapshot()`` and the static PNG a saved notebook carries."""
+
+    def __init__(self, faces: np.ndarray, span: np.ndarray, window_size=(640, 560), show_disp: bool = True):
+        import pyvista as pv
+        W, H = window_size
+        shape = (1, 2) if show_disp else (1, 1)
+        self.plotter = pl = pv.Plotter(off_screen=True, window_size=(W, H), shape=shape, border=False)
+        pl.set_background("white")
+        zero = np.zeros((int(np.max(faces)) + 1, 3))
+        self.body = to_polydata(zero, faces)
+        self.body.point_data["colour"] = np.zeros((len(zero), 3), np.uint8)
+        kw = {k: v for k, v in NEUTRAL_MATERIAL.items() if k not in ("smooth_shading", "color")}
+        pl.subplot(0, 0)
+        pl.add_mesh(self.body, scalars="colour", rgb=True, smooth_shading=True, **kw)
+        self.text = pl.add_text("", position="upper_left", font_size=9, color="black")
+        cam = camera_framing(span, W / shape[1], H, "front", pad=1.04)
+        pl.camera_position, pl.camera.view_angle = list(cam), 30
+        self.disp = None
+        if show_disp:
+            pl.subplot(0, 1)
+            self.disp = to_polydata(zero, faces)
+            self.disp.point_data["D (mm)"] = np.zeros(len(zero))
+            pl.add_mesh(self.disp, scalars="D (mm)", cmap="viridis", clim=DISP_RANGE_MM, smooth_shading=True, ambient=0.2,
+                        scalar_bar_args=dict(title="mm", vertical=True, position_x=0.84, position_y=0.25, width=0.07,
+                                             height=0.5, color="black", n_labels=5, fmt="%.0f"))
+            pl.add_text("canonical pose: size of D", position="upper_left", font_size=9, color="black")
+            pl.camera_position, pl.camera.view_angle = list(cam), 30
+            pl.subplot(0, 0)
+
+    def picture(self, frame: Frame, caption: str) -> Picture:
+        from PIL import Image
+        self.body.points[:] = frame.posed
+        self.body.point_data["colour"][:] = frame.rgb
+        self.body.Modified()
+        if self.disp is not None:
+            self.disp.points[:] = frame.canonical
+            self.disp.point_data["D (mm)"][:] = frame.disp_mm
+            self.disp.Modified()
+        self.text.SetText(2, caption)
+        return Picture(Image.fromarray(self.plotter.screenshot(return_img=True)))
+
+    def close(self):
+        self.plotter.close()
