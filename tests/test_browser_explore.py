@@ -1,9 +1,13 @@
 """The explorer the way a user meets it, in headless Chromium (Debian's ``chromium`` driven by
 Python ``playwright``): ``python -m cape_lite explore`` served on a free localhost port, and
-notebook 06 in JupyterLab. Each moves a z slider and changes the clothing type and checks that
-the 3D view's pixels changed (two screenshots of the view's region, not of the page). The
-screenshots are saved under ``$CAPE_LITE_ARTIFACTS`` (default ``.cache/test-artifacts/``) and the
-input → changed-canvas latency is printed. A missing browser fails under CI=true."""
+notebook 06 in JupyterLab. Each control is moved and the views' pixels must change; the latency
+from input to changed pixels is read in the page (the views note the wall-clock time of the first
+animation frame after a new frame's arrays arrive, or after the mouse moved the camera), printed,
+and written to ``explore-latency.json`` beside the screenshots under ``$CAPE_LITE_ARTIFACTS``
+(default ``.cache/test-artifacts/``), where ``benchmarks/bench_sample.py`` reads it. Latencies
+are reported, not asserted: the tests wait on the explorer's states, never on time. A missing
+browser fails under CI=true."""
+import contextlib
 import os
 import signal
 import subprocess
@@ -15,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from _browser import chromium_page, free_port, require_browser
+from _browser import CHROMIUM, FLAGS, chromium_page, free_port, require_browser
 
 pytestmark = [pytest.mark.browser]
 
@@ -121,43 +125,181 @@ def _save(arr, name):
     Image.fromarray(arr.astype(np.uint8)).save(ART / name)
 
 
+def _wait_page_settled(page, timeout=60.0):
+    """The session's own state, read from its status line: no request in flight or queued
+    (``data-settled='1'``). Returns the session's update count."""
+    page.wait_for_function("(() => { const s = document.querySelector('.cape-status .cape-state');"
+                           " return s && s.dataset.settled === '1'; })()", timeout=timeout * 1000)
+    return int(page.locator(".cape-status .cape-state").get_attribute("data-updates"))
+
+
+def _now_ms():
+    return time.time() * 1000.0
+
+
+def _first_after(frame, key, t0, timeout=30.0):
+    """The first time (wall clock, ms) the views noted in ``capeViews[key]`` after ``t0``
+    ('drawn': a new frame's arrays on screen; 'moved': a camera moved by the mouse), minus t0."""
+    t_end = time.perf_counter() + timeout
+    while time.perf_counter() < t_end:
+        ts = [t for t in frame.evaluate(f"window.capeViews.{key}") if t >= t0]
+        if ts:
+            return min(ts) - t0
+        time.sleep(0.05)
+    raise AssertionError(f"no '{key}' event within {timeout:.0f} s of the input")
+
+
+def _select(page, cls, text):
+    page.locator(f".{cls}").first.click()
+    page.locator(".v-overlay .v-list-item", has_text=text).first.click()
+
+
+def _click_slider(page, cls, at):
+    box = page.locator(f".{cls} .v-slider-track").first.bounding_box()
+    page.mouse.click(box["x"] + at * box["width"], box["y"] + box["height"] / 2)
+
+
+def _open_explorer(page, url):
+    page.goto(url, wait_until="networkidle", timeout=120_000)
+    page.wait_for_function("document.body.dataset.capeViews === 'ready'", timeout=120_000)
+    _wait_page_settled(page)
+    return _wait_drawn(page.locator(".cape-views").first)
+
+
+def _console(page):
+    msgs = []
+    page.on("console", lambda m: msgs.append(f"{m.type}: {m.text}") if m.type == "error" else None)
+    page.on("response", lambda r: msgs.append(f"HTTP {r.status} {r.request.method} {r.url}") if r.status >= 400 else None)
+    return msgs
+
+
+@contextlib.contextmanager
+def _two_sessions(viewport=(1280, 900)):
+    """Two browser sessions (two contexts of one headless Chromium: no shared cookies, storage
+    or tabs), as two visitors are."""
+    require_browser()
+    from playwright.sync_api import sync_playwright
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
+        try:
+            size = {"width": viewport[0], "height": viewport[1]}
+            yield browser.new_context(viewport=size).new_page(), browser.new_context(viewport=size).new_page()
+        finally:
+            browser.close()
+
+
 def test_browser_explore_cli(tmp_path):
+    """``python -m cape_lite explore``: every control changes the drawn frame (input → new frame
+    on screen, timed in the page), rotate and zoom move both views, a refused state is a message
+    in the page, no console errors, and a second browser session holds its own state."""
     require_browser()
     port = free_port()
     log = tmp_path / "explore.log"
     with open(log, "w") as f:
         proc = subprocess.Popen([sys.executable, "-m", "cape_lite", "explore", "--port", str(port)], cwd=ROOT,
                                 env=_env(), stdout=f, stderr=subprocess.STDOUT, start_new_session=True)
+    url = f"http://127.0.0.1:{port}/"
+    lat = {}
     try:
-        _wait_http(f"http://127.0.0.1:{port}/", proc, 240, log)
-        with chromium_page() as page:
-            page.goto(f"http://127.0.0.1:{port}/", wait_until="networkidle", timeout=120_000)
-            view = page.locator(".v-main img, .v-main canvas").first
-            view.wait_for(state="visible", timeout=120_000)
-            status = page.locator(".cape-status")
-            page.wait_for_function("document.querySelector('.cape-status') && "
-                                   "document.querySelector('.cape-status').innerText.includes('decode')", timeout=60_000)
-            a = _wait_drawn(view)
+        _wait_http(url, proc, 240, log)
+        with _two_sessions() as (page, other):
+            errors = _console(page)
+            views = page.locator(".cape-views").first
+            body_view, disp_view = page.locator(".cape-view-body").first, page.locator(".cape-view-disp").first
+            a = _open_explorer(page, url)
             _save(a, "explore-cli-0.png")
-            assert (a.min(-1) < 200).mean() > 0.01, "the 3D view stayed blank"
-            # drag the first z slider to near its right end
-            track = page.locator(".cape-z0 .v-slider-track").first
-            box = track.bounding_box()
-            page.mouse.click(box["x"] + 0.95 * box["width"], box["y"] + box["height"] / 2)
-            b, dt_z, frac_z = _wait_changed(view, a)
-            _save(b, "explore-cli-1-z.png")
-            assert frac_z > 0.002, f"the view did not change after moving z (changed fraction {frac_z:.4f})"
-            # change the clothing type
-            page.locator(".cape-clothing").first.click()
-            page.locator(".v-overlay .v-list-item", has_text="longlong").first.click()
-            c, dt_c, frac_c = _wait_changed(view, b)
-            _save(c, "explore-cli-2-type.png")
-            assert frac_c > 0.002, f"the view did not change after the clothing type (changed fraction {frac_c:.4f})"
-            assert "decode" in status.inner_text() and "not applied" not in status.inner_text()
-            print(f"\nexplore (trame, server rendering): input → canvas changed in {dt_z * 1000:.0f} ms (z slider), "
-                  f"{dt_c * 1000:.0f} ms (clothing type); {status.inner_text()}")
+            assert (a.min(-1) < 200).mean() > 0.01, "the 3D views stayed blank"
+            rgb = a.reshape(-1, 3)
+            assert ((rgb[:, 2] - rgb[:, 0]) > 40).mean() > 0.01, "no garment colour (blue top) in the left view"
+
+            def timed(name, act, shot):
+                before = _pixels(views)
+                t0 = _now_ms()
+                act()
+                lat[name] = _first_after(page, "drawn", t0)
+                _wait_page_settled(page)
+                after, _, frac = _wait_changed(views, before)
+                _save(after, f"explore-cli-{shot}.png")
+                assert frac > 0.002, f"the views did not change after {name} (changed fraction {frac:.4f})"
+
+            timed("z slider (PC1)", lambda: _click_slider(page, "cape-z0", 0.95), "1-z")
+            assert "2.7" in page.locator(".cape-z-label").first.inner_text()   # the slider's value, read out
+            timed("clothing type", lambda: _select(page, "cape-clothing", "longlong"), "2-type")
+            timed("frame", lambda: _click_slider(page, "cape-frame", 0.9), "3-frame")
+            timed("β1", lambda: _click_slider(page, "cape-beta0", 0.9), "4-beta")
+            timed("random z", lambda: page.locator(".cape-random").first.click(), "5-random")
+            timed("temperature", lambda: _click_slider(page, "cape-temperature", 0.1), "6-temperature")
+            # a drag over a slider: the last state is the one drawn, soon after the release
+            box = page.locator(".cape-z1 .v-slider-track").first.bounding_box()
+            y = box["y"] + box["height"] / 2
+            page.mouse.move(box["x"] + box["width"] / 2, y)
+            page.mouse.down()
+            page.mouse.move(box["x"] + 0.9 * box["width"], y, steps=24)
+            t_up = _now_ms()
+            page.mouse.up()
+            _wait_page_settled(page)
+            lat["z drag: release → last frame"] = max(max(page.evaluate("window.capeViews.drawn")) - t_up, 0.0)
+            # rotate on the left view: both views turn (linked cameras)
+            d0, b0 = _pixels(disp_view), _pixels(body_view)
+            bb = body_view.bounding_box()
+            cx, cy = bb["x"] + bb["width"] / 2, bb["y"] + bb["height"] / 2
+            page.mouse.move(cx, cy)
+            page.mouse.down()
+            t0 = _now_ms()
+            page.mouse.move(cx + 160, cy, steps=6)
+            page.mouse.up()
+            lat["rotate (drag)"] = _first_after(page, "moved", t0)
+            _, _, frac_d = _wait_changed(disp_view, d0)
+            _save(_pixels(views), "explore-cli-7-rotated.png")
+            assert frac_d > 0.002, "rotating the left view did not turn the right one"
+            assert np.abs(_pixels(body_view) - b0).max() > 24
+            # zoom on the right view: the left one zooms too
+            b1 = _pixels(body_view)
+            db = disp_view.bounding_box()
+            page.mouse.move(db["x"] + db["width"] / 2, db["y"] + db["height"] / 2)
+            t0 = _now_ms()
+            page.mouse.wheel(0, -400)
+            lat["zoom (wheel)"] = _first_after(page, "moved", t0)
+            _, _, frac_b = _wait_changed(body_view, b1)
+            _save(_pixels(views), "explore-cli-8-zoomed.png")
+            assert frac_b > 0.002, "zooming the right view did not zoom the left one"
+            # the server's refusals are shown in the page, the last good frame stays
+            page.evaluate("window.trame.state.set('clothing', 'skirt'); window.capeRequest('frame')")
+            _wait_page_settled(page)
+            status = page.locator(".cape-status").inner_text()
+            assert "not applied" in status and "skirt" in status, status
+            page.screenshot(path=str(ART / "explore-cli-9-error.png"))
+            page.evaluate("window.trame.state.set('clothing', 'longlong'); window.capeRequest('frame')")
+            _wait_page_settled(page)
+            assert "not applied" not in page.locator(".cape-status").inner_text()
+            mine = page.locator(".cape-status .cape-text").inner_text()
+            # a second browser session: its own state, from the default
+            errors2 = _console(other)
+            o = _open_explorer(other, url)
+            _save(o, "explore-cli-10-second-session.png")
+            theirs = other.locator(".cape-status .cape-text").inner_text()
+            assert "shortlong" in theirs and "longlong" not in theirs, theirs
+            assert "0.00" in other.locator(".cape-z-label").first.inner_text()
+            _select(other, "cape-clothing", "shortshort")
+            _wait_page_settled(other)
+            assert "shortshort" in other.locator(".cape-status .cape-text").inner_text()
+            assert errors2 == [], errors2
+            time.sleep(0.5)
+            assert page.locator(".cape-status .cape-text").inner_text() == mine, "the second session changed the first"
+            assert errors == [], errors
+        _report(lat, "explore (python -m cape_lite explore)")
     finally:
         _stop(proc)
+
+
+def _report(lat, title):
+    import json
+    ART.mkdir(parents=True, exist_ok=True)
+    path = ART / "explore-latency.json"
+    old = json.loads(path.read_text()) if path.exists() else {}
+    old[title] = lat
+    path.write_text(json.dumps(old, indent=1))
+    print(f"\n{title}: input → changed pixels (ms): " + ", ".join(f"{k} {v:.0f}" for k, v in lat.items()))
 
 
 NOTEBOOK = ROOT / "notebooks" / "06_sampling_and_latent_space.ipynb"
@@ -165,7 +307,7 @@ NOTEBOOK = ROOT / "notebooks" / "06_sampling_and_latent_space.ipynb"
 
 def test_browser_explore_jupyterlab(tmp_path):
     """Notebook 06 in JupyterLab: run all cells, find the explorer, move a z slider and change
-    the clothing type; the trame view's pixels must change each time."""
+    the clothing type (the views' pixels must change each time), rotate one view (both turn)."""
     require_browser()
     import shutil
     work = tmp_path / "nb"
@@ -203,38 +345,57 @@ def test_browser_explore_jupyterlab(tmp_path):
             frame = app.locator("iframe").first
             frame.wait_for(state="visible", timeout=60_000)
             view = frame
-            # no resize, scroll or click here: the explorer itself must get its first frame to the
-            # view (it pushes one to every client that connects, again after 0.5, 2 and 5 s)
+            inner = frame.element_handle().content_frame()
+            # no resize, scroll or click here: the view gets its frame from the kernel's trame state
+            inner.wait_for_function("document.body.dataset.capeViews === 'ready'", timeout=120_000)
             _wait_settled(app)
             a = _wait_drawn(view, timeout=120)
             _save(a, "explore-lab-0.png")
             assert (a.min(-1) < 200).mean() > 0.01, "the explorer's 3D view stayed blank in JupyterLab"
+            lat = {}
             # drag the first z slider's handle to the right
             handle = app.locator(".widget-slider .noUi-handle").first
             hb = handle.bounding_box()
             page.mouse.move(hb["x"] + hb["width"] / 2, hb["y"] + hb["height"] / 2)
             page.mouse.down()
+            t0 = _now_ms()
             page.mouse.move(hb["x"] + hb["width"] / 2 + 120, hb["y"] + hb["height"] / 2, steps=8)
+            t_up = _now_ms()
             page.mouse.up()
-            b, dt_z, frac_z = _wait_changed(view, a)
+            lat["z slider (first frame)"] = _first_after(inner, "drawn", t0)
+            b, _, frac_z = _wait_changed(view, a)
             _save(b, "explore-lab-1-z.png")
             assert frac_z > 0.002, f"the view did not change after moving z (changed fraction {frac_z:.4f})"
-            # the drag's queued updates run in the kernel for a moment after the first changed
-            # frame (each ~0.15 s, a trailing push 0.3 s later): change the type once they are done
             _wait_settled(app)
+            lat["z drag: release → last frame"] = max(max(inner.evaluate("window.capeViews.drawn")) - t_up, 0.0)
             b = _pixels(view)
             select = app.locator("select").first          # the clothing type
             before_type = select.input_value()
             target = "shortshort" if before_type != "shortshort" else "longlong"
+            t0 = _now_ms()
             select.select_option(target)
+            lat["clothing type"] = _first_after(inner, "drawn", t0)
             assert select.input_value() == target, f"the clothing menu did not take {target!r}"
-            c, dt_c, frac_c = _wait_changed(view, b)
+            c, _, frac_c = _wait_changed(view, b)
             _save(c, "explore-lab-2-type.png")
-            status = app.locator(".widget-html").last.inner_text()
+            status = app.locator(".widget-html").last
             assert frac_c > 0.002, (f"the view did not change after the clothing type {before_type} → "
-                                    f"{select.input_value()} (changed fraction {frac_c:.4f}); status: {status}")
-            assert "decode" in status and "not applied" not in status, status
-            print(f"\nJupyterLab explorer (trame backend): input → canvas changed in {dt_z * 1000:.0f} ms (z slider), "
-                  f"{dt_c * 1000:.0f} ms (clothing type); {status}")
+                                    f"{select.input_value()} (changed fraction {frac_c:.4f}); status: {status.inner_text()}")
+            assert target in status.inner_text() and "not applied" not in status.inner_text(), status.inner_text()
+            assert "decode" in status.locator(".cape-timings").text_content()      # behind the details toggle
+            # rotate in the left view: both views turn (in the browser, the kernel is not asked)
+            bb = inner.locator(".cape-view-body").first.bounding_box()   # in the page's coordinates
+            cx, cy = bb["x"] + bb["width"] / 2, bb["y"] + bb["height"] / 2
+            d0 = _pixels(inner.locator(".cape-view-disp").first)
+            page.mouse.move(cx, cy)
+            page.mouse.down()
+            t0 = _now_ms()
+            page.mouse.move(cx + 160, cy, steps=6)
+            page.mouse.up()
+            lat["rotate (drag)"] = _first_after(inner, "moved", t0)
+            _, _, frac_d = _wait_changed(inner.locator(".cape-view-disp").first, d0)
+            _save(_pixels(view), "explore-lab-3-rotated.png")
+            assert frac_d > 0.002, "rotating the left view did not turn the right one"
+            _report(lat, "JupyterLab (notebook 06)")
     finally:
         _stop(proc)

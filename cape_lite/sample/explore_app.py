@@ -45,7 +45,7 @@ def answer(ex: LatentExplorer, d: dict, what: str = "frame") -> dict:
         fr, t = ex.maker.frame(s.check())
     except (ExplorerError, ValueError, TypeError, KeyError) as e:
         msg = str(e) if isinstance(e, ExplorerError) else f"{type(e).__name__}: {e}"
-        return {"status": status_html({"text": "", "details": "", "message": msg, "updates": 0, "settled": True})}
+        return {"status": status_html({"text": "", "details": "", "message": msg})}
     geo = fr.payload()
     t["push_ms"] = (time.perf_counter() - t0) * 1e3 - t["decode_ms"] - t["pose_ms"]
     details = (f"server: decode {t['decode_ms']:.0f} ms · pose {t['pose_ms']:.0f} ms · pack {t['push_ms']:.0f} ms · "
@@ -53,7 +53,7 @@ def answer(ex: LatentExplorer, d: dict, what: str = "frame") -> dict:
     text = f"{s.clothing}, {s.where()} · |z| = {np.linalg.norm(ex.maker.z(s)):.2f}"
     return {"state": s.to_dict() if what in ("random", "reset", "temperature") else None, "geo": geo,
             "caption": f"{s.clothing}, {s.where()}",
-            "status": status_html({"text": text, "details": details, "message": "", "updates": 0, "settled": True})}
+            "status": status_html({"text": text, "details": details, "message": ""})}
 
 
 # the page's side of a session: one request in flight, inputs meanwhile collapse into the next
@@ -138,7 +138,7 @@ def build_app(ex: LatentExplorer, server=None):
                 html.Div("Outfit code z: position along the principal axes (PC) of the training posterior, in "
                          "posterior stds (σ).", classes="text-caption mb-1")
                 for k, n in enumerate(zs):
-                    html.Div(f"{ex.axis_labels[k]}: {{{{ Number({n}).toFixed(2) }}}} σ", classes="text-body-2")
+                    html.Div(f"{ex.axis_labels[k]}: {{{{ Number({n}).toFixed(2) }}}} σ", classes="text-body-2 cape-z-label")
                     v3.VSlider(v_model=(n, 0.0), min=-3, max=3, step=0.05, hide_details=True, density="compact",
                                classes=f"cape-z{k}", update_modelValue=ask)
                 with html.Div(classes="d-flex ga-2 my-2"):

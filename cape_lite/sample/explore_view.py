@@ -61,7 +61,7 @@ def view_cameras(span: np.ndarray, W: int, H: int) -> dict:
 # The browser side: link the two views' cameras (each interaction copies the moved camera to the
 # other view) and set the initial camera once both views exist.
 VIEWER_JS = r"""
-window.capeViews = window.capeViews || {names: [], camera: null, ready: false};
+window.capeViews = window.capeViews || {names: [], camera: null, ready: false, drawn: [], moved: []};
 window.capeLink = function (src) {
   const refs = (window.trame && window.trame.refs) || {};
   const a = refs[src];
@@ -70,18 +70,30 @@ window.capeLink = function (src) {
   for (const n of window.capeViews.names) {
     if (n !== src && refs[n]) { refs[n].getCamera(); refs[n].setCamera(cam); }
   }
+  requestAnimationFrame(() => window.capeViews.moved.push(Date.now()));
 };
-window.capeInitViews = function (names, camera) {
-  window.capeViews.names = names; window.capeViews.camera = camera;
+window.capeInitViews = function (names, camera, geo) {
+  const V = window.capeViews;
+  V.names = names; V.camera = camera;
   const tryInit = (k) => {
     const refs = (window.trame && window.trame.refs) || {};
     if (names.every(n => refs[n])) {
       for (const n of names) { refs[n].getCamera(); refs[n].setCamera(camera); }
-      window.capeViews.ready = true;
+      V.ready = true;
       document.body.dataset.capeViews = 'ready';
     } else if (k < 200) { setTimeout(() => tryInit(k + 1), 50); }
   };
   tryInit(0);
+  // when a new frame's arrays arrive, note the time (wall clock, ms) of the first animation
+  // frame after them: what the tests and benchmarks read as "input -> changed pixels"
+  let last = null, seen = false;
+  const watch = () => {
+    const g = window.trame && window.trame.state && window.trame.state.get(geo);
+    if (seen) { V.drawn.push(Date.now()); seen = false; }
+    if (g && g !== last) { if (last !== null) seen = true; last = g; }
+    requestAnimationFrame(watch);
+  };
+  requestAnimationFrame(watch);
 };
 """
 
@@ -100,21 +112,21 @@ def vtk_views(geo: str, polys: str, camera: dict, show_disp: bool = True, height
     prop.update(specularPower=NEUTRAL_MATERIAL["specular_power"], interpolation=2)
     with html.Div(style=f"display:flex; width:100%; height:{height}; background:white", classes="cape-views"):
         with html.Div(style="flex:1; position:relative; min-width:0", classes="cape-view-body"):
-            with vtkw.VtkView(ref=names[0], background=([1, 1, 1],), interactor_events=("['Animation', 'EndAnimation']",),
-                              Animation=f"window.capeLink('{names[0]}')", EndAnimation=f"window.capeLink('{names[0]}')"):
+            with vtkw.VtkView(ref=names[0], background=([1, 1, 1],), interactor_events=(_EVENTS,),
+                              **_link(names[0])):
                 with vtkw.VtkGeometryRepresentation(property=(_js(prop),), mapper=(_js({"colorMode": 0, "scalarMode": 1, "scalarVisibility": True}),)):
                     with vtkw.VtkPolyData("cape_body", points=(f"{geo}.p",), polys=(polys,), connectivity="manual"):
                         with vtkw.VtkPointData():
                             vtkw.VtkDataArray(registration="setNormals", name="Normals", type="Float32Array",
-                                              number_of_components=3, values=(f"{geo}.n",))
+                                              number_of_components=("3",), values=(f"{geo}.n",))
                             vtkw.VtkDataArray(registration="setScalars", name="colour", type="Uint8Array",
-                                              number_of_components=3, values=(f"{geo}.c",))
+                                              number_of_components=("3",), values=(f"{geo}.c",))
             html.Div("{{ cape_caption }}", classes="cape-caption",
                      style="position:absolute; top:6px; left:10px; font:13px sans-serif; color:#222; pointer-events:none")
         if show_disp:
             with html.Div(style="flex:1; position:relative; min-width:0", classes="cape-view-disp"):
-                with vtkw.VtkView(ref=names[1], background=([1, 1, 1],), interactor_events=("['Animation', 'EndAnimation']",),
-                                  Animation=f"window.capeLink('{names[1]}')", EndAnimation=f"window.capeLink('{names[1]}')"):
+                with vtkw.VtkView(ref=names[1], background=([1, 1, 1],), interactor_events=(_EVENTS,),
+                                  **_link(names[1])):
                     with vtkw.VtkGeometryRepresentation(color_map_preset="Viridis (matplotlib)",
                                                         color_data_range=(_js(list(DISP_RANGE_MM)),),
                                                         property=(_js({"ambient": 0.2, "diffuse": 0.85, "interpolation": 2}),),
@@ -124,7 +136,7 @@ def vtk_views(geo: str, polys: str, camera: dict, show_disp: bool = True, height
                         with vtkw.VtkPolyData("cape_disp", points=(f"{geo}.q",), polys=(polys,), connectivity="manual"):
                             with vtkw.VtkPointData():
                                 vtkw.VtkDataArray(registration="setNormals", name="Normals", type="Float32Array",
-                                                  number_of_components=3, values=(f"{geo}.m",))
+                                                  number_of_components=("3",), values=(f"{geo}.m",))
                                 vtkw.VtkDataArray(registration="setScalars", name="D", type="Float32Array",
                                                   values=(f"{geo}.d",))
                 html.Div("canonical pose: size of the clothing offset D", classes="cape-caption",
@@ -136,8 +148,16 @@ def vtk_views(geo: str, polys: str, camera: dict, show_disp: bool = True, height
                     html.Span(f"{hi:.0f} mm")
                     html.Span(style="flex:1")
                     html.Span(f"{lo:.0f}")
-    client.ClientTriggers(ref="cape_view_triggers", mounted=f"window.capeInitViews({_js(names)}, {_js(camera)})")
+    client.ClientTriggers(ref="cape_view_triggers", mounted=f"window.capeInitViews({_js(names)}, {_js(camera)}, '{geo}')")
     return names
+
+
+_EVENTS = "['Animation', 'EndAnimation', 'MouseWheel', 'EndMouseWheel']"   # rotate, pan and zoom
+
+
+def _link(name: str) -> dict:
+    """The view's interaction events, each copying its camera to the other view."""
+    return {ev: f"window.capeLink('{name}')" for ev in ("Animation", "EndAnimation", "MouseWheel", "EndMouseWheel")}
 
 
 def _js(x) -> str:

@@ -25,9 +25,10 @@ __all__ = ["ExplorerWidgets", "status_html", "mimebundle"]
 def status_html(status: dict) -> str:
     """The status line: the state in words, a refused input in red, the timings behind a
     'details' toggle, and a machine-readable ``.cape-state`` span (``data-updates``,
-    ``data-settled``) for tests and tools."""
+    ``data-settled``; only when ``status`` has ``updates``: the web page writes its own) for tests
+    and tools."""
     out = (f"<span class='cape-state' data-updates='{status['updates']}' data-settled='{int(status['settled'])}'></span>"
-           f"<span class='cape-text'>{_html.escape(status['text'])}</span>")
+           if "updates" in status else "") + f"<span class='cape-text'>{_html.escape(status['text'])}</span>"
     if status["message"]:
         out += f"<div class='cape-error' style='color:#b00020'><b>not applied:</b> {_html.escape(status['message'])}</div>"
     return out + (f"<details class='cape-details'><summary>timings</summary>"
