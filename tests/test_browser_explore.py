@@ -149,8 +149,9 @@ def _first_after(frame, key, t0, timeout=30.0):
     raise AssertionError(f"no '{key}' event within {timeout:.0f} s of the input")
 
 
-def _select(page, cls, text):
-    page.locator(f".{cls}").first.click()
+def _select(page, cls, text, opened=False):
+    if not opened:
+        page.locator(f".{cls}").first.click()
     page.locator(".v-overlay .v-list-item", has_text=text).first.click()
 
 
@@ -212,8 +213,10 @@ def test_browser_explore_cli(tmp_path):
             rgb = a.reshape(-1, 3)
             assert ((rgb[:, 2] - rgb[:, 0]) > 40).mean() > 0.01, "no garment colour (blue top) in the left view"
 
-            def timed(name, act, shot):
+            def timed(name, act, shot, prepare=None):
                 before = _pixels(views)
+                if prepare is not None:
+                    prepare()
                 t0 = _now_ms()
                 act()
                 lat[name] = _first_after(page, "drawn", t0)
@@ -224,7 +227,9 @@ def test_browser_explore_cli(tmp_path):
 
             timed("z slider (PC1)", lambda: _click_slider(page, "cape-z0", 0.95), "1-z")
             assert "2.7" in page.locator(".cape-z-label").first.inner_text()   # the slider's value, read out
-            timed("clothing type", lambda: _select(page, "cape-clothing", "longlong"), "2-type")
+            timed("clothing type (menu item clicked)", lambda: _select(page, "cape-clothing", "longlong", opened=True),
+                  "2-type", prepare=lambda: (page.locator(".cape-clothing").first.click(),
+                                             page.locator(".v-overlay .v-list-item").first.wait_for(state="visible")))
             timed("frame", lambda: _click_slider(page, "cape-frame", 0.9), "3-frame")
             timed("β1", lambda: _click_slider(page, "cape-beta0", 0.9), "4-beta")
             timed("random z", lambda: page.locator(".cape-random").first.click(), "5-random")

@@ -1,6 +1,7 @@
-"""cape_lite.sample.explore.LatentExplorer in Python (no browser): in-place mesh updates, the cache that
-keeps pose-only and shape-only changes cheap, throttling of slider storms, widget wiring, error
-messages that keep the last good state, and the static PNG a saved notebook carries."""
+"""cape_lite.sample.explore.LatentExplorer in Python (no browser): the state object and its checks,
+the frames handed to the views, the cache that keeps pose-only and shape-only changes cheap,
+throttling of slider storms, widget wiring, error messages that keep the last good state, the
+served app's stateless per-session answers, and the static PNG a saved notebook carries."""
 import asyncio
 import base64
 import io
@@ -29,16 +30,36 @@ def ex():
     e.close()
 
 
-def test_updates_are_in_place(ex):
-    mesh, plotter, actors = ex._mesh, ex._plotter, dict(ex._plotter.renderers[0].actors)
-    before = np.array(mesh.points)
-    t = ex.set(sliders=[2.0, 0, 0, 0])
-    assert ex._mesh is mesh and ex._plotter is plotter and dict(plotter.renderers[0].actors).keys() == actors.keys()
-    assert np.abs(np.array(mesh.points) - before).max() > 1e-4           # the same mesh, new points
+def test_updates_hand_new_frames_to_the_views(ex):
+    seen = []
+    ex.listeners.append(lambda e: seen.append(e.last_frame))
+    try:
+        before = ex.last_frame
+        t = ex.set(sliders=[2.0, 0, 0, 0])
+    finally:
+        ex.listeners.pop()
+    assert len(seen) == 1 and seen[0] is ex.last_frame and seen[0] is not before
+    assert np.abs(ex.last_frame.posed - before.posed).max() > 1e-4           # new points
     assert set(t) == {"decode_ms", "pose_ms", "push_ms", "render_ms", "total_ms"} and t["total_ms"] > 0
-    d = np.array(ex._disp_mesh.point_data["|D| (mm)"])
-    assert d.max() > 0 and "decode" in ex._status_text()
+    assert ex.last_frame.disp_mm.max() > 0 and "decode" in ex.status()["details"]
+    geo = ex.last_frame.payload()
+    n = ex.body.num_vertices
+    assert {k: len(v) for k, v in geo.items()} == {"p": 3 * n, "n": 3 * n, "c": 3 * n, "q": 3 * n, "m": 3 * n, "d": n}
+    np.testing.assert_allclose(np.linalg.norm(ex.last_frame.posed_normals, axis=1), 1.0, atol=1e-5)
     np.testing.assert_allclose(ex.z, ex.posterior["mean"] + 2.0 * ex.posterior["std"][0] * ex.posterior["axes"][0], atol=1e-5)
+
+
+def test_state_is_a_checked_value(ex):
+    s = ex.state
+    before = (s.clothing, s.frame, s.betas.copy())
+    t = s.changed(clothing=1, frame=2, betas=[0.5])
+    assert (t.clothing, t.frame, float(t.betas[0])) == ("shortshort", 2, 0.5)
+    assert (s.clothing, s.frame) == before[:2] and np.array_equal(s.betas, before[2])   # s itself unchanged
+    back = s.from_dict(t.to_dict())
+    assert back.clothing == t.clothing and back.frame == t.frame
+    np.testing.assert_allclose(back.betas[:3], t.betas[:3])
+    with pytest.raises(ExplorerError, match="unknown clothing type"):
+        s.from_dict(dict(t.to_dict(), clothing="skirt"))
 
 
 def test_pose_and_shape_changes_reuse_decodes(ex):
@@ -46,21 +67,21 @@ def test_pose_and_shape_changes_reuse_decodes(ex):
     n = ex.n_decodes
     ex.set(frame=3)
     assert ex.n_decodes == n + 1                # a new pose: the decoder is pose-conditioned
-    p3 = np.array(ex._mesh.points)
+    p3 = ex.last_frame.posed.copy()
     ex.set(frame=0)
     ex.set(frame=3)
     assert ex.n_decodes == n + 1                # back and forth through frames: cached
-    np.testing.assert_allclose(np.array(ex._mesh.points), p3)
+    np.testing.assert_allclose(ex.last_frame.posed, p3)
     ex.set(betas=[1.5, -1.0])
     assert ex.n_decodes == n + 1                # β: skinning only
-    assert np.abs(np.array(ex._mesh.points) - p3).max() > 1e-3
+    assert np.abs(ex.last_frame.posed - p3).max() > 1e-3
     ex.set(betas=[0.0, 0.0], pose="arms-up")
     assert ex.pose_name == "arms-up" and ex.n_decodes == n + 2
 
 
 def test_bad_input_is_refused_and_keeps_the_state(ex):
     ex.set(z=np.zeros(ex.nz), clothing="longlong", frame=1)
-    good = np.array(ex._mesh.points)
+    good = ex.last_frame
     cases = [(dict(z=np.zeros(ex.nz + 1)), r"z must have shape \(%d,\)" % ex.nz),
              (dict(z=np.full(ex.nz, np.nan)), "NaN"),
              (dict(clothing="skirt"), "unknown clothing type 'skirt'"),
@@ -74,7 +95,7 @@ def test_bad_input_is_refused_and_keeps_the_state(ex):
         with pytest.raises(ExplorerError, match=msg):
             ex.set(**kw)
         assert ex.clothing == "longlong" and ex.frame == 1
-    np.testing.assert_array_equal(np.array(ex._mesh.points), good)
+    assert ex.last_frame is good                                     # the views keep the last good frame
 
 
 def test_model_for_another_body_is_refused(ex):
@@ -88,9 +109,9 @@ def test_model_for_another_body_is_refused(ex):
 def test_widgets_drive_the_explorer_and_show_errors(ex):
     c = ex.controls()
     n = ex.n_updates
-    before = np.array(ex._mesh.points)
+    before = ex.last_frame
     c["z0"].value = -2.5                               # no running event loop: flushed at once
-    assert ex.n_updates == n + 1 and np.abs(np.array(ex._mesh.points) - before).max() > 1e-4
+    assert ex.n_updates == n + 1 and np.abs(ex.last_frame.posed - before.posed).max() > 1e-4
     c["clothing"].value = "shortshort"
     assert ex.clothing == "shortshort" and ex.n_updates == n + 2
     c["pose"].value = "squat"
@@ -99,26 +120,25 @@ def test_widgets_drive_the_explorer_and_show_errors(ex):
     assert ex.pose_name is None and ex.frame == 2
     c["random"].click()
     assert c["z0"].value == 0.0 and ex.n_updates > n + 3
-    ex.pose_name = "not-a-pose"                        # a broken state: a message, not a dead widget
+    ex.state.pose_name = "not-a-pose"                  # a broken state: a message, not a dead widget
     ex.request()
     assert "not applied" in c["status"].value and "not-a-pose" in c["status"].value
-    ex.pose_name = None
+    ex.state.pose_name = None
     c["reset"].click()
     np.testing.assert_allclose(ex.z, ex.posterior["mean"])
-    assert "decode" in c["status"].value
+    assert "decode" in c["status"].value and "cape-details" in c["status"].value   # timings behind a toggle
+    assert "PC1" in c["z0"].description and "% of variance" in c["z0"].description
 
 
 def test_slider_storms_collapse_in_a_live_loop(ex):
     async def storm():
         n = ex.n_updates
         for i in range(30):                          # 30 slider events within a few ms
-            ex.sliders = np.array([0.1 * i, 0, 0, 0], np.float32)
-            ex.request()
+            ex.set(sliders=[0.1 * i, 0, 0, 0], now=False)
         await asyncio.sleep(3 * ex.min_interval + 0.5)
         return ex.n_updates - n
-    ex._last_flush = 0.0
     n = asyncio.run(storm())
-    assert 1 <= n <= 3 and not ex._dirty
+    assert 1 <= n <= 3 and ex.settled
     np.testing.assert_allclose(ex.sliders[0], 2.9, atol=1e-6)   # the last state won
 
 
@@ -156,6 +176,34 @@ def test_cli_explore_refuses_a_missing_or_foreign_checkpoint(tmp_path, capsys):
     bad.write_bytes(b"not a checkpoint")
     assert main(["explore", "--checkpoint", str(bad)]) == 2
     assert "not a readable cape_lite checkpoint" in capsys.readouterr().err
+
+
+def test_temperature_rescales_the_random_draw(ex):
+    ex.random()
+    z1 = ex.z.copy()
+    ex.set(temperature=0.0)                    # the same draw, no offset: the mixture component's mean
+    z0 = ex.z.copy()
+    ex.set(temperature=2.0)
+    z2 = ex.z.copy()
+    assert np.abs(z1 - z0).max() > 1e-3 and np.allclose(z2 - z0, 2 * (z1 - z0), atol=1e-4)
+    ex.set(z=np.zeros(ex.nz))                  # a code set directly: T has nothing to rescale
+    ex.set(temperature=1.0)
+    np.testing.assert_allclose(ex.z, 0.0)
+
+
+def test_app_answers_each_session_from_its_own_state(ex):
+    from cape_lite.sample.explore_app import answer
+    n = ex.n_updates
+    a = answer(ex, dict(ex.state.to_dict(), clothing="longlong", frame=2))
+    b = answer(ex, dict(ex.state.to_dict(), clothing="shortshort", frame=0))
+    assert "longlong" in a["caption"] and "shortshort" in b["caption"] and a["state"] is None
+    assert ex.n_updates == n and ex.state.clothing != "skirt"       # the explorer's own state is untouched
+    r = answer(ex, ex.state.to_dict(), "random")
+    assert r["state"]["draw"] is not None and r["state"]["sliders"] == [0.0] * ex.n_axes
+    bad = answer(ex, dict(ex.state.to_dict(), clothing="skirt"))
+    assert "geo" not in bad and "not applied" in bad["status"] and "skirt" in bad["status"]
+    bad = answer(ex, dict(ex.state.to_dict(), sliders=[float("nan")] * ex.n_axes))
+    assert "not applied" in bad["status"]
 
 
 def test_state_set_from_python_shows_in_the_widgets(ex):

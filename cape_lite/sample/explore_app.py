@@ -135,6 +135,9 @@ def build_app(ex: LatentExplorer, server=None):
         with layout.drawer as drawer:
             drawer.width = 360
             with v3.VContainer(classes="pa-3"):
+                html.Div(v_html=("`<span class='cape-state' data-updates='${cape_n}' "
+                                 "data-settled='${cape_settled ? 1 : 0}'></span>` + cape_status",),
+                         classes="text-body-2 mb-2 pa-2 cape-status", style="background:#f4f4f6; border-radius:4px")
                 html.Div("Outfit code z: position along the principal axes (PC) of the training posterior, in "
                          "posterior stds (σ).", classes="text-caption mb-1")
                 for k, n in enumerate(zs):
@@ -160,9 +163,6 @@ def build_app(ex: LatentExplorer, server=None):
                     html.Div(f"β{k + 1} (body shape): {{{{ Number(beta{k}).toFixed(2) }}}}", classes="text-body-2")
                     v3.VSlider(v_model=(f"beta{k}", 0.0), min=-2.5, max=2.5, step=0.05, hide_details=True,
                                density="compact", classes=f"cape-beta{k}", update_modelValue=ask)
-                html.Div(v_html=("`<span class='cape-state' data-updates='${cape_n}' "
-                                 "data-settled='${cape_settled ? 1 : 0}'></span>` + cape_status",),
-                         classes="text-caption mt-3 cape-status")
                 html.Div("Drag in either view to rotate, scroll to zoom, shift-drag to pan; the two views move "
                          "together. This page's state is its own: other tabs do not see it.",
                          classes="text-caption mt-2 text-medium-emphasis")
