@@ -1,14 +1,19 @@
 """Benchmark chapter 06: how many dressed meshes per second ``cape_lite.dress`` makes at 2k and 7k
-vertices, batch 1 and 64, against the plain loop of batch-1 calls measured in the same run; and
-the explorer's update latency at 2k vertices (slider change → new mesh in the view, in Python:
-decode + pose + in-place push, with the off-screen render reported apart).
+vertices, batch 1 and 64, against the plain loop of batch-1 calls measured in the same run; the
+explorer's server-side update at 2k vertices (decode + pose + packing the frame's arrays; the
+browser draws them with vtk.js, the server renders nothing per update); and the explorer's
+latency in the browser, input → changed pixels, per control, against the targets (≤ 200 ms, ≤ 100
+ms for rotate and zoom).
 
-    python benchmarks/bench_sample.py            # both tables
-    python benchmarks/bench_sample.py --quick    # fewer repeats, 2k only for dress
+    python benchmarks/bench_sample.py              # the tables, the browser's from the last test run
+    python benchmarks/bench_sample.py --quick      # fewer repeats, 2k only for dress
+    python benchmarks/bench_sample.py --browser    # run tests/test_browser_explore.py first (≈ 3 min)
 
 The 2k rows use the shipped course generator; the 7k rows the same ``course`` network built on
 openbody-7k, untrained (the cost of a decode does not depend on the weights). The browser's
-latency (input event → canvas changed) is printed by ``tests/test_browser_explore.py``.
+latency is measured by ``tests/test_browser_explore.py`` in headless Chromium (software WebGL),
+which writes ``explore-latency.json`` under ``$CAPE_LITE_ARTIFACTS`` (default
+``.cache/test-artifacts/``); ``--browser`` runs it.
 """
 from __future__ import annotations
 
@@ -77,8 +82,9 @@ def bench_chunks(repeats):
 
 def bench_explorer(repeats):
     from cape_lite.sample.explore import LatentExplorer
-    ex = LatentExplorer(show_disp=False, window_size=(640, 560))
-    ex2 = LatentExplorer(show_disp=True, window_size=(640, 560))
+    from cape_lite.sample.explore_app import answer
+    ex = LatentExplorer(show_disp=False)
+    ex2 = LatentExplorer(show_disp=True)
     cases = {
         "z slider (new decode)": lambda e, i: e.set(sliders=[0.1 * (i + 1)] + [0.0] * (e.n_axes - 1)),
         "clothing type (new decode)": lambda e, i: e.set(clothing=("longlong", "shortshort")[i % 2], sliders=[3.0 - 0.01 * i] + [0.0] * (e.n_axes - 1)),
@@ -93,21 +99,60 @@ def bench_explorer(repeats):
             med = {k: float(np.median([t[k] for t in ts])) for k in ts[0]}
             py = med["decode_ms"] + med["pose_ms"] + med["push_ms"]
             rows.append([label, name, f"{med['decode_ms']:.1f}", f"{med['pose_ms']:.1f}", f"{med['push_ms']:.1f}",
-                         f"{py:.1f}", "yes" if py <= 100 else "no", f"{med['render_ms']:.1f}", f"{med['total_ms']:.1f}"])
-    print_table("explorer update at 2k vertices (median ms; target: decode + pose + push ≤ 100 ms)",
-                ["view", "change", "decode", "pose", "push", "decode+pose+push", "≤100", "render (OSMesa)", "total"], rows)
+                         f"{py:.1f}"])
+    # the served app's whole answer to one browser session: state → checked → frame → packed arrays
+    s = ex2.state.to_dict()
+    ts = []
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        answer(ex2, dict(s, sliders=[0.05 * (i + 1)] + [0.0] * (ex2.n_axes - 1)))
+        ts.append((time.perf_counter() - t0) * 1e3)
+    rows.append(["2 views, web app", "answer() to a session (new decode)", "", "", "", f"{np.median(ts):.1f}"])
+    print_table("explorer update on the server at 2k vertices (median ms; push = handing the frame's arrays to the "
+                "views; no server render)", ["view", "change", "decode", "pose", "push", "server total"], rows)
+
+
+def browser_table(run: bool):
+    """The explorer's latency in the browser, read from the browser test's explore-latency.json."""
+    import json
+    import os
+    import subprocess
+    root = Path(__file__).resolve().parents[1]
+    art = Path(os.environ.get("CAPE_LITE_ARTIFACTS", root / ".cache" / "test-artifacts"))
+    path = art / "explore-latency.json"
+    if run:
+        path.unlink(missing_ok=True)
+        subprocess.run([sys.executable, "-m", "pytest", "-q", "-s", "-p", "no:cacheprovider",
+                        str(root / "tests" / "test_browser_explore.py")], cwd=root, check=False)
+    if not path.exists():
+        print(f"(no browser numbers: run `python benchmarks/bench_sample.py --browser` or the browser test; {path})")
+        return
+    rows = []
+    for where, lat in json.loads(path.read_text()).items():
+        for name, ms in lat.items():
+            target = 100 if name.startswith(("rotate", "zoom")) else 200
+            bound = "" if "drag" in name and "release" in name else f"≤ {target}"
+            ok = "" if not bound else ("yes" if ms <= target else "no")
+            rows.append([where, name, f"{ms:.0f}", bound, ok])
+    print_table(f"explorer in headless Chromium: input → changed pixels (ms; from {path.name}, "
+                f"{time.strftime('%Y-%m-%d %H:%M', time.localtime(path.stat().st_mtime))})",
+                ["where", "input", "ms", "target", "met"], rows)
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--browser", action="store_true", help="run the explorer's browser test first (≈ 3 min)")
+    ap.add_argument("--explorer-only", action="store_true", help="only the explorer's tables")
     a = ap.parse_args(argv)
     print(machine_line())
     print()
     repeats = 3 if a.quick else 7
-    bench_dress(["openbody-2k"] if a.quick else ["openbody-2k", "openbody-7k"], [1, 64], repeats)
-    bench_chunks(repeats)
+    if not a.explorer_only:
+        bench_dress(["openbody-2k"] if a.quick else ["openbody-2k", "openbody-7k"], [1, 64], repeats)
+        bench_chunks(repeats)
     bench_explorer(6 if a.quick else 12)
+    browser_table(a.browser)
 
 
 if __name__ == "__main__":

@@ -12,6 +12,7 @@ import torch
 
 from cape_lite import load_body
 from cape_lite.sample.explore import ExplorerError, LatentExplorer, explorer
+from cape_lite.sample.explore_view import decode_array
 from cape_lite.nn.model import CAPE, model_config
 from cape_lite.sample.generate import posterior_axes
 
@@ -44,7 +45,9 @@ def test_updates_hand_new_frames_to_the_views(ex):
     assert ex.last_frame.disp_mm.max() > 0 and "decode" in ex.status()["details"]
     geo = ex.last_frame.payload()
     n = ex.body.num_vertices
-    assert {k: len(v) for k, v in geo.items()} == {"p": 3 * n, "n": 3 * n, "c": 3 * n, "q": 3 * n, "m": 3 * n, "d": n}
+    assert {k: decode_array(v).size for k, v in geo.items()} == {"p": 3 * n, "n": 3 * n, "c": 3 * n, "q": 3 * n,
+                                                                  "m": 3 * n, "d": n}
+    np.testing.assert_allclose(decode_array(geo["p"]).reshape(-1, 3), ex.last_frame.posed, atol=1e-6)
     np.testing.assert_allclose(np.linalg.norm(ex.last_frame.posed_normals, axis=1), 1.0, atol=1e-5)
     np.testing.assert_allclose(ex.z, ex.posterior["mean"] + 2.0 * ex.posterior["std"][0] * ex.posterior["axes"][0], atol=1e-5)
 

@@ -42,6 +42,7 @@ from ..nn.model import clothed_region_mask
 from ..viz import Picture, clothing_rgb
 from .explore_state import ExplorerError, ExplorerState, axis_labels
 from .explore_view import Frame, Snapshot, vertex_normals, view_cameras
+from .explore_widgets import ExplorerWidgets, mimebundle
 from .generate import load_pretrained, posterior_axes
 
 __all__ = ["LatentExplorer", "ExplorerError", "ExplorerState", "FrameMaker", "explorer"]
@@ -330,12 +331,10 @@ class LatentExplorer:
 
     def _jupyter(self):
         if self._widgets is None:
-            from .explore_widgets import ExplorerWidgets  # ipywidgets: optional, only in Jupyter
             self._widgets = ExplorerWidgets(self)
         return self._widgets
 
     def _repr_mimebundle_(self, include=None, exclude=None):
-        from .explore_widgets import mimebundle
         return mimebundle(self, include, exclude)
 
     def close(self):

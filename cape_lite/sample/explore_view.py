@@ -11,6 +11,8 @@ rotating or zooming never leaves the browser.
 """
 from __future__ import annotations
 
+import base64
+import json
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,10 +46,21 @@ class Frame:
     disp_mm: np.ndarray
 
     def payload(self) -> dict:
-        """The browser's copy: flat float32 lists (only what changes from frame to frame)."""
-        f32 = lambda a: np.asarray(a, np.float32).ravel().tolist()  # noqa: E731
-        return {"p": f32(self.posed), "n": f32(self.posed_normals), "c": self.rgb.ravel().tolist(),
-                "q": f32(self.canonical), "m": f32(self.canonical_normals), "d": f32(self.disp_mm)}
+        """The browser's copy: each array as base64 of its float32 (colours uint8) bytes, the form
+        trame's vtk.js components read (``{bvals, dtype, shape}``): a 2k-vertex frame is ~140 kB."""
+        return {"p": _bytes(self.posed, np.float32), "n": _bytes(self.posed_normals, np.float32),
+                "c": _bytes(self.rgb, np.uint8), "q": _bytes(self.canonical, np.float32),
+                "m": _bytes(self.canonical_normals, np.float32), "d": _bytes(self.disp_mm, np.float32)}
+
+
+def _bytes(a, dtype) -> dict:
+    a = np.ascontiguousarray(a, dtype=dtype).ravel()
+    return {"bvals": base64.b64encode(memoryview(a)).decode("ascii"), "dtype": str(a.dtype), "shape": [a.size]}
+
+
+def decode_array(d: dict) -> np.ndarray:
+    """The array of one :meth:`Frame.payload` entry (the inverse of the encoding)."""
+    return np.frombuffer(base64.b64decode(d["bvals"]), dtype=d["dtype"]).reshape(d["shape"])
 
 
 def view_cameras(span: np.ndarray, W: int, H: int) -> dict:
@@ -161,7 +174,6 @@ def _link(name: str) -> dict:
 
 
 def _js(x) -> str:
-    import json
     return json.dumps(x).replace('"', "'")
 
 

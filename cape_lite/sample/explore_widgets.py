@@ -10,6 +10,7 @@ ipywidgets and trame are imported when the widget is built (optional: only Jupyt
 """
 from __future__ import annotations
 
+import asyncio
 import base64
 import html as _html
 import socket
@@ -217,7 +218,6 @@ class ExplorerWidgets:
         server, self.server, self._widget = self.server, None, None
         if server is not None:
             try:
-                import asyncio
                 asyncio.get_running_loop().create_task(server.stop())
             except Exception:  # no loop (a closed kernel): the server goes with the process
                 pass
