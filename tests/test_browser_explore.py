@@ -297,6 +297,23 @@ def test_browser_explore_cli(tmp_path):
         _stop(proc)
 
 
+def _views_frame(page, iframe, timeout=120.0):
+    """The iframe's document once its vtk.js views are ready. JupyterLab may detach and
+    re-attach an output (its notebook windowing), which reloads the iframe: look it up afresh."""
+    t_end = time.perf_counter() + timeout
+    while time.perf_counter() < t_end:
+        try:
+            inner = iframe.element_handle(timeout=5_000).content_frame()
+            if inner is not None and inner.evaluate("document.body && document.body.dataset.capeViews") == "ready":
+                return inner
+        except Exception:   # navigating, detached: try again
+            pass
+        time.sleep(0.3)
+    page.screenshot(path=str(ART / "explore-lab-views-not-ready.png"))
+    raise AssertionError(f"the explorer's views in JupyterLab never got ready; iframe {iframe.get_attribute('src')}; "
+                         f"frames {[f.url for f in page.frames]}")
+
+
 def _report(lat, title):
     import json
     ART.mkdir(parents=True, exist_ok=True)
@@ -350,9 +367,8 @@ def test_browser_explore_jupyterlab(tmp_path):
             frame = app.locator("iframe").first
             frame.wait_for(state="visible", timeout=60_000)
             view = frame
-            inner = frame.element_handle().content_frame()
             # no resize, scroll or click here: the view gets its frame from the kernel's trame state
-            inner.wait_for_function("document.body.dataset.capeViews === 'ready'", timeout=120_000)
+            inner = _views_frame(page, frame)
             _wait_settled(app)
             a = _wait_drawn(view, timeout=120)
             _save(a, "explore-lab-0.png")

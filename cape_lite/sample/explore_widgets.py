@@ -14,6 +14,7 @@ import asyncio
 import base64
 import html as _html
 import socket
+import threading
 
 from ..body.poses import MOTIONS, NAMED_POSES
 from ..data.clothing import CLOTHING_TYPES
@@ -48,7 +49,7 @@ class ExplorerWidgets:
     def __init__(self, ex):
         self.ex = ex
         self.controls = self._build_controls()
-        self.server = self._widget = None
+        self.server = self._widget = self._loop = None
         self._guard = False
         ex.listeners.append(self._on_update)
 
@@ -159,9 +160,13 @@ class ExplorerWidgets:
         self._sync()
         self._show_status()
         if self.server is not None and ex.last_frame is not None:
+            self._loop.call_soon_threadsafe(self._push, ex.last_frame.payload(), ex.caption())
+
+    def _push(self, geo, caption):
+        """On the view server's loop: the new frame's arrays into the trame state (sent at once)."""
+        if self.server is not None:
             with self.server.state as state:
-                state.cape_geo = ex.last_frame.payload()
-                state.cape_caption = ex.caption()
+                state.cape_geo, state.cape_caption = geo, caption
 
     # ---- the view ----------------------------------------------------------------------
     def widget(self):
@@ -204,8 +209,19 @@ class ExplorerWidgets:
             vtk_views("cape_geo", "cape_polys", ex.camera, ex.show_disp)
         answer_session_manager(server)
         port = _free_port()
-        server.start(exec_mode="task", port=port, host="127.0.0.1", open_browser=False, show_connection_info=False,
-                     disable_logging=True, timeout=0)
+        # its own thread and event loop (as pyvista's trame backend does): the page can load, and
+        # frames arrive, while the kernel is busy running later cells
+        self._loop = loop = asyncio.new_event_loop()
+        ready = threading.Event()
+        server.controller.on_server_ready.add(lambda **_: ready.set())
+
+        def run():
+            asyncio.set_event_loop(loop)
+            loop.run_until_complete(server.start(exec_mode="coroutine", thread=True, port=port, host="127.0.0.1",
+                                                 open_browser=False, show_connection_info=False,
+                                                 disable_logging=True, timeout=0))
+        threading.Thread(target=run, name="cape-explorer-views", daemon=True).start()
+        ready.wait(60)
         import pyvista as pv
         proxy = pv.global_theme.trame   # a JupyterHub behind jupyter-server-proxy: pyvista's settings
         if proxy.server_proxy_enabled:
@@ -218,8 +234,8 @@ class ExplorerWidgets:
         server, self.server, self._widget = self.server, None, None
         if server is not None:
             try:
-                asyncio.get_running_loop().create_task(server.stop())
-            except Exception:  # no loop (a closed kernel): the server goes with the process
+                asyncio.run_coroutine_threadsafe(server.stop(), self._loop)
+            except Exception:  # the loop is gone: the server goes with the process
                 pass
 
 
