@@ -399,7 +399,7 @@ def test_browser_explore_jupyterlab(tmp_path):
             assert select.input_value() == target, f"the clothing menu did not take {target!r}"
             c, _, frac_c = _wait_changed(view, b)
             _save(c, "explore-lab-2-type.png")
-            status = app.locator(".widget-html").last
+            status = app.locator(".cape-status").first
             assert frac_c > 0.002, (f"the view did not change after the clothing type {before_type} → "
                                     f"{select.input_value()} (changed fraction {frac_c:.4f}); status: {status.inner_text()}")
             assert target in status.inner_text() and "not applied" not in status.inner_text(), status.inner_text()

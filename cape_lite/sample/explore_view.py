@@ -152,10 +152,10 @@ def vtk_views(geo: str, polys: str, camera: dict, show_disp: bool = True, height
                                                   number_of_components=("3",), values=(f"{geo}.m",))
                                 vtkw.VtkDataArray(registration="setScalars", name="D", type="Float32Array",
                                                   values=(f"{geo}.d",))
-                html.Div("canonical pose: size of the clothing offset D", classes="cape-caption",
+                html.Div("|D|, canonical pose", classes="cape-caption",
                          style="position:absolute; top:6px; left:10px; font:13px sans-serif; color:#222; pointer-events:none")
                 lo, hi = DISP_RANGE_MM
-                with html.Div(classes="cape-colour-bar", style="position:absolute; right:10px; top:25%; height:50%; width:46px; display:flex;"
+                with html.Div(classes="cape-colour-bar", style="position:absolute; right:4px; top:25%; height:50%; width:40px; display:flex;"
                                "flex-direction:column; font:11px sans-serif; color:#222; padding-left:18px;"
                                "background:linear-gradient(to top,#440154,#3b528b,#21918c,#5ec962,#fde725) no-repeat 0 0/14px 100%"):
                     html.Span(f"{hi:.0f} mm")

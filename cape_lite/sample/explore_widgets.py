@@ -79,6 +79,7 @@ class ExplorerWidgets:
             c[f"beta{k}"] = w.FloatSlider(value=float(s.betas[k]), min=-2.5, max=2.5, step=0.05, layout=lay, style=style,
                                           description=f"β{k + 1} (body shape)", readout_format=".2f")
         c["status"] = w.HTML(status_html(ex.status()), layout=w.Layout(width="400px"))
+        c["status"].add_class("cape-status")
         self._wire(c)
         return c
 
