@@ -112,6 +112,15 @@ def bench_explorer(repeats):
                 "views; no server render)", ["view", "change", "decode", "pose", "push", "server total"], rows)
 
 
+# The same browser test on the explorer before the rebuild (main at aa83ee9: server rendering through
+# OSMesa, one shared state), on this course's 2-core machine under load ≈ 2, the old test's measure
+# (the test's call → a screenshot of the view showing a change); two runs where two are given.
+BEFORE = [("explore (python -m cape_lite explore)", "z slider", "1059 / 1122"),
+          ("explore (python -m cape_lite explore)", "clothing type", "1182 / 1106"),
+          ("JupyterLab (notebook 06)", "z slider (drag)", "666"),
+          ("JupyterLab (notebook 06)", "clothing type", "941")]
+
+
 def browser_table(run: bool):
     """The explorer's latency in the browser, read from the browser test's explore-latency.json."""
     import json
@@ -131,9 +140,10 @@ def browser_table(run: bool):
     for where, lat in json.loads(path.read_text()).items():
         for name, ms in lat.items():
             target = 100 if name.startswith(("rotate", "zoom")) else 200
-            bound = "" if "drag" in name and "release" in name else f"≤ {target}"
+            bound = "" if ("release" in name or "screenshot poll" in where) else f"≤ {target}"
             ok = "" if not bound else ("yes" if ms <= target else "no")
             rows.append([where, name, f"{ms:.0f}", bound, ok])
+    rows += [[f"before: {w} — screenshot poll", n, f"{ms}", "", ""] for w, n, ms in BEFORE]
     print_table(f"explorer in headless Chromium: input → changed pixels (ms; from {path.name}, "
                 f"{time.strftime('%Y-%m-%d %H:%M', time.localtime(path.stat().st_mtime))})",
                 ["where", "input", "ms", "target", "met"], rows)

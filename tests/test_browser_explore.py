@@ -137,6 +137,25 @@ def _now_ms():
     return time.time() * 1000.0
 
 
+INPUT_JS = ("window.capeInputs = window.capeInputs || {}; ['pointerdown', 'click', 'pointermove', 'change', 'wheel']"
+            ".forEach(t => window.addEventListener(t, () => (window.capeInputs[t] = window.capeInputs[t] || [])"
+            ".push(Date.now()), true));")
+
+
+def _input_at(frame, kind, t0):
+    """The wall-clock time (ms) of the first ``kind`` event the page saw at or after ``t0``: the
+    input itself, not the test's call that caused it (which may first wait for a menu to settle)."""
+    ts = [t for t in frame.evaluate(f"window.capeInputs['{kind}'] || []") if t >= t0 - 1]
+    assert ts, f"the page saw no {kind} event"
+    return min(ts)
+
+
+def _latency(frame, key, kind, t0, views_frame=None):
+    """Input (``kind`` event in ``frame``) → the views' next ``key`` event (in ``views_frame``), ms."""
+    t_in = _input_at(frame, kind, t0)
+    return _first_after(views_frame or frame, key, t_in)
+
+
 def _first_after(frame, key, t0, timeout=30.0):
     """The first time (wall clock, ms) the views noted in ``capeViews[key]`` after ``t0``
     ('drawn': a new frame's arrays on screen; 'moved': a camera moved by the mouse), minus t0."""
@@ -200,7 +219,7 @@ def test_browser_explore_cli(tmp_path):
         proc = subprocess.Popen([sys.executable, "-m", "cape_lite", "explore", "--port", str(port)], cwd=ROOT,
                                 env=_env(), stdout=f, stderr=subprocess.STDOUT, start_new_session=True)
     url = f"http://127.0.0.1:{port}/"
-    lat = {}
+    lat, poll = {}, {}
     try:
         _wait_http(url, proc, 240, log)
         with _two_sessions() as (page, other):
@@ -213,26 +232,30 @@ def test_browser_explore_cli(tmp_path):
             rgb = a.reshape(-1, 3)
             assert ((rgb[:, 2] - rgb[:, 0]) > 40).mean() > 0.01, "no garment colour (blue top) in the left view"
 
-            def timed(name, act, shot, prepare=None):
+            page.evaluate(INPUT_JS)
+
+            def timed(name, act, shot, prepare=None, kind="pointerdown"):
                 before = _pixels(views)
                 if prepare is not None:
                     prepare()
-                t0 = _now_ms()
+                t0, p0 = _now_ms(), time.perf_counter()
                 act()
-                lat[name] = _first_after(page, "drawn", t0)
+                after, _, frac = _wait_changed(views, before)      # the old test's measure: screenshots
+                poll[name] = (time.perf_counter() - p0) * 1000
+                lat[name] = _latency(page, "drawn", kind, t0)
                 _wait_page_settled(page)
-                after, _, frac = _wait_changed(views, before)
-                _save(after, f"explore-cli-{shot}.png")
+                _save(_pixels(views), f"explore-cli-{shot}.png")
                 assert frac > 0.002, f"the views did not change after {name} (changed fraction {frac:.4f})"
 
             timed("z slider (PC1)", lambda: _click_slider(page, "cape-z0", 0.95), "1-z")
             assert "2.7" in page.locator(".cape-z-label").first.inner_text()   # the slider's value, read out
             timed("clothing type (menu item clicked)", lambda: _select(page, "cape-clothing", "longlong", opened=True),
                   "2-type", prepare=lambda: (page.locator(".cape-clothing").first.click(),
-                                             page.locator(".v-overlay .v-list-item").first.wait_for(state="visible")))
+                                             page.locator(".v-overlay .v-list-item").first.wait_for(state="visible")),
+                  kind="click")
             timed("frame", lambda: _click_slider(page, "cape-frame", 0.9), "3-frame")
             timed("β1", lambda: _click_slider(page, "cape-beta0", 0.9), "4-beta")
-            timed("random z", lambda: page.locator(".cape-random").first.click(), "5-random")
+            timed("random z", lambda: page.locator(".cape-random").first.click(), "5-random", kind="click")
             timed("temperature", lambda: _click_slider(page, "cape-temperature", 0.1), "6-temperature")
             # a drag over a slider: the last state is the one drawn, soon after the release
             box = page.locator(".cape-z1 .v-slider-track").first.bounding_box()
@@ -253,7 +276,7 @@ def test_browser_explore_cli(tmp_path):
             t0 = _now_ms()
             page.mouse.move(cx + 160, cy, steps=6)
             page.mouse.up()
-            lat["rotate (drag)"] = _first_after(page, "moved", t0)
+            lat["rotate (drag)"] = _latency(page, "moved", "pointermove", t0)
             _, _, frac_d = _wait_changed(disp_view, d0)
             _save(_pixels(views), "explore-cli-7-rotated.png")
             assert frac_d > 0.002, "rotating the left view did not turn the right one"
@@ -264,7 +287,7 @@ def test_browser_explore_cli(tmp_path):
             page.mouse.move(db["x"] + db["width"] / 2, db["y"] + db["height"] / 2)
             t0 = _now_ms()
             page.mouse.wheel(0, -400)
-            lat["zoom (wheel)"] = _first_after(page, "moved", t0)
+            lat["zoom (wheel)"] = _latency(page, "moved", "wheel", t0)
             _, _, frac_b = _wait_changed(body_view, b1)
             _save(_pixels(views), "explore-cli-8-zoomed.png")
             assert frac_b > 0.002, "zooming the right view did not zoom the left one"
@@ -292,7 +315,7 @@ def test_browser_explore_cli(tmp_path):
             time.sleep(0.5)
             assert page.locator(".cape-status .cape-text").inner_text() == mine, "the second session changed the first"
             assert errors == [], errors
-        _report(lat, "explore (python -m cape_lite explore)")
+        _report(lat, "explore (python -m cape_lite explore)", poll)
     finally:
         _stop(proc)
 
@@ -314,14 +337,21 @@ def _views_frame(page, iframe, timeout=120.0):
                          f"frames {[f.url for f in page.frames]}")
 
 
-def _report(lat, title):
+def _report(lat, title, poll=None):
+    """Print the latencies and add them to explore-latency.json: ``lat`` measured in the page
+    (input event → first animation frame with the new pixels), ``poll`` the old measure (the test's
+    call → a screenshot of the views showing a change; an upper bound that includes the screenshots)."""
     import json
     ART.mkdir(parents=True, exist_ok=True)
     path = ART / "explore-latency.json"
     old = json.loads(path.read_text()) if path.exists() else {}
     old[title] = lat
-    path.write_text(json.dumps(old, indent=1))
+    if poll:
+        old[title + " — screenshot poll"] = poll
+    path.write_text(json.dumps(old, indent=1, ensure_ascii=False))
     print(f"\n{title}: input → changed pixels (ms): " + ", ".join(f"{k} {v:.0f}" for k, v in lat.items()))
+    if poll:
+        print(f"{title}, screenshot poll (upper bound): " + ", ".join(f"{k} {v:.0f}" for k, v in poll.items()))
 
 
 NOTEBOOK = ROOT / "notebooks" / "06_sampling_and_latent_space.ipynb"
@@ -374,17 +404,20 @@ def test_browser_explore_jupyterlab(tmp_path):
             _save(a, "explore-lab-0.png")
             assert (a.min(-1) < 200).mean() > 0.01, "the explorer's 3D view stayed blank in JupyterLab"
             lat = {}
+            page.evaluate(INPUT_JS)
+            inner.evaluate(INPUT_JS)
             # drag the first z slider's handle to the right
             handle = app.locator(".widget-slider .noUi-handle").first
             hb = handle.bounding_box()
             page.mouse.move(hb["x"] + hb["width"] / 2, hb["y"] + hb["height"] / 2)
             page.mouse.down()
-            t0 = _now_ms()
+            t0, p0 = _now_ms(), time.perf_counter()
             page.mouse.move(hb["x"] + hb["width"] / 2 + 120, hb["y"] + hb["height"] / 2, steps=8)
             t_up = _now_ms()
             page.mouse.up()
-            lat["z slider (first frame)"] = _first_after(inner, "drawn", t0)
             b, _, frac_z = _wait_changed(view, a)
+            poll = {"z slider (drag, first frame)": (time.perf_counter() - p0) * 1000}
+            lat["z slider (drag, first frame)"] = _latency(page, "drawn", "pointermove", t0, views_frame=inner)
             _save(b, "explore-lab-1-z.png")
             assert frac_z > 0.002, f"the view did not change after moving z (changed fraction {frac_z:.4f})"
             _wait_settled(app)
@@ -393,11 +426,12 @@ def test_browser_explore_jupyterlab(tmp_path):
             select = app.locator("select").first          # the clothing type
             before_type = select.input_value()
             target = "shortshort" if before_type != "shortshort" else "longlong"
-            t0 = _now_ms()
+            t0, p0 = _now_ms(), time.perf_counter()
             select.select_option(target)
-            lat["clothing type"] = _first_after(inner, "drawn", t0)
-            assert select.input_value() == target, f"the clothing menu did not take {target!r}"
             c, _, frac_c = _wait_changed(view, b)
+            poll["clothing type"] = (time.perf_counter() - p0) * 1000
+            lat["clothing type"] = _latency(page, "drawn", "change", t0, views_frame=inner)
+            assert select.input_value() == target, f"the clothing menu did not take {target!r}"
             _save(c, "explore-lab-2-type.png")
             status = app.locator(".cape-status").first
             assert frac_c > 0.002, (f"the view did not change after the clothing type {before_type} → "
@@ -413,10 +447,10 @@ def test_browser_explore_jupyterlab(tmp_path):
             t0 = _now_ms()
             page.mouse.move(cx + 160, cy, steps=6)
             page.mouse.up()
-            lat["rotate (drag)"] = _first_after(inner, "moved", t0)
+            lat["rotate (drag)"] = _latency(inner, "moved", "pointermove", t0)
             _, _, frac_d = _wait_changed(inner.locator(".cape-view-disp").first, d0)
             _save(_pixels(view), "explore-lab-3-rotated.png")
             assert frac_d > 0.002, "rotating the left view did not turn the right one"
-            _report(lat, "JupyterLab (notebook 06)")
+            _report(lat, "JupyterLab (notebook 06)", poll)
     finally:
         _stop(proc)
