@@ -117,7 +117,7 @@ def bench_explorer(repeats):
 # (the test's call → a screenshot of the view showing a change); two runs where two are given.
 BEFORE = [("explore (python -m cape_lite explore)", "z slider", "1059 / 1122"),
           ("explore (python -m cape_lite explore)", "clothing type", "1182 / 1106"),
-          ("JupyterLab (notebook 06)", "z slider (drag)", "666"),
+          ("JupyterLab (notebook 06)", "z slider (drag; from the release)", "666"),
           ("JupyterLab (notebook 06)", "clothing type", "941")]
 
 

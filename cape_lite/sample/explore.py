@@ -211,8 +211,13 @@ class LatentExplorer:
         ``betas`` the first few shape coefficients; ``temperature`` rescales the current random
         draw. Raises :class:`ExplorerError` and keeps the previous state for bad input. Returns
         the update's timings (ms)."""
-        s = self.state.changed(z=z, sliders=sliders, clothing=clothing, motion=motion, frame=frame, pose=pose,
-                               betas=betas, temperature=temperature)
+        try:
+            s = self.state.changed(z=z, sliders=sliders, clothing=clothing, motion=motion, frame=frame, pose=pose,
+                                   betas=betas, temperature=temperature)
+        except ExplorerError as e:   # the views say so; the state stays
+            self.message = str(e)
+            self._notify()
+            raise
         if temperature is not None and s.draw is not None:
             s.z_base = self.maker.random_z(s.clothing, s.draw, s.temperature)
         return self._apply(s, now)
@@ -227,9 +232,13 @@ class LatentExplorer:
         """A random base code: from the checkpoint's latent mixture when there is one (the mixture
         of the current clothing type, offsets scaled by T), else N(0, T² I); sliders to 0."""
         s = self.state.copy()
-        s.draw = int(self._rng.integers(2 ** 31))
+        s.draw = self.new_draw()
         s.z_base, s.sliders = self.maker.random_z(s.clothing, s.draw, s.temperature), np.zeros(self.n_axes, np.float32)
         return self._apply(s, now)
+
+    def new_draw(self) -> int:
+        """The seed of a new random draw (from the explorer's own generator, ``seed``)."""
+        return int(self._rng.integers(2 ** 31))
 
     def _apply(self, s: ExplorerState, now: bool):
         self.state, self._dirty = s, True

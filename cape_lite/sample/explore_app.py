@@ -36,7 +36,7 @@ def answer(ex: LatentExplorer, d: dict, what: str = "frame") -> dict:
     try:
         s: ExplorerState = ex.state.from_dict(d)
         if what == "random":
-            s.draw = int(ex._rng.integers(2 ** 31))
+            s.draw = ex.new_draw()
             s.sliders[:] = 0
         elif what == "reset":
             s.z_base, s.draw, s.sliders[:] = ex.posterior["mean"].copy(), None, 0

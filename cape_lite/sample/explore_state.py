@@ -36,8 +36,9 @@ def _finite(name, values, lo: int, hi: int) -> np.ndarray:
 class ExplorerState:
     """One explorer state. ``z_base`` (nz,) the base code; ``sliders`` (n_axes,) offsets along the
     posterior's principal axes in posterior stds; ``pose_name`` a named pose, or None for frame
-    ``frame`` of ``motion`` (``n_frames`` frames); ``betas`` (num_betas,); ``draw`` the seed of the random draw that gave ``z_base`` (a new
-    temperature rescales that draw), None when ``z_base`` was set directly."""
+    ``frame`` of ``motion`` (``n_frames`` frames); ``betas`` (num_betas,); ``draw`` the seed of
+    the random draw that gave ``z_base`` (a new temperature rescales that draw), None when
+    ``z_base`` was set directly."""
     z_base: np.ndarray
     sliders: np.ndarray
     clothing: str = "shortlong"

@@ -8,6 +8,9 @@ the PNG of ``.snapshot()`` and of a saved notebook). Taught in
 Why in the browser: a server-rendered (OSMesa) frame of the two views costs 250–500 ms on a
 2-core machine, plus the JPEG's trip; vtk.js redraws the same 2k-vertex meshes in a few ms, and
 rotating or zooming never leaves the browser.
+
+trame (and its aiohttp) and pyvista are imported where they are used: they are optional heavy
+dependencies that only the live views and the snapshot need.
 """
 from __future__ import annotations
 
@@ -127,7 +130,8 @@ def vtk_views(geo: str, polys: str, camera: dict, show_disp: bool = True, height
         with html.Div(style="flex:1; position:relative; min-width:0", classes="cape-view-body"):
             with vtkw.VtkView(ref=names[0], background=([1, 1, 1],), interactor_events=(_EVENTS,),
                               **_link(names[0])):
-                with vtkw.VtkGeometryRepresentation(property=(_js(prop),), mapper=(_js({"colorMode": 0, "scalarMode": 1, "scalarVisibility": True}),)):
+                colours = {"colorMode": 0, "scalarMode": 1, "scalarVisibility": True}   # direct RGB per point
+                with vtkw.VtkGeometryRepresentation(property=(_js(prop),), mapper=(_js(colours),)):
                     with vtkw.VtkPolyData("cape_body", points=(f"{geo}.p",), polys=(polys,), connectivity="manual"):
                         with vtkw.VtkPointData():
                             vtkw.VtkDataArray(registration="setNormals", name="Normals", type="Float32Array",
@@ -155,9 +159,10 @@ def vtk_views(geo: str, polys: str, camera: dict, show_disp: bool = True, height
                 html.Div("|D|, canonical pose", classes="cape-caption",
                          style="position:absolute; top:6px; left:10px; font:13px sans-serif; color:#222; pointer-events:none")
                 lo, hi = DISP_RANGE_MM
-                with html.Div(classes="cape-colour-bar", style="position:absolute; right:4px; top:25%; height:50%; width:40px; display:flex;"
-                               "flex-direction:column; font:11px sans-serif; color:#222; padding-left:18px;"
-                               "background:linear-gradient(to top,#440154,#3b528b,#21918c,#5ec962,#fde725) no-repeat 0 0/14px 100%"):
+                bar = ("position:absolute; right:4px; top:25%; height:50%; width:40px; display:flex;"
+                       "flex-direction:column; font:11px sans-serif; color:#222; padding-left:18px; background:"
+                       "linear-gradient(to top,#440154,#3b528b,#21918c,#5ec962,#fde725) no-repeat 0 0/14px 100%")
+                with html.Div(classes="cape-colour-bar", style=bar):
                     html.Span(f"{hi:.0f} mm")
                     html.Span(style="flex:1")
                     html.Span(f"{lo:.0f}")

@@ -92,9 +92,8 @@ class ExplorerWidgets:
                     return
                 try:
                     fn(change)
-                except ExplorerError as e:   # a refused input: a message, the last good state stays
-                    ex.message = str(e)
-                    self._show_status()
+                except ExplorerError:   # a refused input: the explorer shows the message, the last good state stays
+                    pass
             return cb
 
         def on_pose(_):
@@ -247,8 +246,7 @@ def mimebundle(ex, include=None, exclude=None) -> dict:
     try:
         bundle = ex.widget()._repr_mimebundle_(include=include, exclude=exclude) or {}
     except Exception as e:  # no trame/jupyter frontend: the picture alone
-        ex.message = f"interactive view unavailable: {e}"
-        bundle = {"text/plain": repr(ex)}
+        bundle = {"text/plain": f"{ex!r} (interactive view unavailable: {e})"}
     if isinstance(bundle, tuple):
         bundle = bundle[0]
     bundle = dict(bundle)
