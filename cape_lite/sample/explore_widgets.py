@@ -157,10 +157,10 @@ class ExplorerWidgets:
         self.controls["status"].value = status_html(self.ex.status())
 
     def _on_update(self, ex):
+        if self.server is not None and ex.last_frame is not None:   # the frame first, then the widgets
+            self._loop.call_soon_threadsafe(self._push, ex.last_frame.payload(), ex.caption())
         self._sync()
         self._show_status()
-        if self.server is not None and ex.last_frame is not None:
-            self._loop.call_soon_threadsafe(self._push, ex.last_frame.payload(), ex.caption())
 
     def _push(self, geo, caption):
         """On the view server's loop: the new frame's arrays into the trame state (sent at once)."""
