@@ -2,6 +2,8 @@
 
 - :mod:`.generate` — load the shipped model, dress a body, encode, interpolate, retarget.
 - :mod:`.pose_response` — does the clothing follow the pose? The model's ΔD against the drape's.
-- :mod:`.explore` — the interactive explorer; :mod:`.explore_widgets` its JupyterLab controls,
-  :mod:`.explore_app` its trame web page.
+- :mod:`.explore_state` — what the explorer's controls set, as one checked value.
+- :mod:`.explore` — the explorer: a state decoded and skinned into frames for its listeners.
+- :mod:`.explore_view` — the frames drawn: vtk.js views in the browser, pyvista snapshots.
+- :mod:`.explore_widgets`, :mod:`.explore_app` — its JupyterLab controls and its web page.
 """
