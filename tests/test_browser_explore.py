@@ -137,6 +137,19 @@ def _now_ms():
     return time.time() * 1000.0
 
 
+def _drag_right(page, target):
+    """Press at the centre of ``target`` and drag 160 px to the right (a camera rotation); returns
+    the wall-clock time (ms) just before the drag, for ``_latency``."""
+    bb = target.bounding_box()   # in the page's coordinates, also for a locator inside an iframe
+    cx, cy = bb["x"] + bb["width"] / 2, bb["y"] + bb["height"] / 2
+    page.mouse.move(cx, cy)
+    page.mouse.down()
+    t0 = _now_ms()
+    page.mouse.move(cx + 160, cy, steps=6)
+    page.mouse.up()
+    return t0
+
+
 INPUT_JS = ("window.capeInputs = window.capeInputs || {}; ['pointerdown', 'click', 'pointermove', 'change', 'wheel']"
             ".forEach(t => window.addEventListener(t, () => (window.capeInputs[t] = window.capeInputs[t] || [])"
             ".push(Date.now()), true));")
@@ -269,13 +282,7 @@ def test_browser_explore_cli(tmp_path):
             lat["z drag: release → last frame"] = max(max(page.evaluate("window.capeViews.drawn")) - t_up, 0.0)
             # rotate on the left view: both views turn (linked cameras)
             d0, b0 = _pixels(disp_view), _pixels(body_view)
-            bb = body_view.bounding_box()
-            cx, cy = bb["x"] + bb["width"] / 2, bb["y"] + bb["height"] / 2
-            page.mouse.move(cx, cy)
-            page.mouse.down()
-            t0 = _now_ms()
-            page.mouse.move(cx + 160, cy, steps=6)
-            page.mouse.up()
+            t0 = _drag_right(page, body_view)
             lat["rotate (drag)"] = _latency(page, "moved", "pointermove", t0)
             _, _, frac_d = _wait_changed(disp_view, d0)
             _save(_pixels(views), "explore-cli-7-rotated.png")
@@ -443,14 +450,8 @@ def test_browser_explore_jupyterlab(tmp_path):
             assert target in status.inner_text() and "not applied" not in status.inner_text(), status.inner_text()
             assert "decode" in status.locator(".cape-timings").text_content()      # behind the details toggle
             # rotate in the left view: both views turn (in the browser, the kernel is not asked)
-            bb = inner.locator(".cape-view-body").first.bounding_box()   # in the page's coordinates
-            cx, cy = bb["x"] + bb["width"] / 2, bb["y"] + bb["height"] / 2
             d0 = _pixels(inner.locator(".cape-view-disp").first)
-            page.mouse.move(cx, cy)
-            page.mouse.down()
-            t0 = _now_ms()
-            page.mouse.move(cx + 160, cy, steps=6)
-            page.mouse.up()
+            t0 = _drag_right(page, inner.locator(".cape-view-body").first)
             lat["rotate (drag)"] = _latency(inner, "moved", "pointermove", t0)
             _, _, frac_d = _wait_changed(inner.locator(".cape-view-disp").first, d0)
             _save(_pixels(view), "explore-lab-3-rotated.png")
