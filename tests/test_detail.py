@@ -87,3 +87,62 @@ def test_basis_cache_is_keyed_by_content_not_by_object():
     assert a.num_vertices == 4 and b.num_vertices == 5
     assert spectral_basis(tet.copy()) is a                             # same content, another array
     np.testing.assert_allclose(np.sort(a.eigenvalues), [0, 4 / 3, 4 / 3, 4 / 3], atol=1e-12)  # K4: 1 + 1/3
+
+
+def test_pose_distance_of_one_turned_joint():
+    from cape_lite.data.detail import pose_distance
+    a = np.zeros((1, 72))
+    b = np.zeros((3, 72))
+    thetas = np.array([0.0, 0.3, 1.0])
+    b[:, 3 * 17 + 2] = thetas                                      # one body joint (left shoulder) about z
+    b[0, :3] = 2.0                                                 # the global orientation does not count
+    want = 2 * np.sqrt(2) * np.sin(thetas / 2) / 23
+    np.testing.assert_allclose(pose_distance(a, b)[0], want, atol=1e-7)
+    with pytest.raises(ValueError, match=r"\(M, 72\)"):
+        pose_distance(a, np.zeros((2, 69)))
+
+
+def _outfits_through_one_motion(history_mm: float, pose_mm: float, seed=0):
+    """4 outfits × 6 sequences × 20 frames along one shoulder ramp: D = the outfit's rest field
+    + u · its pose field (pose_mm at u = 1) + the sequence's own offset (history_mm)."""
+    rng = np.random.default_rng(seed)
+    N, n_out, n_seq, n_fr = 40, 4, 6, 20
+    base, field = rng.normal(size=(n_out, N, 3)) * 0.01, rng.normal(size=(n_out, N, 3))
+    field *= pose_mm / 1000 / np.linalg.norm(field, axis=-1).mean()
+    D, P, outfit, seq = [], [], [], []
+    for o in range(n_out):
+        for s in range(n_seq):
+            u = np.sort(rng.uniform(0, 1, n_fr))
+            off = rng.normal(size=(N, 3))
+            off *= history_mm / 1000 / np.linalg.norm(off, axis=-1).mean()
+            pose = np.zeros((n_fr, 72))
+            pose[:, 3 * 16 + 2], pose[:, 3 * 17 + 2] = -1.2 * u, 1.2 * u
+            D.append(base[o] + u[:, None, None] * field[o] + off)
+            P.append(pose)
+            outfit += [o] * n_fr
+            seq += [o * n_seq + s] * n_fr
+    return np.concatenate(D), np.concatenate(P), np.asarray(outfit), np.asarray(seq)
+
+
+def test_history_ratio_tells_pose_from_history():
+    from cape_lite.data.detail import history_ratio
+    pose_only = history_ratio(*_outfits_through_one_motion(history_mm=0.0, pose_mm=5.0))
+    assert pose_only["pairs_within"] > 50 and pose_only["pairs_across"] > 50
+    assert 0.75 < pose_only["ratio"] < 1.33                     # a function of outfit and pose
+    with_history = history_ratio(*_outfits_through_one_motion(history_mm=5.0, pose_mm=5.0))
+    assert with_history["ratio"] > 3                            # across-sequence pairs differ by the offsets
+    assert with_history["across_mm"] > 5 > with_history["within_mm"]
+    # one sequence per garment (today's SynthCAPE): nothing to compare across
+    D, P, outfit, seq = _outfits_through_one_motion(history_mm=5.0, pose_mm=20.0)
+    assert history_ratio(D, P, seq, seq)["ratio"] is None
+
+
+def test_pose_explained_share_sees_whether_pose_predicts_the_clothing():
+    from cape_lite.data.detail import pose_explained_share
+    D, P, outfit, seq = _outfits_through_one_motion(history_mm=0.0, pose_mm=20.0)
+    heldout = np.flatnonzero(seq % 6 >= 4)                     # two sequences of every outfit held out
+    train = np.setdiff1d(np.arange(len(D)), heldout)
+    assert pose_explained_share(D, P, outfit, train, heldout) > 0.95
+    D, P, outfit, seq = _outfits_through_one_motion(history_mm=5.0, pose_mm=0.0)
+    assert pose_explained_share(D, P, outfit, train, heldout) < 0.2
+    assert pose_explained_share(D, P, outfit, train, np.arange(0)) is None

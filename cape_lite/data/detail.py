@@ -13,7 +13,9 @@ modes (looseness, length), large λ vary from vertex to vertex (folds, creases).
   above the cut-off;
 * :func:`band_errors` — a reconstruction's error in the low and the high band, in mm;
 * :func:`normal_error_deg` — the angle between the clothed surfaces' vertex normals, which a
-  fold changes even where positions barely do.
+  fold changes even where positions barely do;
+* :func:`history_ratio`, :func:`pose_explained_share` — whether the clothing is a function of the
+  outfit and the pose (what CAPE conditions on) or of the sequence that led to the frame.
 """
 from __future__ import annotations
 
@@ -29,7 +31,8 @@ from .datasets import DatasetError
 from .splits import split
 
 __all__ = ["HIGHPASS_CUTOFF", "SpectralBasis", "spectral_basis", "highpass_share", "band_errors", "normal_error_deg",
-           "pca_heldout_explained", "pose_share", "pose_blind_error_mm", "pose_range_deg", "garment_boundary",
+           "pca_heldout_explained", "pose_share", "pose_blind_error_mm", "pose_distance", "history_ratio",
+           "pose_explained_share", "pose_range_deg", "garment_boundary",
            "garment_interior", "fold_amplitude_mm", "interior_outliers", "detail_measures", "DETAIL_TARGETS",
            "format_detail_measures"]
 
@@ -172,6 +175,88 @@ def pose_blind_error_mm(disp, sequences: dict) -> float:
             err += np.linalg.norm(D[i[1:]] - D[i[:1]], axis=-1).sum()
             n += (len(i) - 1) * D.shape[1]
     return float(1000 * err / max(n, 1))
+
+
+def pose_distance(pose_a, pose_b, chunk: int = 2048) -> np.ndarray:
+    """(Ma, Mb): the mean over the 23 body joints (global orientation left out) of the Frobenius
+    distance ‖R_a − R_b‖ between the joints' rotation matrices, for SMPL poses (Ma, 72), (Mb, 72).
+    One joint turned by θ contributes 2√2 sin(θ/2) ≈ 1.41 θ, so 0.05 is about 2° on every joint.
+    Uses ‖R_a − R_b‖² = 6 − 2 tr(R_aᵀ R_b), one matrix product per joint."""
+    def mats(p):
+        p = np.asarray(p, np.float64)
+        if p.ndim != 2 or p.shape[1] != 72:
+            raise ValueError(f"pose_distance: expected SMPL poses (M, 72), got {p.shape}")
+        return Rotation.from_rotvec(p.reshape(-1, 3)).as_matrix().reshape(len(p), 24, 9)[:, 1:]
+    A, B = mats(pose_a), mats(pose_b)
+    out = np.empty((len(A), len(B)))
+    for s in range(0, len(A), chunk):
+        a = A[s:s + chunk]
+        acc = np.zeros((len(a), len(B)))
+        for j in range(A.shape[1]):
+            acc += np.sqrt(np.clip(6.0 - 2.0 * (a[:, j] @ B[:, j].T), 0.0, None))
+        out[s:s + chunk] = acc / A.shape[1]
+    return out
+
+
+def history_ratio(disp, pose, outfit, seq_id, pose_tol: float = 0.05, mask=None,
+                  max_pairs: int = 20000, seed: int = 0) -> dict:
+    """Does a frame's clothing depend on its pose or on its sequence's history? Over pairs of
+    frames of the same outfit at nearly the same pose (:func:`pose_distance` < ``pose_tol``), the
+    mean per-vertex |D_i − D_j| (mm, over ``mask`` (N,) where given) for pairs from different
+    sequences against pairs from the same sequence; ``ratio`` = across / within. Clothing that is a
+    function of outfit, body and pose scores ≈ 1; a drape that carries its history scores more.
+    ``outfit`` (M,) groups the frames of one garment on one body (several sequences each); at most
+    ``max_pairs`` pairs of each kind (drawn with ``seed``) are measured. ``ratio`` is None where
+    either kind has no pair (e.g. every garment seen in one sequence only)."""
+    D = np.asarray(disp, np.float64)
+    outfit, seq_id = np.asarray(outfit), np.asarray(seq_id)
+    if not (len(D) == len(pose) == len(outfit) == len(seq_id)):
+        raise ValueError(f"history_ratio: disp, pose, outfit and seq_id must have one row per frame, got "
+                         f"{len(D)}, {len(pose)}, {len(outfit)}, {len(seq_id)}")
+    sel = slice(None) if mask is None else np.asarray(mask, bool)
+    pairs = {"within": [], "across": []}
+    for o in np.unique(outfit):
+        idx = np.flatnonzero(outfit == o)
+        if len(idx) < 2:
+            continue
+        i, j = np.nonzero(np.triu(pose_distance(pose[idx], pose[idx]) < pose_tol, k=1))
+        same = seq_id[idx[i]] == seq_id[idx[j]]
+        pairs["within"].append(np.stack([idx[i[same]], idx[j[same]]], 1))
+        pairs["across"].append(np.stack([idx[i[~same]], idx[j[~same]]], 1))
+    rng = np.random.default_rng(seed)
+    out = {}
+    for kind, ps in pairs.items():
+        P = np.concatenate(ps) if ps else np.zeros((0, 2), np.int64)
+        out[f"pairs_{kind}"] = int(len(P))
+        if len(P) > max_pairs:
+            P = P[rng.choice(len(P), max_pairs, replace=False)]
+        out[f"{kind}_mm"] = (float(1000 * np.linalg.norm(D[P[:, 0]][:, sel] - D[P[:, 1]][:, sel], axis=-1).mean())
+                             if len(P) else None)
+    w, a = out["within_mm"], out["across_mm"]
+    out["ratio"] = None if w is None or a is None else float(a / max(w, 1e-12))
+    return out
+
+
+def pose_explained_share(disp, pose, outfit, train, heldout, k: int = 5) -> float | None:
+    """How much of an outfit's variation its pose explains: per outfit, each held-out frame is
+    predicted by the mean D of the ``k`` training frames of the same outfit nearest in pose
+    (:func:`pose_distance`); the share is 1 − Σ|D − D̂|² / Σ|D − D̄|², D̄ the outfit's training mean,
+    summed over the outfits that have both training and held-out frames (``train``/``heldout``:
+    frame indices). 1: pose determines the clothing; 0: no better than the outfit's mean. None
+    where no outfit has both."""
+    D = np.asarray(disp, np.float64)
+    outfit = np.asarray(outfit)
+    train, heldout = np.asarray(train, np.int64), np.asarray(heldout, np.int64)
+    num = den = 0.0
+    for o in np.unique(outfit[heldout]):
+        tr, te = train[outfit[train] == o], heldout[outfit[heldout] == o]
+        if len(tr) == 0:
+            continue
+        near = np.argsort(pose_distance(pose[te], pose[tr]), axis=1)[:, :min(k, len(tr))]
+        pred = D[tr][near].mean(1)
+        num += ((D[te] - pred) ** 2).sum()
+        den += ((D[te] - D[tr].mean(0)) ** 2).sum()
+    return None if den == 0 else float(1 - num / den)
 
 
 def pose_range_deg(pose, sequences: dict, joints=CLOTHING_JOINTS) -> dict:
