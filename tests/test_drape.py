@@ -175,3 +175,16 @@ def test_drape_with_folds_differs_by_fold_factors(setup):
     assert diff.max() > 0.002
     # rows 0 and 2 are the same garment and poses: equal up to float32 rounding across batch rows
     assert_equal_up_to_rounding(r.disp[0], r.disp[2], "one garment draped in two batch rows")
+
+
+def test_a_cold_frame_is_a_function_of_its_pose_and_a_warm_one_carries_its_history(setup):
+    body, garments, poses = setup
+    d = Draper(body, DrapeParams(iterations=6))
+    betas = np.zeros((2, 10))
+    cold = d.drape(garments, betas, poses, warm_start=False, progress=False).disp
+    warm = d.drape(garments, betas, poses, progress=False).disp
+    alone = torch.stack([d.drape(garments, betas, poses[:, t:t + 1], progress=False).disp[:, 0] for t in range(3)], 1)
+    # the same rows of the same batch through the same sweeps: equal up to float rounding
+    assert_equal_up_to_rounding(cold, alone, "a cold frame against the same frame draped alone")
+    assert_equal_up_to_rounding(warm[:, 0], alone[:, 0], "the first frame (no history yet)")
+    assert (warm[:, 1:] - alone[:, 1:]).norm(dim=-1).mean() > 2e-4    # later ones do (mean > 0.2 mm)

@@ -207,9 +207,14 @@ class Draper:
         return idx.to(rest0.device), dist.to(rest0.device)
 
     def drape(self, garments: list[Garment], betas, poses, keep_posed: bool = False, keep_canonical: bool = False,
-              progress: bool = True) -> DrapeResult:
+              progress: bool = True, warm_start: bool = True) -> DrapeResult:
         """Drape S garments (one per sequence) on S shapes betas (S, 10) through poses (S, T, 72).
-        Returns a :class:`DrapeResult`; frames of a sequence are warm-started one from the next."""
+        Returns a :class:`DrapeResult`. With ``warm_start`` (SynthCAPE's way) each frame starts
+        from the previous frame's result, so it carries the sequence's history: ``iterations`` per
+        frame is far from converged (the gravity–tether balance alone has a time constant of
+        1 / tether_stiffness ≈ 200 sweeps), and what the frames before it left unrelaxed stays.
+        Without it every frame starts from the rest garment skinned to its pose: a function of
+        garment, body and pose only, whatever came before."""
         body, p = self.body, self.params
         S = len(garments)
         poses = torch.as_tensor(np.asarray(poses), dtype=body.dtype, device=body.device)
@@ -232,7 +237,7 @@ class Draper:
                 nb = vertex_normals(vb, body.faces)
                 rest = out.canonical_vertices + c.offset[..., None] * vertex_normals(out.canonical_vertices, body.faces)
                 x_skin = skin(rest, A)      # the rest garment in this pose: the pins, tethers and anchors
-                x0 = x_skin if canon_prev is None else skin(canon_prev, A)   # the warm start
+                x0 = x_skin if canon_prev is None or not warm_start else skin(canon_prev, A)
                 x = self._relax(x0, x_skin, vb, nb, c)
                 canon_prev = unskin(x.transpose(0, 1), A)
                 if p.folds:  # the fold layer rides on the relaxed drape; the warm start does not see it
