@@ -471,3 +471,16 @@ def test_shipped_sample_loads_and_meets_the_quality_targets():
     assert q["flipped_triangle_fraction"] < 0.03       # < 3 % flipped garment triangles
     parts = splits.split(data, heldout_motions=())
     assert sum(len(v) for v in parts.values()) == len(data)
+
+
+def test_plan_hash_sees_which_frames_not_their_last_bits(tmp_path):
+    from cape_lite.body.smpl import load_body_cached
+    from cape_lite.data.synthcape import load_sample
+    from _regenerated import regenerated_copy
+    body, d = load_body_cached("openbody-2k"), load_sample()
+    again = regenerated_copy(d, tmp_path / "again.npz", body)
+    assert again.meta["sha256"] != d.meta["sha256"] and not np.array_equal(again.disp, d.disp)
+    assert ds.plan_hash(again) == ds.plan_hash(d)
+    assert ds.plan_hash(regenerated_copy(d, tmp_path / "shapes.npz", body, betas_shift=0.1)) != ds.plan_hash(d)
+    assert ds.plan_hash(regenerated_copy(d, tmp_path / "v99.npz", body, version=99)) != ds.plan_hash(d)
+    assert ds.plan_hash(d.select(d.seq_id != d.seq_id[0])) != ds.plan_hash(d)

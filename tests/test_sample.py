@@ -268,3 +268,39 @@ def test_training_data_is_found_by_its_hash(tmp_path, monkeypatch):
     want = load_sample()
     got = training_data({"dataset_sha256": want.meta["sha256"], "model_config": model_config("ci")}, "ci")
     assert got.meta["sha256"] == want.meta["sha256"] and len(got.disp) == len(want.disp)
+
+
+def test_training_data_regenerated_elsewhere_is_found_by_its_plan(tmp_path, monkeypatch):
+    import warnings
+    from cape_lite.data.datasets import plan_hash
+    from cape_lite.data.synthcape import load_sample
+    from cape_lite.sample.generate import find_training_data, training_data
+    from _regenerated import regenerated_copy
+    monkeypatch.setenv("CAPE_LITE_CACHE", str(tmp_path))
+    (tmp_path / "synthcape").mkdir()
+    want = load_sample()
+    body = load_body("openbody-2k")
+    info = {"dataset_sha256": want.meta["sha256"], "dataset_plan_sha256": plan_hash(want),
+            "model_config": model_config("ci")}
+    # another generator version with the same spec: not the training data
+    regenerated_copy(want, tmp_path / "synthcape" / "synthcape-0000000000000001.npz", body, version=99)
+    assert find_training_data(info, "ci") == (None, None)
+    # the same frames regenerated on another machine: found, although its file hash differs
+    path = tmp_path / "synthcape" / "synthcape-0000000000000002.npz"
+    regenerated_copy(want, path, body)
+    got, where = find_training_data(info, "ci")
+    assert where == path and got.meta["sha256"] != want.meta["sha256"] and len(got) == len(want)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")                     # no warning: the split is the generator's
+        assert training_data(info, "ci").meta["sha256"] == got.meta["sha256"]
+
+
+def test_the_shipped_generator_records_its_training_data_plan(tmp_path):
+    import shutil
+    from cape_lite.sample.generate import PRETRAINED_PATH, load_pretrained
+    from cape_lite.train.checkpoint import CheckpointError, attach
+    from cape_lite.data.synthcape import load_sample
+    assert len(load_pretrained()[1]["dataset_plan_sha256"]) == 64
+    copy = shutil.copy(PRETRAINED_PATH, tmp_path / "cape.pt")
+    with pytest.raises(CheckpointError, match="not its training data"):
+        attach(copy, training_data=load_sample())       # another training split: refused

@@ -144,6 +144,8 @@ def test_load_checkpoint_roundtrip(reference, data):
     assert info["epoch"] == 3 and info["step"] == 6 and info["same_dataset"] is True
     assert info["train_config"] == _tc() and info["model_config"] == config.model_config("ci")
     assert info["dataset_sha256"] == data.meta["sha256"] and info["body_name"] == "openbody-2k"
+    from cape_lite.data.datasets import plan_hash
+    assert info["dataset_plan_sha256"] == plan_hash(data)   # found again where the file is regenerated
     mine, theirs = _dense(cape.state_dict()), _dense(ref.model.state_dict())
     assert mine.keys() == theirs.keys() and all(torch.equal(mine[k], theirs[k]) for k in mine)
 

@@ -61,6 +61,7 @@ __all__ = [
     "ClothingDataset",
     "frame_indices",
     "check_data_body",
+    "plan_hash",
     "pack",
     "load",
 ]
@@ -450,6 +451,24 @@ class ClothingDataset(torch.utils.data.Dataset):
         if d.covered is not None:
             item["covered"] = torch.from_numpy(np.array(d.covered[j]))
         return item
+
+
+def plan_hash(data: ClothingData) -> str:
+    """sha256 of which frames a dataset holds — sequence ids, motions, frame numbers, clothing
+    types, body shapes, garment factors and the generator's version, spec and drape settings — but not
+    the simulated floats (D, poses), which another CPU may round differently in their last bits,
+    nor the file's report. Two SynthCAPE files of one spec and generator version have the same
+    plan, hence the same split: a checkpoint records it so that its held-out frames can be found
+    again on another machine (``meta['sha256']`` alone differs there)."""
+    gen = (data.meta or {}).get("generator")
+    gen = gen if isinstance(gen, dict) else {}
+    arrays = {"seq_id": np.asarray(data.seq_id, np.int64), "frame": np.asarray(data.frame, np.int64),
+              "outfit": np.asarray(data.outfit, np.int64), "betas": np.asarray(data.betas, np.float32),
+              "motion": np.frombuffer("\n".join(map(str, data.motion)).encode(), np.uint8),
+              "generator": np.frombuffer(json.dumps({k: gen.get(k) for k in ("version", "spec", "drape")},
+                                                    sort_keys=True).encode(), np.uint8)}
+    arrays.update({f"factor_{k}": np.asarray(v, np.float32) for k, v in sorted(data.factors.items())})
+    return content_hash(arrays)
 
 
 def check_data_body(data, body, what: str = "the data") -> None:

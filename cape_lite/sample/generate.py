@@ -18,7 +18,7 @@ from ..data.clothing import CLOTHING_TYPES, clothing_one_hot, clothing_rows
 from ..config import data_path, cache_dir
 from ..nn.model import clothed_region_mask
 from ..body.poses import check_poses, pose_condition, MOTIONS, motion_sequence, named_pose
-from ..train.checkpoint import load_checkpoint
+from ..train.checkpoint import load_checkpoint, same_training_data
 from .._io import atomic_write_bytes
 from ..viz import render_frames, clothing_rgb, render_grid, render_meshes
 from ..data.datasets import DatasetError, load
@@ -27,7 +27,7 @@ from ..data.synthcape import SynthSpec, make_synthcape, synthcape_path
 __all__ = ["PRETRAINED_PATH", "load_pretrained", "dress", "Dressed", "clothing_one_hot", "dress_grid", "encode",
            "lerp", "slerp", "interpolate", "switch_type", "retarget", "animate", "write_obj", "unseen_betas",
            "fig5_samples", "fig6_pose_dependence", "posterior_codes", "posterior_axes", "factor_r2", "check_z",
-           "UNSEEN_BETA_SEED", "training_data"]
+           "UNSEEN_BETA_SEED", "find_training_data", "training_data"]
 
 PRETRAINED_PATH = data_path("checkpoints", "cape-course.pt")
 DECODE_CHUNK = 4  # meshes per decoder call in dress(): the fastest per mesh on a 2-core CPU (bench_sample.py)
@@ -443,20 +443,18 @@ def factor_r2(codes_train, factors_train: dict, codes_test, factors_test: dict, 
     return out
 
 
-def training_data(info: dict | None = None, profile=None):
-    """The SynthCAPE a generator was trained on: the cached dataset whose sha256 is the
-    checkpoint's ``info['dataset_sha256']`` (the shipped model's by default), so that its held-out
-    split (``splits.split``) is really held out. Looks at the profile's cache entry first, then
-    at the other cached SynthCAPE files; when none matches (the generator code changed since the
-    model was trained, or another machine) it makes the profile's SynthCAPE and warns that the
-    split is then not the training split."""
-    import warnings
+def find_training_data(info: dict | None = None, profile=None):
+    """The cached SynthCAPE a generator was trained on, or None: the file whose sha256 is the
+    checkpoint's ``info['dataset_sha256']`` (the shipped model's by default) or, for a dataset
+    regenerated on another machine (its file hash differs: the report and the last bits of the
+    simulated floats), one with the same frames of the same generator version
+    (:func:`~cape_lite.train.checkpoint.same_training_data`). Looks at the profile's cache entry
+    first, then at the other cached SynthCAPE files. Returns (data, path) or (None, None)."""
     if info is None:
         info = load_pretrained()[1]
-    want = info.get("dataset_sha256")
-    body = load_body_cached(info["model_config"].body)
-    spec = SynthSpec.from_profile(profile)
-    first = synthcape_path(spec)
+    ck = {"dataset_sha256": info.get("dataset_sha256"), "dataset_plan_sha256": info.get("dataset_plan_sha256")}
+    body = load_body_cached(info["model_config"].body) if "model_config" in info else None
+    first = synthcape_path(SynthSpec.from_profile(profile))
     others = sorted((cache_dir() / "synthcape").glob("synthcape-*.npz"), key=lambda p: -p.stat().st_mtime)
     for p in [first] + [p for p in others if p != first]:
         if not p.exists():
@@ -465,8 +463,27 @@ def training_data(info: dict | None = None, profile=None):
             d = load(p, body)
         except DatasetError:
             continue
-        if want and (d.meta or {}).get("sha256") == want:
-            return d
-    warnings.warn(f"the dataset the generator was trained on (sha256 {str(want)[:12]}…) is not in the cache: using "
-                  f"the {spec} SynthCAPE; its test split may overlap the generator's training data", stacklevel=2)
-    return make_synthcape(spec)[1]
+        if same_training_data(ck, d):
+            return d, p
+    return None, None
+
+
+def training_data(info: dict | None = None, profile=None):
+    """The SynthCAPE a generator was trained on (:func:`find_training_data`), so that its held-out
+    split (``splits.split``) is really held out. When no cached file is that dataset it makes the
+    profile's SynthCAPE; if that is not the generator's data either (the generator code changed
+    since the model was trained, or the model was trained on another spec) it warns that the
+    split is then not the training split."""
+    import warnings
+    if info is None:
+        info = load_pretrained()[1]
+    data, _ = find_training_data(info, profile)
+    if data is not None:
+        return data
+    spec = SynthSpec.from_profile(profile)
+    data = make_synthcape(spec)[1]
+    if not same_training_data(info, data):
+        warnings.warn(f"the dataset the generator was trained on (sha256 {str(info.get('dataset_sha256'))[:12]}…) is "
+                      f"not in the cache and the {spec} SynthCAPE is not it: its test split may overlap the "
+                      "generator's training data", stacklevel=2)
+    return data

@@ -22,15 +22,14 @@ from .._io import atomic_write_bytes
 from .plan import Item, make_plan
 from .store import Store
 from ..viz import to_polydata
-from ..config import cache_dir, get_profile
-from ..data.datasets import load
+from ..config import get_profile
 from ..data.synthcape import SynthSpec, load_sample, make_synthcape
 from ..data.splits import split
 from ..data.clothing import CLOTHING_TYPES, clothing_one_hot
 from ..nn.model import clothed_region_mask
 from ..body.poses import named_pose, pose_condition
 from ..body.smpl import load_body_cached
-from ..sample.generate import load_pretrained
+from ..sample.generate import find_training_data, load_pretrained
 
 __all__ = ["RenderSettings", "study_camera", "render_study_image", "pair_fields", "make_study", "StudyFields",
            "catch_field", "heldout_frames", "generator_data"]
@@ -101,30 +100,21 @@ def render_study_image(vertices, faces, camera, out_dir, settings: RenderSetting
     return name
 
 
-def _stored_sha(path) -> str | None:
-    """The sha256 a packed dataset records in its meta, read without loading its arrays."""
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            return json.loads(str(z["meta"][()])).get("sha256")
-    except (OSError, KeyError, ValueError):
-        return None
-
-
 def generator_data(info=None, profile=None, progress: bool = False):
     """The data a study's real frames come from: the SynthCAPE the generator was trained on
-    (the cached dataset whose sha256 is ``info['dataset_sha256']``, ``info`` from
-    ``load_pretrained()``), so that "real" and "fake" differ by the model and not by a change of
-    the data generator since it was trained; else the profile's SynthCAPE (``ci``: the shipped
-    sample). Returns (data, note) with a note saying which."""
+    (:func:`cape_lite.sample.generate.find_training_data` for ``info`` from ``load_pretrained()``),
+    so that "real" and "fake" differ by the model and not by a change of the data generator since
+    it was trained; else the profile's SynthCAPE (``ci``: the shipped sample). Returns (data, note)
+    with a note saying which."""
     prof = get_profile(profile)
     if prof.dataset == "sample":
         return load_sample(), "the shipped SynthCAPE sample (ci)"
     want = (info or {}).get("dataset_sha256")
-    if want:
-        for path in sorted((cache_dir() / "synthcape").glob("synthcape-*.npz")):
-            if _stored_sha(path) == want:
-                data = load(path)
-                return data, f"the generator's own training data ({path.name}, sha256 {want[:12]}…)"
+    if info:
+        data, path = find_training_data(info, prof)
+        if data is not None:
+            how = "the same file" if data.meta.get("sha256") == want else "regenerated here: the same frames and generator"
+            return data, f"the generator's own training data ({path.name}, {how})"
     path, data = make_synthcape(SynthSpec.from_profile(prof), progress=progress)
     return data, (f"the {prof.name} SynthCAPE ({path.name}); the generator's training data "
                   f"{'(sha256 ' + want[:12] + '…) is not in the cache' if want else 'is unknown'}")

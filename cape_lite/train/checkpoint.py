@@ -22,6 +22,8 @@ import torch
 from .._io import atomic_write, content_hash
 from ..body.smpl import body_hash, load_body_cached
 from ..config import ModelConfig, TrainConfig
+from ..data.datasets import plan_hash
+from ..data.splits import split
 from ..mesh.mesh_sampling import MeshSampling
 from ..nn.model import CAPE
 from ..nn.latent import LatentDensity
@@ -29,7 +31,7 @@ from .state import new_epoch_acc
 
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "READABLE_VERSIONS", "CHECKPOINT_NAME", "RESUMABLE_FIELDS",
            "CheckpointError", "DISCRIMINATOR_FIELDS", "relevant_train_dict", "relevant_model_dict", "dataset_hash",
-           "index_hash", "body_record", "read_checkpoint", "check_body", "check_resumable", "load_checkpoint",
+           "same_training_data", "index_hash", "body_record", "read_checkpoint", "check_body", "check_resumable", "load_checkpoint",
            "export_generator", "sampling_state", "attach", "training_state", "restore_training"]
 
 CHECKPOINT_FORMAT = "cape_lite.checkpoint"  # a file-format tag, not a module path: existing checkpoints carry it
@@ -56,6 +58,17 @@ def dataset_hash(data) -> str:
     if h:
         return str(h)
     return content_hash({"disp": data.disp, "rot": data.rot, "clo_label": data.clo_label})
+
+
+def same_training_data(ck: dict, data) -> bool:
+    """Whether ``data`` is the dataset a checkpoint (or its info dict) was trained on: the same
+    file (``dataset_sha256``) or, for a dataset regenerated elsewhere, the same frames of the same
+    generator (:func:`~cape_lite.data.datasets.plan_hash`, recorded as ``dataset_plan_sha256``),
+    so that its held-out split is the checkpoint's."""
+    if dataset_hash(data) == ck.get("dataset_sha256"):
+        return True
+    want = ck.get("dataset_plan_sha256")
+    return bool(want) and plan_hash(data) == want
 
 
 def index_hash(idx: np.ndarray) -> str:
@@ -203,7 +216,7 @@ def _sampling_of(ck: dict, body, path) -> MeshSampling | None:
 def load_checkpoint(path, body=None, model_config: ModelConfig | None = None, data=None, map_location="cpu"):
     """The trained generator of a checkpoint, in eval mode on ``map_location``, and an info dict:
     ``model_config`` (ModelConfig), ``train_config`` (TrainConfig), ``epoch``, ``step``,
-    ``history``, ``dataset_sha256``, ``body_name``, ``body_hash``, ``cape_lite_version`` and
+    ``history``, ``dataset_sha256``, ``dataset_plan_sha256``, ``body_name``, ``body_hash``, ``cape_lite_version`` and
     ``same_dataset`` (whether ``data`` is the training dataset; None without ``data``). Taught in
     ``notebooks/05_training_and_evaluation.ipynb``.
 
@@ -234,7 +247,7 @@ def load_checkpoint(path, body=None, model_config: ModelConfig | None = None, da
         if drec.get("content_hash") not in (None, rec["content_hash"]):
             raise CheckpointError(f"the data was made for body {drec.get('name')!r} (hash {drec['content_hash'][:12]}…) "
                                   f"but {path} was trained on {rec['name']!r} (hash {rec['content_hash'][:12]}…)")
-        same = dataset_hash(data) == ck.get("dataset_sha256")
+        same = same_training_data(ck, data)
     model = CAPE(mc, _sampling_of(ck, body, path))
     try:
         model.load_state_dict(ck["model"])
@@ -243,7 +256,7 @@ def load_checkpoint(path, body=None, model_config: ModelConfig | None = None, da
     model = model.to(map_location).eval()
     info = {"model_config": mc, "train_config": tc, "epoch": int(ck["epoch"]), "step": int(ck["step"]),
             "history": [dict(r) for r in ck["history"]], "dataset_sha256": ck.get("dataset_sha256"),
-            "body_name": ck["body"]["name"], "body_hash": ck["body"]["content_hash"],
+            "dataset_plan_sha256": ck.get("dataset_plan_sha256"), "body_name": ck["body"]["name"], "body_hash": ck["body"]["content_hash"],
             "cape_lite_version": ck.get("cape_lite_version"), "same_dataset": same,
             "has_discriminator": ck.get("discriminator") is not None,
             "latent_density": None}
@@ -262,18 +275,25 @@ def export_generator(checkpoint, out_path) -> Path:
     resume from it. Written atomically; returns ``out_path``."""
     ck = read_checkpoint(checkpoint)
     keep = ("format", "format_version", "cape_lite_version", "model_config", "train_config", "dataset_sha256",
-            "train_idx_sha256", "body", "epoch", "step", "steps_per_epoch", "world_size", "history", "model",
+            "dataset_plan_sha256", "train_idx_sha256", "body", "epoch", "step", "steps_per_epoch", "world_size", "history", "model",
             "sampling", "latent_density")
     slim = {k: ck[k] for k in keep if k in ck}
     slim.update(discriminator=None, exported=True)
     return atomic_write(Path(out_path), lambda f: torch.save(slim, f))
 
 
-def attach(checkpoint, sampling: MeshSampling | None = None, latent_density=None) -> Path:
-    """Store a mesh sampling and/or a latent density (:class:`cape_lite.nn.latent.LatentDensity`) in
-    an existing checkpoint, in place and atomically (e.g. to ship an older checkpoint
-    self-contained, or the ex-post density fitted after training)."""
+def attach(checkpoint, sampling: MeshSampling | None = None, latent_density=None, training_data=None) -> Path:
+    """Store a mesh sampling, a latent density (:class:`cape_lite.nn.latent.LatentDensity`) and/or
+    the plan of its training data (:func:`~cape_lite.data.datasets.plan_hash` of
+    ``training_data``) in an existing checkpoint, in place and atomically (e.g. to ship an older
+    checkpoint self-contained, or the ex-post density fitted after training). ``training_data``
+    must be the checkpoint's own: its training split (``splits.split``) must have the recorded
+    ``train_idx_sha256``."""
     ck = read_checkpoint(checkpoint)
+    if training_data is not None:
+        if index_hash(split(training_data)["train"]) != ck.get("train_idx_sha256"):
+            raise CheckpointError(f"{checkpoint}: the data given is not its training data (another training split)")
+        ck["dataset_plan_sha256"] = plan_hash(training_data)
     if sampling is not None:
         ck["sampling"] = sampling_state(sampling)
     if latent_density is not None:
@@ -296,7 +316,8 @@ def training_state(state, run: dict, rngs: list) -> dict:
     return {"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION,
             "cape_lite_version": cape_lite.__version__,
             "model_config": run["model_config"].to_dict(), "train_config": run["train_config"].to_dict(),
-            "dataset_sha256": dataset_hash(run["data"]), "train_idx_sha256": index_hash(run["train_idx"]),
+            "dataset_sha256": dataset_hash(run["data"]), "dataset_plan_sha256": plan_hash(run["data"]),
+            "train_idx_sha256": index_hash(run["train_idx"]),
             "body": body_record(run["body"]), "world_size": run["world_size"],
             "epoch": state.step // spe, "step": state.step, "steps_per_epoch": spe,
             "history": [dict(r) for r in state.history], "epoch_acc": state.epoch_acc,
