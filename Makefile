@@ -40,7 +40,7 @@ demo: setup
 	$(BIN)/python -m cape_lite demo --out demo_out
 
 # the README's test command: the unit tests, then every notebook under nbval with the ci profile
-# (22–39 minutes measured in fresh clones on 2 cores beside another job; what CI runs). `make test TEST_PROFILE=course` checks the
+# (22–56 minutes measured in fresh clones on 2 cores, by what else was running; what CI runs). `make test TEST_PROFILE=course` checks the
 # notebooks at course sizes instead (tens of minutes).
 test: setup
 	CAPE_LITE_PROFILE=$(TEST_PROFILE) $(BIN)/python -m pytest tests -q
