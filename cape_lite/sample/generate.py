@@ -452,7 +452,6 @@ def find_training_data(info: dict | None = None, profile=None):
     first, then at the other cached SynthCAPE files. Returns (data, path) or (None, None)."""
     if info is None:
         info = load_pretrained()[1]
-    ck = {"dataset_sha256": info.get("dataset_sha256"), "dataset_plan_sha256": info.get("dataset_plan_sha256")}
     body = load_body_cached(info["model_config"].body) if "model_config" in info else None
     first = synthcape_path(SynthSpec.from_profile(profile))
     others = sorted((cache_dir() / "synthcape").glob("synthcape-*.npz"), key=lambda p: -p.stat().st_mtime)
@@ -463,7 +462,7 @@ def find_training_data(info: dict | None = None, profile=None):
             d = load(p, body)
         except DatasetError:
             continue
-        if same_training_data(ck, d):
+        if same_training_data(info, d):
             return d, p
     return None, None
 
