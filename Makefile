@@ -11,7 +11,7 @@ PROFILE     ?= course
 TEST_PROFILE ?= ci
 export VTK_DEFAULT_OPENGL_WINDOW ?= vtkOSOpenGLRenderWindow
 
-.PHONY: sysdeps setup course demo test notebooks bench build-body clean
+.PHONY: sysdeps setup course demo test notebooks bench build-body sample clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -60,6 +60,11 @@ bench: setup
 build-body: setup
 	$(BIN)/pip install --quiet -e ".[assets]"
 	$(BIN)/python -m cape_lite build-body --out data_samples/body
+
+# the shipped SynthCAPE sample (the ci spec, with the drape's quality report): after any change
+# of what the generator makes (SYNTH_VERSION)
+sample: setup
+	$(BIN)/python -m cape_lite synth --profile ci --report --force --out data_samples/synthcape/synthcape-sample.npz
 
 clean:
 	rm -rf demo_out .pytest_cache

@@ -3,6 +3,7 @@ sequences at once against the same code one frame sequence at a time (batch 1).
 
     python benchmarks/bench_synth.py           # batch sizes 1, 8, 32; 12 frames per sequence
     python benchmarks/bench_synth.py --quick   # fewer frames
+    python benchmarks/bench_synth.py --build   # the profile's whole SynthCAPE set, timed (course: ≤ 10 min)
 
 Target (issue 3): ≥ 20 frames/s batched on a 2-core CPU. Prints a table; the ratio column is
 fps(batched) / fps(batch 1) of the same code in the same run. The last row is the largest batch
@@ -35,11 +36,15 @@ def main():
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--body", default="openbody-7k")
     ap.add_argument("--batches", default="1,8,32")
+    ap.add_argument("--build", action="store_true",
+                    help="instead: build the profile's SynthCAPE set into a temporary file and time it (course target ≤ 10 min)")
     ap.add_argument("--body-choice", action="store_true",
                     help="instead: the model-body decision of issue 11 (fold retention on 2k, training step 2k vs 7k)")
     a = ap.parse_args()
     if a.body_choice:
         return body_choice()
+    if a.build:
+        return build()
     import cape_lite
     from cape_lite.data.clothing import CLOTHING_TYPES
     from cape_lite.data.garments import make_garment, sample_factors
@@ -54,8 +59,8 @@ def main():
     print(f"machine: {platform.machine()} ({platform.processor() or 'cpu'}), {os.cpu_count()} cores | torch {torch.__version__} "
           f"| threads {torch.get_num_threads()} | CPU busy before start {busy:.0f}%"
           + ("  (WARNING: other processes are running; timings will be noisy)" if busy > 15 else ""))
-    print(f"body: {a.body} ({body.num_vertices} vertices), float32 CPU | {draper.params.iterations} PBD iterations per frame, "
-          f"{T} frames per sequence, warm-started")
+    print(f"body: {a.body} ({body.num_vertices} vertices), float32 CPU | {draper.params.settle_iterations} PBD iterations "
+          f"for a sequence's first frame, {draper.params.iterations} for each later one (warm-started), {T} frames per sequence")
     print("target: ≥ 20 frames/s batched\n")
     rows, base = [], None
     motions = sorted(MOTIONS)
@@ -79,6 +84,29 @@ def main():
           f"({rows[-2][3]:.1f} frames/s with folds, {rows[-1][3]:.1f} without)")
     best = max(r[3] for r in rows if r[5])
     print(f"\nbest {best:.1f} frames/s: target {'met' if best >= 20 else 'NOT met'}")
+
+
+def build() -> int:
+    """The profile's whole set, as ``python -m cape_lite synth`` makes it, into a temporary file."""
+    import tempfile
+    from pathlib import Path
+    from cape_lite.config import get_profile
+    from cape_lite.data.synthcape import SynthSpec, make_synthcape
+    prof = get_profile()
+    spec = SynthSpec.from_profile(prof)
+    busy = cpu_busy()
+    print(f"{os.cpu_count()} cores | torch threads {torch.get_num_threads()} | CPU busy before start {busy:.0f}%"
+          + ("  (WARNING: other processes are running; the time will be longer)" if busy > 15 else ""))
+    print(f"profile {prof.name}: {spec.outfits} outfits, {spec.sequences} sequences × {spec.frames} frames")
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        _, data = make_synthcape(spec, path=Path(tmp) / "set.npz", progress=False)
+        el = time.perf_counter() - t0
+    target = 600 if prof.name == "course" else None
+    print(f"\n| set | frames | seconds | frames/s | target |\n|---|---:|---:|---:|---|\n"
+          f"| {prof.name} | {len(data)} | {el:.0f} | {len(data) / el:.1f} | "
+          f"{'≤ 600 s: ' + ('met' if el <= 600 else 'NOT met') if target else '—'} |")
+    return 0
 
 
 def body_choice(steps: int = 4):

@@ -47,11 +47,12 @@ def _cmd_synth(a) -> int:
     from .data.datasets import DatasetError
     from .data.synthcape import SynthSpec, make_synthcape
     spec = SynthSpec.from_profile(a.profile, seed=a.seed)
-    for flag, v in (("--sequences", a.sequences), ("--frames", a.frames)):
+    for flag, v in (("--subjects", a.subjects), ("--sequences", a.sequences), ("--frames", a.frames)):
         if v is not None and v < 1:
             print(f"error: {flag} must be ≥ 1, got {v}", file=sys.stderr)
             return 2
-    spec = replace(spec, sequences_per_outfit=a.sequences or spec.sequences_per_outfit, frames=a.frames or spec.frames)
+    spec = replace(spec, subjects=a.subjects or spec.subjects, sequences_per_outfit=a.sequences or spec.sequences_per_outfit,
+                   frames=a.frames or spec.frames)
     try:
         path, data = make_synthcape(spec, path=a.out, force=a.force, report=a.report)
     except DatasetError as e:
@@ -236,7 +237,8 @@ def main(argv=None) -> int:
     y = sub.add_parser("synth", formatter_class=fmt, help="generate (or reuse) a SynthCAPE dataset sized by the profile")
     y.add_argument("--profile", default=None, help="ci, course or paper (default: $CAPE_LITE_PROFILE or course)")
     y.add_argument("--seed", type=int, default=0, help="random seed")
-    y.add_argument("--sequences", type=int, default=None, help="sequences (garments) per outfit type (default: the profile's)")
+    y.add_argument("--subjects", type=int, default=None, help="subjects seen in training, one outfit per clothing type each (default: the profile's)")
+    y.add_argument("--sequences", type=int, default=None, help="sequences of the training motions per outfit (default: the profile's)")
     y.add_argument("--frames", type=int, default=None, help="frames per sequence (default: the profile's)")
     y.add_argument("--out", default=None, help="output .npz (default: the cache, ~/.cache/cape_lite/synthcape/)")
     y.add_argument("--force", action="store_true", help="regenerate even if the cached file exists")

@@ -282,7 +282,11 @@ class Profile:
     bench_repeats: int     # timing repeats in benchmarks
     model: ModelConfig
     train: TrainConfig
-    synth_sequences: int = 2    # SynthCAPE sequences per outfit type
+    synth_subjects: int = 2     # SynthCAPE subjects (body shapes) seen in training, one outfit per type each
+    synth_sequences: int = 2    # sequences of the training motions per outfit
+    synth_heldout_sequences: int = 1  # sequences of the held-out motions per outfit (unseen pose)
+    synth_unseen_subjects: int = 1    # subjects in outfits of their own, never trained on (unseen outfit)
+    synth_unseen_sequences: int = 1   # sequences per unseen outfit
     synth_frames: int = 8       # frames per sequence
     synth_batch: int = 8        # sequences draped at once
     model_body: str = "openbody-2k"
@@ -304,7 +308,8 @@ class Profile:
 PROFILES = {
     "ci": Profile(
         "ci", lesson_body="openbody-2k", dataset="sample", render_size=(480, 360), n_check_samples=4, bench_repeats=3,
-        synth_sequences=2, synth_frames=6, synth_batch=8,
+        synth_subjects=2, synth_sequences=2, synth_heldout_sequences=1, synth_unseen_subjects=1,
+        synth_unseen_sequences=1, synth_frames=6, synth_batch=8,
         # tiny: seconds
         model=ModelConfig(body="openbody-2k", filters=(4, 4, 8, 8), pool_after=(1, 3), reduction=4, nz_cond=8,
                           nz_cond2=4, disc_filters=(4, 8, 8)),
@@ -316,11 +321,12 @@ PROFILES = {
                             factor_frames_per_seq=6, explorer_axes=4, explorer_size=(480, 400)),
         fit=FitConfig(image_size=128, fit_size=64, focal=250.0, n_examples=4, notebook_examples=2, batch=2,
                       camera_steps=15, smplify_steps=10, cape_steps=4)),
-    # many short sequences rather than few long ones: each sequence is one garment, and the
-    # networks learn garments (notebook 05: 128 × 10 beats 32 × 40 frames at the same cost)
+    # CAPE's regime at a CPU's scale: 8 subjects × 4 outfits, each through every training motion
+    # twice (26 sequences, and 2 of the held-out motions), 2 more subjects in unseen outfits
     "course": Profile(
         "course", lesson_body="openbody-7k", render_size=(900, 600), n_check_samples=16, bench_repeats=10,
-        synth_sequences=128, synth_frames=10, synth_batch=32,
+        synth_subjects=8, synth_sequences=26, synth_heldout_sequences=2, synth_unseen_subjects=2,
+        synth_unseen_sequences=6, synth_frames=8, synth_batch=32,
         # a smaller network on the 2k body that trains in minutes on a CPU
         # the release's discriminator (four conv + down-sampling blocks, Kd = 3, the generator's
         # condition networks, targets 0.9 / 0.1), with its learning rate and update ratio measured
@@ -335,7 +341,9 @@ PROFILES = {
                           disc_updates=3, loss_weights=LossWeights(label_smoothing=0.1))),
     "paper": Profile(
         "paper", lesson_body="openbody-7k", render_size=(1200, 800), n_check_samples=64, bench_repeats=20,
-        synth_sequences=150, synth_frames=50, synth_batch=32, model_body="openbody-7k",
+        # CAPE's 8 + 3 subjects, over 80K frames
+        synth_subjects=11, synth_sequences=40, synth_heldout_sequences=4, synth_unseen_subjects=2,
+        synth_unseen_sequences=10, synth_frames=50, synth_batch=32, model_body="openbody-7k",
         # the official release's network (8 conv layers, filters 64…512, ×2 down-sampling three times, K = 2)
         model=ModelConfig(body="openbody-7k", encoder_residual=False, narrow_decoder=True, encoder_activation="leaky_relu",
                           condition_output=True, disc_K=3, disc_shared_condition=True, normalization="per_vertex",

@@ -1,11 +1,12 @@
 """Is SynthCAPE's drape quasi-static? Drapes a few garments through their motions warm (each
 frame from the previous one, as SynthCAPE does) and cold (every frame alone, from the rest
-garment skinned to its pose) for several sweep counts, and prints
+garment skinned to its pose and sagged) for several sweep counts per warm frame (a frame draped
+from rest gets at least the default ``settle_iterations``), and prints
 
 * warm against cold per frame (mm, mean over covered vertices): the history a frame carries;
 * each mode at one sweep count against the largest: how far from converged it is.
 
-    python scripts/drape_convergence.py --sweeps 12,48,192        # ~10 min on one core
+    python scripts/drape_convergence.py --sweeps 4,16,64          # a few minutes on one core
     python scripts/drape_convergence.py --sweeps 12,48 --no-folds  # the relaxation alone
 """
 from __future__ import annotations
@@ -31,7 +32,7 @@ def covered_mean_mm(a, b, covered):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--sweeps", default="12,48,192", help="PBD sweeps per frame, comma-separated")
+    ap.add_argument("--sweeps", default="4,16,64", help="PBD sweeps per warm frame, comma-separated")
     ap.add_argument("--garments", type=int, default=8, help="garments (cycling through the clothing types)")
     ap.add_argument("--frames", type=int, default=10)
     ap.add_argument("--body", default="openbody-7k", help="the body simulated on (SynthCAPE: openbody-7k)")
@@ -55,7 +56,8 @@ def main(argv=None):
     betas, poses = np.stack(betas), np.stack(poses)
     runs = {}
     for k in sweeps:
-        d = Draper(body, dataclasses.replace(DrapeParams(), iterations=k, folds=not a.no_folds))
+        d = Draper(body, dataclasses.replace(DrapeParams(), iterations=k, folds=not a.no_folds,
+                                             settle_iterations=max(k, DrapeParams().settle_iterations)))
         t0 = time.perf_counter()
         warm = d.drape(garments, betas, poses, progress=False)
         seconds = time.perf_counter() - t0

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from sklearn.linear_model import Ridge
 
-from cape_lite.data.splits import split
+from cape_lite.data.splits import heldout_frames, split
 from cape_lite.sample.generate import find_training_data, load_pretrained
 from cape_lite.train.checkpoint import load_checkpoint
 
@@ -36,7 +36,7 @@ def main(argv=None):
     s = split(data)
     rng = np.random.default_rng(0)
     train = rng.choice(s["train"], min(a.frames, len(s["train"])), replace=False)
-    held = np.concatenate([s["test"], s["unseen_pose"]])
+    held = heldout_frames(s)
     held = rng.choice(held, min(600, len(held)), replace=False)
 
     def inputs(idx):

@@ -39,7 +39,7 @@ def main(argv=None) -> int:
     from cape_lite.data.detail import highpass_share
     from cape_lite.train.evaluate import generated_fields, observer_accuracy
     from cape_lite.nn.model import clothed_region_mask
-    from cape_lite.data.splits import split
+    from cape_lite.data.splits import heldout_frames, split
     from cape_lite.data.synthcape import SynthSpec, make_synthcape
     src = Path(a.table2) if a.table2 else cache_dir() / "table2" / f"{a.profile}-nz18"
     out = Path(a.out) if a.out else data_path("checkpoints", "course-measurements.jsonl")
@@ -50,7 +50,7 @@ def main(argv=None) -> int:
         _, data = make_synthcape(SynthSpec.from_profile(a.profile), progress=False)
     sp = split(data)
     rng = np.random.default_rng(0)
-    pool = np.concatenate([sp["test"], sp["unseen_pose"]])
+    pool = heldout_frames(sp)
     held = np.sort(rng.choice(pool, size=min(a.frames, len(pool)), replace=False))
     observer_cfg = model_config(a.profile)   # one observer architecture for every generator
     lines = []

@@ -15,5 +15,6 @@ def regenerated_copy(data, path, body, betas_shift: float = 0.0, version=None):
     ulp = np.spacing(np.abs(data.disp).astype(np.float32))
     ds.pack(path, disp=data.disp + ulp, pose=data.pose + np.spacing(np.abs(data.pose).astype(np.float32)),
             betas=data.betas + betas_shift, outfit=data.outfit_names, seq_id=data.seq_id, motion=data.motion,
-            frame=data.frame, body=body, garment_factors=data.factors, covered=data.covered, meta=gen)
+            frame=data.frame, body=body, garment_factors=data.factors, covered=data.covered, outfit_id=data.outfit_id,
+            subject=data.subject, templates=data.templates, meta=gen)
     return ds.load(path, body)

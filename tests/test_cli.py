@@ -1,4 +1,6 @@
 """The train and evaluate commands: a tiny run on the shipped sample, resumable, and clear exits."""
+import numpy as np
+
 from cape_lite import cli
 from cape_lite.train import checkpoint
 from cape_lite.data.synthcape import SAMPLE_PATH
@@ -32,8 +34,12 @@ def test_commands_exit_2_on_bad_input(tmp_path, capsys):
 def test_synth_command_sizes_the_dataset(tmp_path, capsys):
     from cape_lite.data.datasets import load
     out = tmp_path / "tiny.npz"
-    assert cli.main(["synth", "--profile", "ci", "--sequences", "1", "--frames", "2", "--out", str(out)]) == 0
+    assert cli.main(["synth", "--profile", "ci", "--subjects", "1", "--sequences", "1", "--frames", "2",
+                     "--out", str(out)]) == 0
     data = load(out, load_body_cached("openbody-2k"))
-    assert len(data) == 4 * 1 * 2 and len(data.sequences()) == 4        # 4 outfits × 1 garment × 2 frames
+    # one subject's 4 outfits × (1 training-motion + ci's 1 held-out-motion sequence), and ci's one
+    # unseen subject's 4 outfits × 1 sequence, 2 frames each
+    assert len(data.sequences()) == 4 * 2 + 4 * 1 and len(data) == 2 * 12
+    assert len(np.unique(data.outfit_id)) == 8 and set(data.subject.tolist()) == {0, 1}
     assert cli.main(["synth", "--profile", "ci", "--sequences", "0", "--out", str(tmp_path / "x.npz")]) == 2
     assert "--sequences must be ≥ 1" in capsys.readouterr().err

@@ -286,7 +286,7 @@ def split_data(N, n_per_outfit=20, T=3):
 def test_split_by_whole_sequence():
     d = split_data(5)
     s = splits.split(d, test_fraction=0.2, heldout_motions=("punch", "lunge"), seed=0)
-    assert set(s) == {"train", "test", "unseen_pose"}
+    assert set(s) == {"train", "test", "unseen_pose", "unseen_outfit"} and len(s["unseen_outfit"]) == 0
     allidx = np.concatenate(list(s.values()))
     assert len(allidx) == len(d) and len(np.unique(allidx)) == len(d)  # a partition
     seq_sets = {k: set(d.seq_id[v].tolist()) for k, v in s.items()}
@@ -329,6 +329,67 @@ def test_split_errors_and_small_outfits():
     for o in range(4):
         assert len(set(tiny.seq_id[s["test"]][tiny.outfit[s["test"]] == o])) == 1
         assert len(set(tiny.seq_id[s["train"]][tiny.outfit[s["train"]] == o])) == 1
+
+
+def subjects_data(N=5, subjects=3, seqs=10, T=2, heldout=(2,)):
+    """SynthCAPE v4's layout: subjects × 4 outfits (outfit_id = 4·subject + type) × seqs
+    sequences; every fifth sequence of an outfit is a punch (a held-out motion)."""
+    motions = ("walk", "squat", "arm_raise", "elbow_curl", "punch")
+    rows = [(s, o, k) for s in range(subjects) for o in range(4) for k in range(seqs)]
+    n_seq, M = len(rows), len(rows) * T
+    subject = np.repeat([r[0] for r in rows], T)
+    outfit = np.repeat([r[1] for r in rows], T)
+    z = np.zeros
+    return ds.ClothingData(disp=z((M, N, 3), np.float32), pose=z((M, 72), np.float32), rot=z((M, 126), np.float32),
+                           clo_label=clothing_label(outfit), betas=z((M, 10), np.float32),
+                           seq_id=np.repeat(np.arange(n_seq), T), motion=np.repeat([motions[r[2] % 5] for r in rows], T),
+                           frame=np.tile(np.arange(T), n_seq), subject=subject, templates=z((subjects, N, 3), np.float32),
+                           outfit_id=4 * subject + outfit, meta={"generator": {"heldout_subjects": list(heldout)}})
+
+
+def test_split_holds_out_sequences_of_each_outfit_and_whole_subjects():
+    """CAPE's test split: held-out sequences of every outfit seen in training; unseen_outfit: every
+    frame of the generator's held-out subjects; unseen_pose: the held-out motions of seen outfits."""
+    d = subjects_data()
+    s = splits.split(d, seed=0)
+    allidx = np.concatenate(list(s.values()))
+    assert len(allidx) == len(d) and len(np.unique(allidx)) == len(d)  # a partition
+    np.testing.assert_array_equal(s["unseen_outfit"], np.where(d.subject == 2)[0])
+    assert not np.isin(d.subject[np.concatenate([s["train"], s["test"], s["unseen_pose"]])], [2]).any()
+    assert set(d.motion[s["unseen_pose"]].tolist()) == {"punch"}
+    for oid in np.unique(d.outfit_id[d.subject != 2]):  # 8 non-punch sequences each: 2 to test, 6 to train
+        test_seqs = set(d.seq_id[s["test"]][d.outfit_id[s["test"]] == oid].tolist())
+        train_seqs = set(d.seq_id[s["train"]][d.outfit_id[s["train"]] == oid].tolist())
+        assert len(test_seqs) == 2 and len(train_seqs) == 6 and not test_seqs & train_seqs
+    # held-out subjects named explicitly; none; and data without subjects cannot hold one out
+    assert set(d.subject[splits.split(d, heldout_subjects=[0])["unseen_outfit"]].tolist()) == {0}
+    assert len(splits.split(d, heldout_subjects=())["unseen_outfit"]) == 0
+    with pytest.raises(DatasetError, match="records no subjects"):
+        splits.split(split_data(5), heldout_subjects=[0])
+
+
+def test_outfit_ids_round_trip_and_are_checked(tmp_path, body):
+    N = body.num_vertices
+    d = subjects_data(N=N, subjects=2, seqs=2, T=2, heldout=(1,))
+    p = d.save(tmp_path / "v4.npz", body)
+    back = ds.load(p, body)
+    np.testing.assert_array_equal(back.outfit_id, d.outfit_id)
+    np.testing.assert_array_equal(back.subject, d.subject)
+    assert back.meta["generator"]["heldout_subjects"] == [1]
+    # which garment each frame is enters the plan (two files that differ only there split differently)
+    other = ds.ClothingData(**{**back.__dict__, "outfit_id": back.outfit_id[::-1].copy()})
+    assert ds.plan_hash(other) != ds.plan_hash(back)
+    kw = dict(disp=d.disp, pose=d.pose, betas=d.betas, outfit=d.outfit, seq_id=d.seq_id, motion=d.motion,
+              frame=d.frame, body=body)
+    mixed = d.outfit_id.copy()
+    mixed[1] += 1  # the second frame of sequence 0 in another garment
+    with pytest.raises(DatasetError, match="mixes outfit ids"):
+        ds.pack(tmp_path / "bad.npz", outfit_id=mixed, **kw)
+    one_id = np.zeros(len(d), np.int64)  # one garment of every clothing type
+    with pytest.raises(DatasetError, match="an outfit is of one clothing type"):
+        ds.pack(tmp_path / "bad.npz", outfit_id=one_id, **kw)
+    with pytest.raises(DatasetError, match="outfit_id must have shape"):
+        ds.pack(tmp_path / "bad.npz", outfit_id=d.outfit_id[:-1], **kw)
 
 
 # --------------------------------------------------------------------------------------
@@ -464,9 +525,10 @@ def test_same_arrays_give_the_same_bytes(tmp_path, body):
 
 def test_shipped_sample_loads_and_meets_the_quality_targets():
     data = synthcape.load_sample()
-    assert len(data) == 48 and data.num_vertices == 1998
+    spec = synthcape.SynthSpec.from_profile("ci")
+    assert len(data) == spec.sequences * spec.frames and data.num_vertices == 1998
     q = data.meta["generator"]["quality"]
-    assert q["front_hem_rise_cm_mean"] >= 1.5          # a shirt rises with raised arms
+    assert q["front_hem_rise_cm_mean"] >= 2.0          # a shirt rises with raised arms
     assert q["inside_body_fraction"] < 0.01            # < 1 % of garment vertices inside the body
     assert q["flipped_triangle_fraction"] < 0.03       # < 3 % flipped garment triangles
     parts = splits.split(data, heldout_motions=())

@@ -50,9 +50,16 @@ def test_drape_refuses_mismatched_poses(setup):
         Draper(body).drape(garments, np.zeros((2, 10)), poses[:1], progress=False)
 
 
+def _tiny_spec(**kw):
+    """One subject in the four outfits, one sequence each, simulated and stored on the 2k body."""
+    from cape_lite.data.synthcape import SynthSpec
+    return SynthSpec(**{**dict(subjects=1, sequences_per_outfit=1, heldout_sequences=0, unseen_subjects=0, frames=3,
+                               batch=4, sim_body="openbody-2k", out_body="openbody-2k"), **kw})
+
+
 def test_same_seed_same_dataset_bytes(tmp_path):
-    from cape_lite.data.synthcape import SynthSpec, make_synthcape
-    spec = SynthSpec(sequences_per_outfit=1, frames=3, batch=4, seed=7, sim_body="openbody-2k", out_body="openbody-2k")
+    from cape_lite.data.synthcape import make_synthcape
+    spec = _tiny_spec(seed=7)
     pa, a = make_synthcape(spec, path=tmp_path / "a.npz", progress=False)
     pb, b = make_synthcape(spec, path=tmp_path / "b.npz", progress=False)
     assert pa.read_bytes() == pb.read_bytes()
@@ -61,15 +68,15 @@ def test_same_seed_same_dataset_bytes(tmp_path):
     mtime = pa.stat().st_mtime_ns
     make_synthcape(spec, path=pa, progress=False)
     assert pa.stat().st_mtime_ns == mtime
-    other = SynthSpec(sequences_per_outfit=1, frames=3, batch=4, seed=8, sim_body="openbody-2k", out_body="openbody-2k")
+    other = _tiny_spec(seed=8)
     _, c = make_synthcape(other, path=tmp_path / "c.npz", progress=False)
     assert not np.array_equal(c.disp, a.disp)
 
 
 def test_a_dataset_for_another_body_is_refused(tmp_path):
     from cape_lite.data.datasets import DatasetError, load
-    from cape_lite.data.synthcape import SynthSpec, make_synthcape
-    spec = SynthSpec(sequences_per_outfit=1, frames=2, batch=4, sim_body="openbody-2k", out_body="openbody-2k")
+    from cape_lite.data.synthcape import make_synthcape
+    spec = _tiny_spec(frames=2)
     p, _ = make_synthcape(spec, path=tmp_path / "d.npz", progress=False)
     with pytest.raises(DatasetError, match="another body"):
         load(p, body=load_body("openbody-7k"))
@@ -92,7 +99,7 @@ def _down_move_hold(motion, n):
 
 def test_raised_arms_lift_the_shirt_but_not_the_trousers(setup):
     """The long-range attachments lift the whole torso panel when the arms go up (the front hem
-    rises ≥ 1.5 cm in the canonical pose), while the trousers hang from their skinned waistband:
+    rises ≥ 2 cm in the canonical pose), while the trousers hang from their skinned waistband:
     the shirt's pull must not reach the cuffs, and no waist edge is over-stretched."""
     body = setup[0]
     g = make_garment(body, np.zeros(10), sample_factors("shortlong", np.random.default_rng(3)))
@@ -101,11 +108,11 @@ def test_raised_arms_lift_the_shirt_but_not_the_trousers(setup):
     cg = r.canonical_garment[0]
     front_hem = g.hem & (body.v_template[:, 2].numpy() > 0)
     rise = (cg[-1, front_hem, 1] - cg[k - 1, front_hem, 1]).mean().item()
-    assert rise > 0.015, f"front hem rose {100 * rise:.2f} cm"
+    assert rise > 0.02, f"front hem rose {100 * rise:.2f} cm"
     shins = (g.bottom >= 0.5) & (body.part_labels == 8)
     cuff_move = (cg[-1, shins] - cg[k - 1, shins]).norm(dim=-1)
-    # (the trouser legs sag under gravity since v3 and settle by about a millimetre over the frames;
-    # the shirt's pull, if it reached them, would move them by centimetres)
+    # (the trouser legs sag under gravity, the same in both poses; the shirt's pull, if it reached
+    # them, would move them by centimetres)
     assert cuff_move.max() < 3e-3, f"trouser cuffs moved by up to {1000 * cuff_move.max():.1f} mm"
     from cape_lite.mesh.geometry import mesh_edges
     e = torch.as_tensor(mesh_edges(body.faces))
@@ -177,14 +184,58 @@ def test_drape_with_folds_differs_by_fold_factors(setup):
     assert_equal_up_to_rounding(r.disp[0], r.disp[2], "one garment draped in two batch rows")
 
 
-def test_a_cold_frame_is_a_function_of_its_pose_and_a_warm_one_carries_its_history(setup):
+def _covered_mean(a, b, covered):
+    """Mean |a − b| over covered vertices (m)."""
+    c = covered.to(a.dtype)
+    return float(((a - b).norm(dim=-1) * c).sum() / c.sum())
+
+
+def test_a_cold_frame_is_a_function_of_its_pose_and_the_warm_drape_is_quasi_static(setup):
+    """A frame draped cold (from rest at its pose) is the same frame draped alone; with the
+    default sweeps a warm frame (through its sequence) agrees with its cold drape to ≤ 0.3 mm mean;
+    with too few sweeps per frame it carries its history."""
     body, garments, poses = setup
-    d = Draper(body, DrapeParams(iterations=6))
+    d = Draper(body)
     betas = np.zeros((2, 10))
-    cold = d.drape(garments, betas, poses, warm_start=False, progress=False).disp
-    warm = d.drape(garments, betas, poses, progress=False).disp
+    cold = d.drape(garments, betas, poses, warm_start=False, progress=False)
+    warm = d.drape(garments, betas, poses, progress=False)
     alone = torch.stack([d.drape(garments, betas, poses[:, t:t + 1], progress=False).disp[:, 0] for t in range(3)], 1)
     # the same rows of the same batch through the same sweeps: equal up to float rounding
-    assert_equal_up_to_rounding(cold, alone, "a cold frame against the same frame draped alone")
-    assert_equal_up_to_rounding(warm[:, 0], alone[:, 0], "the first frame (no history yet)")
-    assert (warm[:, 1:] - alone[:, 1:]).norm(dim=-1).mean() > 2e-4    # later ones do (mean > 0.2 mm)
+    assert_equal_up_to_rounding(cold.disp, alone, "a cold frame against the same frame draped alone")
+    assert_equal_up_to_rounding(warm.disp[:, 0], alone[:, 0], "the first frame (no history yet)")
+    assert _covered_mean(warm.disp[:, 1:], cold.disp[:, 1:], warm.covered[:, 1:]) < 3e-4
+    short = Draper(body, DrapeParams(iterations=2, settle_iterations=2))
+    assert _covered_mean(short.drape(garments, betas, poses, progress=False).disp[:, 1:],
+                         cold.disp[:, 1:], cold.covered[:, 1:]) > 3e-4
+
+
+def test_a_pose_returned_to_gives_the_clothing_it_had():
+    """Equal poses give equal clothing, folds included: a sequence that goes from the A-pose to
+    arms up and back ends where it started (≤ 0.3 mm mean), and a small pose step moves D by
+    little against the large one."""
+    from cape_lite.body.poses import NAMED_POSES
+    body = load_body("openbody-2k")
+    g = make_garment(body, np.zeros(10), sample_factors("longlong", np.random.default_rng(5)))
+    a, up = NAMED_POSES["a-pose"].reshape(72), NAMED_POSES["arms-up"].reshape(72)
+    t = np.concatenate([np.linspace(0, 1, 6), np.linspace(1, 0, 6)[1:]])[:, None]
+    poses = (1 - t) * a + t * up
+    r = Draper(body).drape([g], np.zeros((1, 10)), poses[None], progress=False)
+    D, cov = r.disp[0], r.covered[0]
+    both = cov[0] & cov[-1]
+    assert _covered_mean(D[-1:], D[:1], both[None]) < 3e-4
+    big = _covered_mean(D[5:6], D[:1], (cov[0] & cov[5])[None])
+    small = _covered_mean(D[1:2], D[:1], (cov[0] & cov[1])[None])
+    assert big > 2e-3 and small < 0.5 * big
+
+
+def test_synthesize_can_drape_every_frame_cold():
+    """``synthesize(warm_start=False)``: the same plan, every frame from rest (history-free by
+    construction, the floor a history measure is compared with), as far from the warm set as its
+    measured warm − cold gap."""
+    from cape_lite.data.synthcape import synthesize
+    spec = _tiny_spec(frames=4)
+    warm, cold = synthesize(spec, progress=False), synthesize(spec, progress=False, warm_start=False)
+    assert cold["report"]["warm_cold_mm"] == 0.0 and 0 < warm["report"]["warm_cold_mm"] < 0.3
+    cov = torch.as_tensor(warm["arrays"]["covered"] & cold["arrays"]["covered"])
+    gap = _covered_mean(torch.as_tensor(warm["arrays"]["disp"]), torch.as_tensor(cold["arrays"]["disp"]), cov)
+    assert gap == pytest.approx(warm["report"]["warm_cold_mm"] / 1000, rel=0.05)    # the same measurement

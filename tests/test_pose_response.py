@@ -51,6 +51,9 @@ def test_a_model_that_copies_the_drape_scores_one(monkeypatch, targets):
     assert {r["ramp"] for r in rows} == set(RAMPS) and {r["clothing"] for r in rows} == {"shortlong", "longlong", "all"}
     for r in rows:
         assert r["ratio"] == pytest.approx(1.0, abs=1e-9) and r["correlation"] == pytest.approx(1.0, abs=1e-9), r
+    # the quasi-static drape does not move the knees in an elbow curl: nothing to follow, no row
+    assert not [r for r in rows if r["ramp"] == "elbow curl" and r["region"] == "knees"]
+    assert all(r["data_mm"] >= pr.MIN_DATA_MM for r in rows)
 
 
 def test_a_model_that_ignores_the_pose_scores_zero(monkeypatch, targets):

@@ -36,7 +36,8 @@ def test_real_data_path_end_to_end(e2e, tmp_path):
     ref = load_body(e2e.prepare_body(smpl, tmp_path / "fab"), dtype="float64")
     # part labels from the skinning weights: every part present, hands and feet far from the torso
     assert set(np.unique(ref.part_labels)) == set(range(len(PART_NAMES)))
-    cape = e2e.fabricate_cape_root(tmp_path / "fab" / "cape", ref, motions=("hips", "punch"), frames=2)
+    # two motions per outfit besides the held-out punch: CAPE's test split holds out one of each outfit's
+    cape = e2e.fabricate_cape_root(tmp_path / "fab" / "cape", ref, motions=("hips", "squats", "punch"), frames=2)
     res = e2e.run(smpl, cape, tmp_path / "out", profile="ci", max_steps=2, log=lambda *a: None)
     assert res["num_vertices"] == 6890 and res["sampling_sizes"][0] == 6890
     assert set(res["conventions"]) == {"release"}      # detected from the frames' v_posed

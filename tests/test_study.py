@@ -425,4 +425,4 @@ def test_generator_data_finds_the_generators_own_training_set(tmp_path, monkeypa
     d, note = generator_data({"dataset_sha256": sha}, "course")
     assert d.meta["sha256"] == sha and "own training data" in note and "0123456789abcdef" in note
     d, note = generator_data({"dataset_sha256": sha}, "ci")
-    assert len(d) == 48 and "ci" in note
+    assert len(d) == len(load_sample()) and "ci" in note

@@ -99,3 +99,49 @@ def test_shipped_sample_is_this_version_with_its_measures():
     q = s.meta["generator"]["quality"]
     assert "detail" in q and "pose_share" in q["detail"]
     assert q["detail"]["spikes"]["clipped"] == 0
+
+
+def test_the_plan_is_subjects_wearing_outfits_through_every_training_motion():
+    """CAPE's regime: each subject wears one outfit of every clothing type, each seen outfit
+    performs every training motion (in several sequences once there are more sequences than
+    motions) and the held-out motions; one garment per outfit (the same factors in all of its
+    sequences); the unseen subjects' outfits only the training motions."""
+    from cape_lite.body.poses import MOTIONS
+    from cape_lite.data.clothing import CLOTHING_TYPES
+    from cape_lite.data.splits import DEFAULT_HELDOUT_MOTIONS
+    from cape_lite.data.synthcape import SynthSpec, _sequence_plan
+    spec = SynthSpec(subjects=2, sequences_per_outfit=16, heldout_sequences=2, unseen_subjects=1,
+                     unseen_outfit_sequences=3)
+    plan = _sequence_plan(spec)
+    assert len(plan) == spec.sequences == 2 * 4 * 18 + 1 * 4 * 3
+    train_motions = set(MOTIONS) - set(DEFAULT_HELDOUT_MOTIONS)
+    for oid in range(spec.outfits):
+        mine = [q for q in plan if q["outfit_id"] == oid]
+        assert len({q["outfit"] for q in mine}) == 1 and len({q["subject"] for q in mine}) == 1
+        assert all(q["factors"] == mine[0]["factors"] for q in mine)
+        assert all(np.array_equal(q["betas"], mine[0]["betas"]) for q in mine)
+        motions = [q["motion"] for q in mine]
+        if mine[0]["subject"] < spec.subjects:
+            assert set(motions) == train_motions | set(DEFAULT_HELDOUT_MOTIONS)
+            assert sum(m in DEFAULT_HELDOUT_MOTIONS for m in motions) == 2
+        else:
+            assert len(motions) == 3 and set(motions) <= train_motions
+    assert {q["outfit"] for q in plan if q["subject"] == 0} == set(CLOTHING_TYPES)
+    # the per-sequence motion parameters differ between two sequences of one motion of one outfit
+    twice = [q for q in plan if q["outfit_id"] == 0 and q["motion"] == plan[0]["motion"]]
+    assert len(twice) >= 1 and len({(q["amplitude"], q["phase0"]) for q in twice}) == len(twice)
+    with pytest.raises(ValueError, match="subjects must be ≥ 1"):
+        SynthSpec(subjects=0)
+
+
+def test_the_shipped_sample_has_subjects_outfits_and_all_four_splits():
+    from cape_lite.data.splits import split
+    s = load_sample()
+    assert s.outfit_id is not None and s.subject is not None and s.templates is not None
+    parts = split(s)
+    assert all(len(parts[k]) for k in ("train", "test", "unseen_pose", "unseen_outfit"))
+    # CAPE's test split: sequences of outfits that are also trained on; unseen_outfit: outfits that are not
+    assert set(s.outfit_id[parts["test"]].tolist()) <= set(s.outfit_id[parts["train"]].tolist())
+    assert not set(s.outfit_id[parts["unseen_outfit"]].tolist()) & set(s.outfit_id[parts["train"]].tolist())
+    q = s.meta["generator"]["quality"]
+    assert q["warm_cold_mm"] < 0.5 and q["detail"]["history"]["ratio"] is not None

@@ -231,4 +231,6 @@ def pack_cape_raw(root, out_path, body: BodyModel, subjects=None, outfits=None, 
                 betas=np.zeros((M, min(10, body.num_betas)), dtype=np.float32), outfit=np.asarray(parts["outfit"]),
                 seq_id=np.asarray(parts["seq_id"]), motion=np.asarray(parts["motion"]),
                 frame=np.asarray(parts["frame"]), subject=np.asarray(parts["subject"]),
+                # CAPE's outfit: one subject in one clothing type (each subject wears its own garments)
+                outfit_id=np.asarray(parts["subject"]) * len(CLOTHING_TYPES) + np.asarray(parts["outfit"]),
                 templates=np.stack(templates), body=body, meta=generator)

@@ -22,7 +22,9 @@ file or none). Field names follow CAPE's own packed data where it has them::
     frame      (M,)      int64    frame number inside its sequence
     factor_<k> (M,)      float32  one per garment factor (looseness, sleeve length, …), optional
     covered    (M, N)    uint8    1 where a garment covers the vertex, optional
-    subject    (M,)      int64    index into ``templates``, optional (CAPE: the subject)
+    outfit_id  (M,)      int64    the garment instance (one subject in one outfit), optional:
+                                  SynthCAPE's outfits and CAPE's subject × clothing type
+    subject    (M,)      int64    index into ``templates``, optional (the subject: a body shape)
     templates  (S, N, 3) float32  per-subject minimal-body templates, optional (CAPE)
     meta       ()        str      JSON: format + version, body name + content hash + N, the
                                   generator's own meta, and a sha256 over all of the above
@@ -88,7 +90,8 @@ class ClothingData:
 
     disp (M, N, 3), pose (M, 72), rot (M, 126), clo_label (M, 4), betas (M, B) float32;
     seq_id (M,), frame (M,) int64; motion (M,) str; factors: name → (M,) float32;
-    covered (M, N) bool or None; subject (M,) int64 and templates (S, N, 3) or None;
+    covered (M, N) bool or None; outfit_id (M,) int64 or None (which garment: one subject in one
+    outfit); subject (M,) int64 and templates (S, N, 3) or None;
     meta: the file's metadata (``meta['body']``, ``meta['generator']``, …).
     """
 
@@ -105,6 +108,7 @@ class ClothingData:
     subject: np.ndarray | None = None
     templates: np.ndarray | None = None
     meta: dict = field(default_factory=dict)
+    outfit_id: np.ndarray | None = None
 
     def __len__(self) -> int:
         return self.disp.shape[0]
@@ -147,14 +151,15 @@ class ClothingData:
             disp=self.disp[m], pose=self.pose[m], rot=self.rot[m], clo_label=self.clo_label[m],
             betas=self.betas[m], seq_id=self.seq_id[m], motion=self.motion[m], frame=self.frame[m],
             factors={k: v[m] for k, v in self.factors.items()}, covered=take(self.covered),
-            subject=take(self.subject), templates=self.templates, meta=json.loads(json.dumps(self.meta)))
+            subject=take(self.subject), templates=self.templates, meta=json.loads(json.dumps(self.meta)),
+            outfit_id=take(self.outfit_id))
 
     def save(self, path, body: BodyModel) -> Path:
         """Pack these frames into ``path`` (see :func:`pack`), keeping the generator meta."""
         return pack(path, disp=self.disp, pose=self.pose, betas=self.betas, outfit=self.outfit,
                     seq_id=self.seq_id, motion=self.motion, frame=self.frame, garment_factors=self.factors,
                     covered=self.covered, subject=self.subject, templates=self.templates, body=body,
-                    meta=self.meta.get("generator", {}))
+                    outfit_id=self.outfit_id, meta=self.meta.get("generator", {}))
 
     def __repr__(self) -> str:
         counts = {CLOTHING_TYPES[i]: int(c) for i, c in enumerate(np.bincount(self.outfit, minlength=4)) if c}
@@ -236,14 +241,15 @@ def _atomic_savez_compressed(path: Path, arrays: dict) -> Path:
 
 def pack(path, *, disp, pose, betas, outfit, seq_id, motion, frame, body: BodyModel,
          garment_factors: dict | None = None, covered=None, subject=None, templates=None,
-         meta: dict | None = None) -> Path:
+         outfit_id=None, meta: dict | None = None) -> Path:
     """Validate a dataset and write it as one ``.npz`` (atomically). Taught in notebook 02.
 
     disp (M, N, 3) clothing displacements in the canonical pose on ``body``'s topology
     (N = body.num_vertices), metres; pose (M, 72) or (M, 24, 3) axis-angle; betas (M, B),
     B ≤ body.num_betas; outfit (M,) names from :data:`CLOTHING_TYPES` or indices; seq_id (M,) int;
     motion (M,) str; frame (M,) int; garment_factors {name: (M,) float}; covered (M, N)
-    bool/uint8 (1 where a garment covers the vertex); subject (M,) int indexing templates
+    bool/uint8 (1 where a garment covers the vertex); outfit_id (M,) int (which garment: every
+    frame of a sequence has one, of one clothing type); subject (M,) int indexing templates
     (S, N, 3) (per-subject minimal bodies, see :func:`pack_cape_raw`); body: the
     :class:`~cape_lite.body.smpl.BodyModel` the displacements live on (its name and
     :func:`body_hash` are recorded); meta: the generator's JSON-serialisable parameters
@@ -324,6 +330,18 @@ def pack(path, *, disp, pose, betas, outfit, seq_id, motion, frame, body: BodyMo
         if c.dtype != bool and not (c.dtype.kind in "iu" and np.isin(c, (0, 1)).all()):
             raise DatasetError(f"covered must be bool or 0/1 integers, got dtype {c.dtype}")
         arrays["covered"] = c.astype(np.uint8)
+    if outfit_id is not None:
+        outfit_id = _int_array("outfit_id", outfit_id, M)
+        oid = outfit_id[order]
+        bad = same & (oid[1:] != oid[:-1])
+        if bad.any():
+            raise DatasetError(f"sequence {int(s[1:][bad][0])} mixes outfit ids: a sequence is one garment")
+        types = {}
+        for i, t in zip(outfit_id.tolist(), oidx.tolist()):
+            if types.setdefault(i, t) != t:
+                raise DatasetError(f"outfit_id {i} has frames of clothing types {CLOTHING_TYPES[types[i]]!r} and "
+                                   f"{CLOTHING_TYPES[t]!r}: an outfit is of one clothing type")
+        arrays["outfit_id"] = outfit_id
     if (subject is None) != (templates is None):
         raise DatasetError("subject (M,) and templates (S, N, 3) go together: give both or neither")
     if templates is not None:
@@ -405,7 +423,8 @@ def load(path, body: BodyModel | None = None) -> ClothingData:
         disp=arrays["disp"], pose=arrays["pose"], rot=arrays["rot"], clo_label=arrays["clo_label"],
         betas=arrays["betas"], seq_id=arrays["seq_id"], motion=arrays["motion"], frame=arrays["frame"],
         factors=factors, covered=None if covered is None else covered.astype(bool),
-        subject=arrays.get("subject"), templates=arrays.get("templates"), meta=meta)
+        subject=arrays.get("subject"), templates=arrays.get("templates"), meta=meta,
+        outfit_id=arrays.get("outfit_id"))
 
 
 # --------------------------------------------------------------------------------------
@@ -468,6 +487,9 @@ def plan_hash(data: ClothingData) -> str:
               "generator": np.frombuffer(json.dumps({k: gen.get(k) for k in ("version", "spec", "drape")},
                                                     sort_keys=True).encode(), np.uint8)}
     arrays.update({f"factor_{k}": np.asarray(v, np.float32) for k, v in sorted(data.factors.items())})
+    for name in ("outfit_id", "subject"):  # v4 on; absent fields leave older plans' hashes as they were
+        if getattr(data, name) is not None:
+            arrays[name] = np.asarray(getattr(data, name), np.int64)
     return content_hash(arrays)
 
 

@@ -28,7 +28,7 @@ from ..body.smpl import CLOTHING_JOINTS, PART_NAMES, load_body_cached
 from ..mesh.geometry import vertex_normals
 from ..mesh.topology import mesh_key, topology
 from .datasets import DatasetError
-from .splits import split
+from .splits import heldout_frames, split
 
 __all__ = ["HIGHPASS_CUTOFF", "SpectralBasis", "spectral_basis", "highpass_share", "band_errors", "normal_error_deg",
            "pca_heldout_explained", "pose_share", "pose_blind_error_mm", "pose_distance", "history_ratio",
@@ -337,6 +337,9 @@ def detail_measures(data, body=None, n_components: int = 18, cutoff: float = HIG
       unseen pose of :func:`cape_lite.data.splits.split`);
     - ``pose_share`` (:func:`pose_share`) and ``pose_blind_error_mm`` (:func:`pose_blind_error_mm`);
     - ``pose_range_deg`` (:func:`pose_range_deg`) over the clothing joints;
+    - ``history`` (:func:`history_ratio`, per garment: ``data.outfit_id``, else each sequence is
+      its own garment) and ``pose_explained_share`` (:func:`pose_explained_share`: each garment's
+      training sequences predicting its held-out ones, the 'test' split);
     - ``highpass_share`` (:func:`highpass_share`) of the normal offset ⟨D, n⟩ on the template,
       ``highpass_near_boundary``: the part of that high-pass energy on the frames' garment
       boundaries (:func:`garment_boundary`), and ``boundary_vertex_fraction``;
@@ -356,9 +359,15 @@ def detail_measures(data, body=None, n_components: int = 18, cutoff: float = HIG
     out = {"frames": int(len(D)), "sequences": len(seqs)}
     try:
         s = split(data)
-        train, heldout = s["train"], np.concatenate([s["test"], s["unseen_pose"]])
+        train, heldout = s["train"], heldout_frames(s)
+        test = s["test"]
     except DatasetError:  # too few sequences to hold any out
-        train, heldout = np.arange(len(D)), np.arange(0)
+        train, heldout, test = np.arange(len(D)), np.arange(0), np.arange(0)
+    garment = data.outfit_id if data.outfit_id is not None else data.seq_id
+    h = history_ratio(D, data.pose, garment, data.seq_id)
+    out["history"] = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in h.items()}
+    pe = pose_explained_share(D, data.pose, garment, train, test)
+    out["pose_explained_share"] = None if pe is None else round(pe, 4)
     pca = pca_heldout_explained(D, train, heldout, n_components, seed)
     out["pca18_heldout_explained"] = None if pca is None else round(pca, 4)
     out["pose_share"] = round(pose_share(D, seqs), 4)
@@ -400,21 +409,32 @@ def detail_measures(data, body=None, n_components: int = 18, cutoff: float = HIG
 
 
 #: what a dataset must reach to hold detail worth modelling (the course's data requirements)
+#: (the pose-blind error is reported without a target: where a drape carries its history, a
+#: sequence's first frame is also unsettled and the error counts that too; whether the clothing
+#: follows the pose is what the pose-explained share and the history ratio ask)
 DETAIL_TARGETS = {"pca18_heldout_explained": ("≤", 0.85), "pose_share": ("≥", 0.10), "highpass_share": ("≥", 0.20),
-                  "highpass_near_boundary": ("<", 1 / 3), "pose_blind_error_mm": ("≥", 2.0)}
+                  "highpass_near_boundary": ("<", 1 / 3),
+                  # clothing as a function of outfit, body and pose (CAPE's premise)
+                  "history_ratio": ("≤", 1.3), "pose_explained_share": ("≥", 0.60)}
 
 
 def format_detail_measures(m: dict) -> str:
     """The detail measures as a short table, each against its target in :data:`DETAIL_TARGETS` (✓/✗)."""
     lines = [f"{'measure':34s} {'value':>10s}  target"]
     for k, (op, t) in DETAIL_TARGETS.items():
-        v = m.get(k)
+        v = (m.get("history") or {}).get("ratio") if k == "history_ratio" else m.get(k)
+        v = round(v, 3) if isinstance(v, float) else v
         ok = v is not None and {"≤": v <= t, "≥": v >= t, "<": v < t}[op]
         lines.append(f"{k:34s} {v if v is not None else '—':>10}  {op} {t:.3g} {'✓' if ok else '✗'}")
+    lines.append(f"{'pose_blind_error_mm':34s} {m['pose_blind_error_mm']:>10}  (no target)")
     sp = m["spikes"]
     lines.append(f"{'clipped spikes (stored)':34s} {sp['clipped']:>10}  = 0 {'✓' if sp['clipped'] == 0 else '✗'}")
     lines.append(f"{'clipped in generation':34s} {str(sp['clipped_in_generation']):>10}")
     lines.append(f"{'interior outliers (> 2 cm)':34s} {sp['interior_outliers_2cm']:>10}")
+    h = m.get("history") or {}
+    if h.get("within_mm") is not None and h.get("across_mm") is not None:
+        lines.append(f"{'  same pose, same / other sequence':34s} {h['within_mm']:>6.2f} / {h['across_mm']:.2f} mm  "
+                     f"({h['pairs_within']} / {h['pairs_across']} pairs)")
     pr = m["pose_range_deg"]
     lines.append(f"{'pose range per sequence (deg)':34s} {pr['median']:>10}  (p10 {pr['p10']}, p90 {pr['p90']})")
     lines.append("fold amplitude p95 (mm): " + ", ".join(f"{k} {v}" for k, v in m["fold_amplitude_mm"].items()))

@@ -44,15 +44,26 @@ __all__ = ["DrapeParams", "Draper", "DrapeResult"]
 
 @dataclass(frozen=True)
 class DrapeParams:
-    iterations: int = 12            # PBD iterations per frame (warm starts carry the rest)
+    # quasi-static: a frame's drape is a function of garment, body and pose. Tethers pull 15 % of
+    # the way back per sweep, so the slowest mode (gravity against the tether) settles in a few
+    # sweeps rather than v3's 200 (at 5 %/sweep a warm frame was still 0.57 mm from its cold drape
+    # after 12 sweeps; at 15 %, 0.08 mm: scripts/drape_convergence.py). The sag at the balance is
+    # about 8.5 mm (7 on sleeves and legs): v3's nominal 2.4 cm was never reached (12 sweeps a
+    # frame), and a full 2 cm sag, pressed into armpits and crotch by the collision, made 3–4× the
+    # spikes there
+    iterations: int = 12            # PBD iterations per frame after a sequence's first (warm start)
+    settle_iterations: int = 32     # PBD iterations of a frame draped from rest: a sequence's first
+                                    # frame, or every frame of a cold drape
+    sag_start: bool = True          # a frame draped from rest starts at the gravity–tether balance
+                                    # (the rest garment skinned to its pose, sagged by the analytic sag)
     relax: float = 1.5              # over-relaxation of the Jacobi-averaged corrections
-    gravity_step: float = 0.00012   # downward displacement per iteration (m): quasi-static sag
+    gravity_step: float = 0.0015    # downward displacement per iteration (m): quasi-static sag
     collision_margin: float = 0.003 # garment stays this far outside the body (m)
     tether: float = 0.03            # max distance from the skinned rest position (m)
-    tether_stiffness: float = 0.005 # soft pull back to the skinned rest position per iteration:
-                                    # gravity sags the cloth by about gravity_step / tether_stiffness
-    sleeve_tether_stiffness: float = 0.006 # sleeves and trouser legs sag too (about 2 cm, in the posed
-                                          # frame: which side of the limb hangs depends on the pose)
+    tether_stiffness: float = 0.15  # soft pull back to the skinned rest position per iteration:
+                                    # gravity sags the cloth by about gravity_step (1 − k) / k
+    sleeve_tether_stiffness: float = 0.18 # sleeves and trouser legs sag too (in the posed frame:
+                                          # which side of the limb hangs depends on the pose)
     long_range: bool = True         # long-range attachments: no garment vertex gets farther from its
                                     # anchors (armholes for the top, waistband for the bottom) than
                                     # at rest, so raised arms lift the whole shirt at once
@@ -237,8 +248,9 @@ class Draper:
                 nb = vertex_normals(vb, body.faces)
                 rest = out.canonical_vertices + c.offset[..., None] * vertex_normals(out.canonical_vertices, body.faces)
                 x_skin = skin(rest, A)      # the rest garment in this pose: the pins, tethers and anchors
-                x0 = x_skin if canon_prev is None or not warm_start else skin(canon_prev, A)
-                x = self._relax(x0, x_skin, vb, nb, c)
+                cold = canon_prev is None or not warm_start
+                x0 = (self._sagged(x_skin, c) if p.sag_start else x_skin) if cold else skin(canon_prev, A)
+                x = self._relax(x0, x_skin, vb, nb, c, p.settle_iterations if cold else p.iterations)
                 canon_prev = unskin(x.transpose(0, 1), A)
                 if p.folds:  # the fold layer rides on the relaxed drape; the warm start does not see it
                     nbs = nb.transpose(0, 1)
@@ -298,7 +310,17 @@ class Draper:
         c.deg_e = torch.bincount(e.reshape(-1), minlength=N).to(dt).clamp_min(1).reshape(1, N, 1)
         return c
 
-    def _relax(self, x0, x_skin, vb, nb, c: "_Setup"):
+    def _sagged(self, x_skin, c: "_Setup"):
+        """The skinned rest garment x_skin (S, N, 3) moved to where gravity and the tether alone
+        balance (the fixed point of 'fall by g, keep 1 − k of the offset': (1 − k) g / k, within
+        the tether's length): the slowest mode of the relaxation, started at its end."""
+        p = self.params
+        k = c.k_tether.reshape(1, -1, 1)
+        sag = torch.zeros_like(x_skin)
+        sag[..., 1] = -(p.gravity_step * (1 - k) / k).clamp_max(p.tether)[..., 0]
+        return torch.where(c.free_v.transpose(0, 1), x_skin + sag, x_skin)
+
+    def _relax(self, x0, x_skin, vb, nb, c: "_Setup", iterations: int | None = None):
         """One frame's position-based dynamics from the warm start x0 (S, N, 3): ``iterations``
         Jacobi sweeps of gravity, stretch/compression and bending constraints, the pins, the
         long-range anchors, the tethers to the skinned rest garment x_skin and the collision
@@ -314,7 +336,7 @@ class Draper:
         inv_deg = self.inv_deg.reshape(-1, 1, 1)
         if p.long_range:
             anchor_skinned = xs.reshape(-1, 3).index_select(0, c.anchor_rows).reshape(N, S, 2, 3)
-        for _ in range(p.iterations):
+        for _ in range(p.iterations if iterations is None else iterations):
             x = x + down
             delta = torch.zeros(x.shape, dtype=x.dtype, device=x.device)
             self._distance_constraints(x, delta, ei, ej, c.L_edge, c.k_stretch, c.k_compress)
@@ -473,10 +495,10 @@ class Draper:
         return s, hit
 
 
-def quality_report(spec, n_frames: int = 18, progress: bool = False) -> dict:
+def quality_report(spec, n_frames: int = 18, progress: bool = False, params: DrapeParams | None = None) -> dict:
     """Measured quality of the drape, on probe sequences of every outfit (average shape, lateral
     arm raises from arms down to arms up): the mean front-hem rise in the canonical pose with
-    arms raised against lowered (a shirt must rise ≥ 1.5 cm), the fraction of garment vertices
+    arms raised against lowered (a shirt must rise ≥ 2 cm), the fraction of garment vertices
     more than 2 mm inside the posed body (< 1 %), the fraction of flipped garment triangles
     (< 3 %), the spikes and the clipped vertices. ``spec`` needs ``sim_body`` and ``seed``. The
     measures of detail of a generated set are :func:`cape_lite.data.detail.detail_measures`."""
@@ -489,7 +511,7 @@ def quality_report(spec, n_frames: int = 18, progress: bool = False) -> dict:
     up = motion_sequence("arm_raise", k + 1, fps=2 * k, cycles_per_second=1.0)
     pose = np.concatenate([np.repeat(up[:1], k, 0), up[1:], np.repeat(up[-1:], n_frames - 2 * k, 0)])
     poses = np.repeat(pose[None], len(CLOTHING_TYPES), 0)
-    r = Draper(body).drape(garments, np.zeros((len(CLOTHING_TYPES), 10)), poses, keep_posed=True, keep_canonical=True,
+    r = Draper(body, params).drape(garments, np.zeros((len(CLOTHING_TYPES), 10)), poses, keep_posed=True, keep_canonical=True,
                            progress=progress)
     faces = body.faces.numpy()
     rest = body(torch.zeros(1, 10), torch.zeros(1, 72)).vertices[0].numpy()

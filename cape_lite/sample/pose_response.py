@@ -13,10 +13,11 @@ knees, armpits):
 * ``correlation``: Σ ⟨ΔD_model, ΔD_data⟩ / (‖ΔD_model‖ ‖ΔD_data‖) over the region's vertices (the
   cosine of the two stacked change fields, uncentred): 1 when the model moves it the same way.
 
-The drape's frames are warm-started, so a frame carries its sequence's history for a few frames:
-each ramp holds the A-pose before it and its end pose after it, and the two settled frames are
-compared (a drape compared from its very first frame also counts its settling — about 5 mm mean on
-the course body, as much as the pose's own effect). Taught in notebook 06 (Fig. 6).
+The drape is quasi-static (a frame draped through its ramp is within a fraction of a millimetre of
+the same frame draped alone); each ramp still holds the A-pose before it and its end pose after it,
+and the two held frames are compared. A region the ramp does not move in the drape (mean |ΔD| under
+``MIN_DATA_MM``: the knees in an elbow curl) has no response to measure and gets no row. Taught in
+notebook 06 (Fig. 6).
 """
 from __future__ import annotations
 
@@ -31,7 +32,10 @@ from ..data.garments import make_garment, sample_factors
 from ..data.synthcape import transfer_weights
 from .generate import dress, encode
 
-__all__ = ["RAMPS", "REGIONS", "ramp_poses", "ramp_targets", "pose_response"]
+__all__ = ["RAMPS", "REGIONS", "MIN_DATA_MM", "ramp_poses", "ramp_targets", "pose_response"]
+
+#: a region whose drape moves by less than this (mean |ΔD|, mm) along a ramp has nothing to follow
+MIN_DATA_MM = 0.05
 
 
 def _end_pose(**joints) -> np.ndarray:
@@ -115,8 +119,8 @@ def _region_masks(body, hem) -> dict:
 
 def pose_response(model, targets: dict | None = None, body=None, **target_kw) -> list:
     """Rows {'ramp', 'clothing', 'region', 'vertices', 'data_mm', 'model_mm', 'ratio',
-    'correlation'} per ramp × clothing type × region, and per ramp over every type
-    (``clothing='all'``). ``targets`` from :func:`ramp_targets` (made here with ``target_kw`` when
+    'correlation'} per ramp × clothing type × region that the drape moves (by ``MIN_DATA_MM`` or
+    more), and per ramp over every type (``clothing='all'``). ``targets`` from :func:`ramp_targets` (made here with ``target_kw`` when
     None, on the model's body). The model encodes each outfit's start frame (μ) and decodes it
     under the ramp's start and end poses."""
     body = body if body is not None else load_body_cached(model.config.body)
@@ -143,9 +147,11 @@ def pose_response(model, targets: dict | None = None, body=None, **target_kw) ->
                 if len(a) == 0:
                     continue
                 data_mm, model_mm = 1000 * np.linalg.norm(b, axis=1).mean(), 1000 * np.linalg.norm(a, axis=1).mean()
+                if data_mm < MIN_DATA_MM:
+                    continue
                 denom = np.linalg.norm(a) * np.linalg.norm(b)
                 rows.append({"ramp": name, "clothing": clothing, "region": region, "vertices": int(sel.sum()),
                              "data_mm": float(data_mm), "model_mm": float(model_mm),
-                             "ratio": float(model_mm / data_mm) if data_mm > 0 else float("nan"),
+                             "ratio": float(model_mm / data_mm),
                              "correlation": float((a * b).sum() / denom) if denom > 0 else float("nan")})
     return rows

@@ -121,9 +121,9 @@ def generator_data(info=None, profile=None, progress: bool = False):
 
 
 def heldout_frames(data, seed: int = 0) -> np.ndarray:
-    """Indices of the frames no network saw in training (splits 'test' + 'unseen_pose')."""
-    s = split(data, seed=seed)
-    return np.sort(np.concatenate([s["test"], s["unseen_pose"]]))
+    """Indices of the frames no network saw in training (splits 'test', 'unseen_pose' and 'unseen_outfit')."""
+    from ..data.splits import heldout_frames as held
+    return held(split(data, seed=seed))
 
 
 @dataclass

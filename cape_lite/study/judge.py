@@ -25,7 +25,7 @@ from ..train.checkpoint import CheckpointError, load_checkpoint
 from ..config import cache_dir, get_profile
 from ..train.table2 import run_table2
 from ..sample.generate import load_pretrained
-from ..data.splits import split
+from ..data.splits import heldout_frames, split
 
 __all__ = ["DisplacementJudge", "two_afc", "sample_generator", "judge_table", "simulate_answers", "laplacian", "judge_models",
            "run_judge"]
@@ -252,8 +252,8 @@ def judge_models(profile=None, data=None, splits=None, steps: int | None | str =
 
 def run_judge(profile=None, data=None, cape=None, steps="profile", seed: int = 0, progress: bool = False):
     """The automated judge's table for a profile (data default: ``build.generator_data``): CAPE (``cape`` or the shipped generator),
-    CAPE w/o discriminator, CoMA-1 and PCA, each judged on held-out frames ('test' +
-    'unseen_pose') against its own samples under the same pose, shape and type. ``steps``:
+    CAPE w/o discriminator, CoMA-1 and PCA, each judged on held-out frames ('test',
+    'unseen_pose', 'unseen_outfit') against its own samples under the same pose, shape and type. ``steps``:
     'profile' (the profile's StudyConfig.judge_steps), None (full training), 'auto' (the full
     training when Table 2's runs are in the cache, else the profile's) or a number.
     Returns the rows of :func:`judge_table`, each with ``baseline_steps`` ('full' or the count)."""
@@ -271,7 +271,7 @@ def run_judge(profile=None, data=None, cape=None, steps="profile", seed: int = 0
             "CAPE w/o discriminator": sample_generator("cape", data, sp["train"], model=nets["CAPE w/o discriminator"]),
             "CoMA-1": sample_generator("coma", data, sp["train"], model=nets["CoMA-1"]),
             "PCA": sample_generator("pca", data, sp["train"], seed=seed)}
-    held = np.sort(np.concatenate([sp["test"], sp["unseen_pose"]]))
+    held = heldout_frames(sp)
     rows = judge_table(data, gens, sp["train"], held, body.faces, clothed_region_mask(body) > 0,
                        n_train=prof.study.judge_train, seed=seed)
     for r in rows:  # how long the two trained baselines were trained ('full': the profile's schedule)
