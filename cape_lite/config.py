@@ -308,7 +308,7 @@ class Profile:
 PROFILES = {
     "ci": Profile(
         "ci", lesson_body="openbody-2k", dataset="sample", render_size=(480, 360), n_check_samples=4, bench_repeats=3,
-        synth_subjects=2, synth_sequences=2, synth_heldout_sequences=1, synth_unseen_subjects=1,
+        synth_subjects=1, synth_sequences=2, synth_heldout_sequences=1, synth_unseen_subjects=1,
         synth_unseen_sequences=1, synth_frames=6, synth_batch=8,
         # tiny: seconds
         model=ModelConfig(body="openbody-2k", filters=(4, 4, 8, 8), pool_after=(1, 3), reduction=4, nz_cond=8,

@@ -3,7 +3,7 @@ global batch in 1 and 2 processes, a rank killed mid-run, bit-identical resumpti
 mid-epoch checkpoint (after a real SIGKILL), and a refused change of the number of processes.
 
 Every run goes through ``python -m cape_lite train`` (``torchrun`` for the reference run), on the
-shipped 48-frame sample: its 24 training frames make 3 steps per epoch (batch 8), 4 epochs, a
+shipped sample: its 24 training frames make 3 steps per epoch (batch 8), 4 epochs, a
 checkpoint every 2 steps (mid-epoch at steps 2, 8 and 10).
 """
 import os
