@@ -86,7 +86,8 @@ def test_installed_wheel_finds_the_shipped_data(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     file_line, data_line = out.stdout.strip().splitlines()[-2:]
     assert file_line.startswith(str(site)), file_line  # the installed copy, not the repository
-    assert "openbody-2k" in data_line and "openbody-7k" in data_line and " 48 " in data_line
+    from cape_lite.data.synthcape import load_sample
+    assert "openbody-2k" in data_line and "openbody-7k" in data_line and f" {len(load_sample())} " in data_line
     # a CAPE_LITE_DATA that points nowhere is named in the error
     env["CAPE_LITE_DATA"] = str(tmp_path / "nowhere")
     bad = subprocess.run([sys.executable, "-c", "import cape_lite; cape_lite.load_body('openbody-2k')"],
