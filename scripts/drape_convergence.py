@@ -1,7 +1,7 @@
 """Is SynthCAPE's drape quasi-static? Drapes a few garments through their motions warm (each
 frame from the previous one, as SynthCAPE does) and cold (every frame alone, from the rest
-garment skinned to its pose and sagged) for several sweep counts per warm frame (a frame draped
-from rest gets at least the default ``settle_iterations``), and prints
+garment skinned to its pose and sagged) for several sweep counts per frame (the first frame
+too), and prints
 
 * warm against cold per frame (mm, mean over covered vertices): the history a frame carries;
 * each mode at one sweep count against the largest: how far from converged it is.
@@ -56,8 +56,7 @@ def main(argv=None):
     betas, poses = np.stack(betas), np.stack(poses)
     runs = {}
     for k in sweeps:
-        d = Draper(body, dataclasses.replace(DrapeParams(), iterations=k, folds=not a.no_folds,
-                                             settle_iterations=max(k, DrapeParams().settle_iterations)))
+        d = Draper(body, dataclasses.replace(DrapeParams(), iterations=k, settle_iterations=k, folds=not a.no_folds))
         t0 = time.perf_counter()
         warm = d.drape(garments, betas, poses, progress=False)
         seconds = time.perf_counter() - t0

@@ -361,6 +361,10 @@ def test_split_holds_out_sequences_of_each_outfit_and_whole_subjects():
         test_seqs = set(d.seq_id[s["test"]][d.outfit_id[s["test"]] == oid].tolist())
         train_seqs = set(d.seq_id[s["train"]][d.outfit_id[s["train"]] == oid].tolist())
         assert len(test_seqs) == 2 and len(train_seqs) == 6 and not test_seqs & train_seqs
+        # each held-out take is of a motion the outfit also trains on, one take per motion
+        first = {q: idx[0] for q, idx in d.sequences().items()}
+        test_motions = [d.motion[first[q]] for q in test_seqs]
+        assert len(set(test_motions)) == 2 and set(test_motions) <= {d.motion[first[q]] for q in train_seqs}
     # held-out subjects named explicitly; none; and data without subjects cannot hold one out
     assert set(d.subject[splits.split(d, heldout_subjects=[0])["unseen_outfit"]].tolist()) == {0}
     assert len(splits.split(d, heldout_subjects=())["unseen_outfit"]) == 0
@@ -390,6 +394,11 @@ def test_outfit_ids_round_trip_and_are_checked(tmp_path, body):
         ds.pack(tmp_path / "bad.npz", outfit_id=one_id, **kw)
     with pytest.raises(DatasetError, match="outfit_id must have shape"):
         ds.pack(tmp_path / "bad.npz", outfit_id=d.outfit_id[:-1], **kw)
+    with pytest.raises(DatasetError, match="outfit_id must be ≥ 0"):
+        ds.pack(tmp_path / "bad.npz", outfit_id=d.outfit_id - 100, **kw)
+    shared = d.outfit_id % 4  # subject 1 wearing subject 0's garments
+    with pytest.raises(DatasetError, match="is worn by subjects 0 and 1"):
+        ds.pack(tmp_path / "bad.npz", outfit_id=shared, subject=d.subject, templates=d.templates, **kw)
 
 
 # --------------------------------------------------------------------------------------

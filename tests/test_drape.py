@@ -204,9 +204,11 @@ def test_a_cold_frame_is_a_function_of_its_pose_and_the_warm_drape_is_quasi_stat
     assert_equal_up_to_rounding(cold.disp, alone, "a cold frame against the same frame draped alone")
     assert_equal_up_to_rounding(warm.disp[:, 0], alone[:, 0], "the first frame (no history yet)")
     assert _covered_mean(warm.disp[:, 1:], cold.disp[:, 1:], warm.covered[:, 1:]) < 3e-4
+    # with too few sweeps a frame carries its history: warm and cold drapes of the same sweeps differ
     short = Draper(body, DrapeParams(iterations=2, settle_iterations=2))
-    assert _covered_mean(short.drape(garments, betas, poses, progress=False).disp[:, 1:],
-                         cold.disp[:, 1:], cold.covered[:, 1:]) > 3e-4
+    short_warm = short.drape(garments, betas, poses, progress=False)
+    short_cold = short.drape(garments, betas, poses, warm_start=False, progress=False)
+    assert _covered_mean(short_warm.disp[:, 1:], short_cold.disp[:, 1:], short_warm.covered[:, 1:]) > 3e-4
 
 
 def test_a_pose_returned_to_gives_the_clothing_it_had():

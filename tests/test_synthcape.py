@@ -110,10 +110,10 @@ def test_the_plan_is_subjects_wearing_outfits_through_every_training_motion():
     from cape_lite.data.clothing import CLOTHING_TYPES
     from cape_lite.data.splits import DEFAULT_HELDOUT_MOTIONS
     from cape_lite.data.synthcape import SynthSpec, _sequence_plan
-    spec = SynthSpec(subjects=2, sequences_per_outfit=16, heldout_sequences=2, unseen_subjects=1,
+    spec = SynthSpec(subjects=2, sequences_per_outfit=26, heldout_sequences=2, unseen_subjects=1,
                      unseen_outfit_sequences=3)
     plan = _sequence_plan(spec)
-    assert len(plan) == spec.sequences == 2 * 4 * 18 + 1 * 4 * 3
+    assert len(plan) == spec.sequences == 2 * 4 * 28 + 1 * 4 * 3
     train_motions = set(MOTIONS) - set(DEFAULT_HELDOUT_MOTIONS)
     for oid in range(spec.outfits):
         mine = [q for q in plan if q["outfit_id"] == oid]
@@ -127,9 +127,13 @@ def test_the_plan_is_subjects_wearing_outfits_through_every_training_motion():
         else:
             assert len(motions) == 3 and set(motions) <= train_motions
     assert {q["outfit"] for q in plan if q["subject"] == 0} == set(CLOTHING_TYPES)
-    # the per-sequence motion parameters differ between two sequences of one motion of one outfit
-    twice = [q for q in plan if q["outfit_id"] == 0 and q["motion"] == plan[0]["motion"]]
-    assert len(twice) >= 1 and len({(q["amplitude"], q["phase0"]) for q in twice}) == len(twice)
+    # 26 sequences: every training motion twice per seen outfit, its two takes on one side but with
+    # their own amplitude and start phase
+    for oid in range(spec.subjects * 4):
+        for m in train_motions:
+            takes = [q for q in plan if q["outfit_id"] == oid and q["motion"] == m]
+            assert len(takes) == 2 and takes[0]["side"] == takes[1]["side"]
+            assert takes[0]["amplitude"] != takes[1]["amplitude"] and takes[0]["phase0"] != takes[1]["phase0"]
     with pytest.raises(ValueError, match="subjects must be ≥ 1"):
         SynthSpec(subjects=0)
 

@@ -332,6 +332,8 @@ def pack(path, *, disp, pose, betas, outfit, seq_id, motion, frame, body: BodyMo
         arrays["covered"] = c.astype(np.uint8)
     if outfit_id is not None:
         outfit_id = _int_array("outfit_id", outfit_id, M)
+        if outfit_id.min() < 0:
+            raise DatasetError(f"outfit_id must be ≥ 0, got {int(outfit_id.min())}")
         oid = outfit_id[order]
         bad = same & (oid[1:] != oid[:-1])
         if bad.any():
@@ -341,6 +343,12 @@ def pack(path, *, disp, pose, betas, outfit, seq_id, motion, frame, body: BodyMo
             if types.setdefault(i, t) != t:
                 raise DatasetError(f"outfit_id {i} has frames of clothing types {CLOTHING_TYPES[types[i]]!r} and "
                                    f"{CLOTHING_TYPES[t]!r}: an outfit is of one clothing type")
+        if subject is not None:
+            owner = {}
+            for i, sj in zip(outfit_id.tolist(), np.asarray(subject).reshape(-1).tolist()):
+                if owner.setdefault(i, sj) != sj:
+                    raise DatasetError(f"outfit_id {i} is worn by subjects {owner[i]} and {sj}: an outfit is one "
+                                       "subject's garment")
         arrays["outfit_id"] = outfit_id
     if (subject is None) != (templates is None):
         raise DatasetError("subject (M,) and templates (S, N, 3) go together: give both or neither")
@@ -487,9 +495,10 @@ def plan_hash(data: ClothingData) -> str:
               "generator": np.frombuffer(json.dumps({k: gen.get(k) for k in ("version", "spec", "drape")},
                                                     sort_keys=True).encode(), np.uint8)}
     arrays.update({f"factor_{k}": np.asarray(v, np.float32) for k, v in sorted(data.factors.items())})
-    for name in ("outfit_id", "subject"):  # v4 on; absent fields leave older plans' hashes as they were
-        if getattr(data, name) is not None:
-            arrays[name] = np.asarray(getattr(data, name), np.int64)
+    if data.outfit_id is not None:  # SynthCAPE v4 on; older files (and CAPE packs with subjects only) hash as before
+        arrays["outfit_id"] = np.asarray(data.outfit_id, np.int64)
+        if data.subject is not None:
+            arrays["subject"] = np.asarray(data.subject, np.int64)
     return content_hash(arrays)
 
 

@@ -230,8 +230,10 @@ def history_ratio(disp, pose, outfit, seq_id, pose_tol: float = 0.05, mask=None,
         out[f"pairs_{kind}"] = int(len(P))
         if len(P) > max_pairs:
             P = P[rng.choice(len(P), max_pairs, replace=False)]
-        out[f"{kind}_mm"] = (float(1000 * np.linalg.norm(D[P[:, 0]][:, sel] - D[P[:, 1]][:, sel], axis=-1).mean())
-                             if len(P) else None)
+        # in chunks of pairs: 20 000 pairs of 7k-vertex frames would be gigabytes at once
+        total = sum(float(np.linalg.norm(D[P[c:c + 500, 0]][:, sel] - D[P[c:c + 500, 1]][:, sel], axis=-1).mean(-1).sum())
+                    for c in range(0, len(P), 500))
+        out[f"{kind}_mm"] = 1000 * total / len(P) if len(P) else None
     w, a = out["within_mm"], out["across_mm"]
     out["ratio"] = None if w is None or a is None else float(a / max(w, 1e-12))
     return out

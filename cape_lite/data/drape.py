@@ -10,8 +10,10 @@ Taught in ``notebooks/02_clothing_as_displacements.ipynb``, which measures each 
    in compression, weak bending (distance constraints across each edge's two triangles) so that
    compression buckles into folds, gravity along −y, collision keeping each garment vertex a few
    mm outside the posed body (the plane of its own body vertex), a pinned waistband, and tethers
-   of a few cm to the skinned rest position; each frame starts from the previous frame's result
-   (warm start), carried to the new pose by the skinning;
+   to the skinned rest position (a 15 % pull per sweep, at most 3 cm away); a sequence's first
+   frame starts at the gravity–tether balance and is settled, each later one starts from the
+   previous frame's result (warm start), carried to the new pose by the skinning — converged,
+   so a frame's drape depends on its garment, body and pose, not on the frames before it;
 3. re-sample the relaxed surface on the ray along each body vertex's skinned normal (plain index
    correspondence would add centimetres of tangential sliding, and could not show a hem rising:
    a body vertex whose ray no longer meets the garment is bare skin);
@@ -220,12 +222,14 @@ class Draper:
     def drape(self, garments: list[Garment], betas, poses, keep_posed: bool = False, keep_canonical: bool = False,
               progress: bool = True, warm_start: bool = True) -> DrapeResult:
         """Drape S garments (one per sequence) on S shapes betas (S, 10) through poses (S, T, 72).
-        Returns a :class:`DrapeResult`. With ``warm_start`` (SynthCAPE's way) each frame starts
-        from the previous frame's result, so it carries the sequence's history: ``iterations`` per
-        frame is far from converged (the gravity–tether balance alone has a time constant of
-        1 / tether_stiffness ≈ 200 sweeps), and what the frames before it left unrelaxed stays.
-        Without it every frame starts from the rest garment skinned to its pose: a function of
-        garment, body and pose only, whatever came before."""
+        Returns a :class:`DrapeResult`. The first frame starts from the rest garment skinned to its
+        pose (sagged to the gravity–tether balance with ``sag_start``) and gets
+        ``settle_iterations`` sweeps. With ``warm_start`` (SynthCAPE's way) every later frame starts
+        from the previous frame's result carried to its pose and gets ``iterations`` sweeps; the
+        defaults converge, so a warm frame is within a fraction of a millimetre of the same frame
+        draped cold (with far fewer sweeps it would carry its sequence's history). Without
+        ``warm_start`` every frame is draped as the first: a function of garment, body and pose only,
+        whatever came before, at about twice the cost."""
         body, p = self.body, self.params
         S = len(garments)
         poses = torch.as_tensor(np.asarray(poses), dtype=body.dtype, device=body.device)

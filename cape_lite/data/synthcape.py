@@ -1,5 +1,5 @@
-"""SynthCAPE: the course's own clothing dataset — garments drawn per sequence, draped through a
-motion by the physics-lite solver (:mod:`cape_lite.data.drape`), stored as canonical displacements
+"""SynthCAPE: the course's own clothing dataset — subjects wearing outfits (one garment each, drawn
+per outfit) through many motions, draped by the physics-lite solver (:mod:`cape_lite.data.drape`), stored as canonical displacements
 in the packed format (:mod:`cape_lite.data.datasets`), and cached by content.
 
 Taught in ``notebooks/02_clothing_as_displacements.ipynb``.
@@ -151,6 +151,7 @@ def synthesize(spec: SynthSpec, progress: bool = True, params=None, warm_start: 
     spikes, clipped = [], []
     bar = tqdm(total=len(plan) * T, desc="SynthCAPE frames", disable=not progress)
     made = {}  # one garment per outfit, worn in all of its sequences
+    warm_cold = None
     for s0 in range(0, len(plan), spec.batch):
         part = plan[s0:s0 + spec.batch]
         for q in part:
@@ -199,7 +200,8 @@ def synthesize(spec: SynthSpec, progress: bool = True, params=None, warm_start: 
               "outfits": len(made), "heldout_subjects": list(range(spec.subjects, spec.subjects + spec.unseen_subjects)),
               "clipped_spikes": int(clipped.sum()), "spikes": int(spikes.sum()),
               "frames_with_spikes": int((spikes > 0).sum()),
-              # mean over covered vertices of |D warm − D cold| on the first (up to 8) sequences
+              # mean over covered vertices and every frame (the first, draped from rest either way,
+              # included) of |D warm − D cold| on the first (up to 8) sequences
               "warm_cold_mm": round(warm_cold, 3) if warm_start else 0.0,
               "frame_to_frame_change_mm": {"mean": round(float(step.mean() * 1000), 3),
                                            "p99": round(float(np.percentile(step, 99) * 1000), 2)} if T > 1 else None}
