@@ -338,17 +338,20 @@ def pack(path, *, disp, pose, betas, outfit, seq_id, motion, frame, body: BodyMo
         bad = same & (oid[1:] != oid[:-1])
         if bad.any():
             raise DatasetError(f"sequence {int(s[1:][bad][0])} mixes outfit ids: a sequence is one garment")
-        types = {}
-        for i, t in zip(outfit_id.tolist(), oidx.tolist()):
-            if types.setdefault(i, t) != t:
-                raise DatasetError(f"outfit_id {i} has frames of clothing types {CLOTHING_TYPES[types[i]]!r} and "
-                                   f"{CLOTHING_TYPES[t]!r}: an outfit is of one clothing type")
-        if subject is not None:
-            owner = {}
-            for i, sj in zip(outfit_id.tolist(), np.asarray(subject).reshape(-1).tolist()):
-                if owner.setdefault(i, sj) != sj:
-                    raise DatasetError(f"outfit_id {i} is worn by subjects {owner[i]} and {sj}: an outfit is one "
-                                       "subject's garment")
+        # an outfit is of one clothing type and one subject's: each outfit id pairs with one value
+        for what, values in (("clothing type", oidx), ("subject", None if subject is None else _int_array("subject", subject, M))):
+            if values is None:
+                continue
+            pairs = np.unique(np.stack([outfit_id, values], 1), axis=0)
+            ids, counts = np.unique(pairs[:, 0], return_counts=True)
+            if (counts > 1).any():
+                i = int(ids[counts > 1][0])
+                two = pairs[pairs[:, 0] == i, 1][:2].tolist()
+                if what == "clothing type":
+                    raise DatasetError(f"outfit_id {i} has frames of clothing types {CLOTHING_TYPES[two[0]]!r} and "
+                                       f"{CLOTHING_TYPES[two[1]]!r}: an outfit is of one clothing type")
+                raise DatasetError(f"outfit_id {i} is worn by subjects {two[0]} and {two[1]}: an outfit is one "
+                                   "subject's garment")
         arrays["outfit_id"] = outfit_id
     if (subject is None) != (templates is None):
         raise DatasetError("subject (M,) and templates (S, N, 3) go together: give both or neither")

@@ -188,7 +188,7 @@ def synthesize(spec: SynthSpec, progress: bool = True, params=None, warm_start: 
         outfit=np.repeat([q["outfit"] for q in plan], T),
         outfit_id=np.repeat([q["outfit_id"] for q in plan], T),
         subject=np.repeat([q["subject"] for q in plan], T),
-        templates=_templates(out, spec),
+        templates=_templates(out, plan),
         seq_id=np.repeat(np.arange(S), T),
         motion=np.repeat([q["motion"] for q in plan], T),
         frame=np.tile(np.arange(T), S),
@@ -208,10 +208,11 @@ def synthesize(spec: SynthSpec, progress: bool = True, params=None, warm_start: 
     return {"arrays": arrays, "report": report, "plan": plan, "body": out}
 
 
-def _templates(out: BodyModel, spec: SynthSpec) -> np.ndarray:
+def _templates(out: BodyModel, plan) -> np.ndarray:
     """(subjects, N, 3): each subject's minimal body in the canonical zero pose on ``out`` (what
-    CAPE's packed data calls the subject's template)."""
-    betas, _ = _subjects_and_outfits(spec, np.random.default_rng(spec.seed))
+    CAPE's packed data calls the subject's template), from the plan's body shapes."""
+    shapes = {q["subject"]: q["betas"] for q in plan}
+    betas = np.stack([shapes[k] for k in range(len(shapes))])
     with torch.no_grad():
         v = out.shaped(torch.as_tensor(betas, dtype=out.dtype, device=out.device))
     return v.double().cpu().numpy().astype(np.float32)
