@@ -92,6 +92,10 @@ class ModelConfig:
     disc_K: int | None = None            # the discriminator's Chebyshev order (the release's Kd = 3); None: K
     disc_shared_condition: bool = False  # D reads G's condition networks (trained by G only), as the release
     normalization: str = "global"        # 'per_vertex': the release's per-vertex-and-coordinate std (floored)
+    # the clothing layer's pose blend shapes (a departure from the paper, notebook 04): a linear map
+    # of rank `pose_blend` from the pose condition R(θ) − I, per clothing type, to every vertex's
+    # displacement, added to the decoder's output; 0: none (the paper's decoder)
+    pose_blend: int = 0
     name: str = "cape"
 
     def to_dict(self) -> dict:
@@ -145,6 +149,12 @@ class TrainConfig:
     compile: bool | str = False
     grad_clip: float | None = None  # clip the generator's gradients at this global norm (the release: 5)
     disc_updates: int = 1  # discriminator updates per generator update, on the same batch (the release: 1)
+    # cross-frame training (a departure from the paper's objective, notebook 05): with this
+    # probability a frame's code is encoded from another training frame of the same outfit (or
+    # sequence), while the decoder gets the target frame's own pose and must reproduce it; the code
+    # can then only carry what the garment keeps across frames, and the pose must explain the rest
+    cross_frame: float = 0.0
+    cross_frame_group: str = "outfit"  # 'outfit' (outfit_id; seq_id when the data has none) or 'sequence'
 
     def __post_init__(self):
         if not isinstance(self.epochs, int) or self.epochs < 1:
@@ -176,6 +186,10 @@ class TrainConfig:
             raise ValueError(f"grad_clip must be None or a positive finite number, got {self.grad_clip!r}")
         if not isinstance(self.disc_updates, int) or self.disc_updates < 1:
             raise ValueError(f"disc_updates must be a positive integer, got {self.disc_updates!r}")
+        if not (isinstance(self.cross_frame, (int, float)) and 0.0 <= self.cross_frame <= 1.0):
+            raise ValueError(f"cross_frame must be a probability in [0, 1], got {self.cross_frame!r}")
+        if self.cross_frame_group not in ("outfit", "sequence"):
+            raise ValueError(f"cross_frame_group must be 'outfit' or 'sequence', got {self.cross_frame_group!r}")
         if not isinstance(self.compile, (bool, str)) or self.compile == "":
             raise ValueError(f"compile must be True, False or a torch.compile backend name, got {self.compile!r}")
         if isinstance(self.loss_weights, dict):  # tolerate a dict, as from_dict / JSON hands it
@@ -332,13 +346,18 @@ PROFILES = {
         # condition networks, targets 0.9 / 0.1), with its learning rate and update ratio measured
         # (scripts/disc_tuning.py, notebook 05): with the course's first D (three blocks, K = 2,
         # lr 1e-4) its held-out accuracy never left chance
+        # Pose blend shapes and cross-frame training (both departures from the paper, notebooks
+        # 04–05): with the paper's decoder and objective the clothing moved by 4–7 % of the drape's
+        # change along the pose ramps, also with γ_kl ×10 (KL 3.8 nats); with both, 400 steps
+        # reach 47 % and a correlation of 0.33 (scripts/pose_remedies.py, course-measurements.jsonl)
         model=ModelConfig(body="openbody-2k", filters=(16, 16, 32, 32, 64, 64, 96, 96), reduction=8,
-                          disc_filters=(16, 32, 32, 32), disc_K=3, disc_shared_condition=True),
+                          disc_filters=(16, 32, 32, 32), disc_K=3, disc_shared_condition=True, pose_blend=64),
         # Adam converges in far fewer epochs than the release's SGD: minutes on a laptop CPU. lr 3e-3:
-        # after 3 epochs 1.85 mm held-out against 2.04 with 1e-3 (notebook 05)
+        # after 3 epochs 1.85 mm held-out against 2.04 with 1e-3 (notebook 05); 6 epochs with a
+        # faster decay: the course run in ≤ 20 min on 2 cores
         # Eq. 6 as the paper writes it (edge_form='paper'; 'squared' measured against it in notebook 05)
-        train=TrainConfig(epochs=10, batch_size=16, optimizer="adam", lr=3e-3, lr_decay=0.9, disc_lr=1e-3,
-                          disc_updates=3, loss_weights=LossWeights(label_smoothing=0.1))),
+        train=TrainConfig(epochs=6, batch_size=16, optimizer="adam", lr=3e-3, lr_decay=0.8, disc_lr=1e-3,
+                          disc_updates=3, loss_weights=LossWeights(label_smoothing=0.1), cross_frame=1.0)),
     "paper": Profile(
         "paper", lesson_body="openbody-7k", render_size=(1200, 800), n_check_samples=64, bench_repeats=20,
         # CAPE's 8 + 3 subjects, over 80K frames

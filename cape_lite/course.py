@@ -8,7 +8,31 @@ import numpy as np
 from .train.evaluate import bootstrap_mean_ci  # the notebooks' interval (it lives with the errors it bounds)
 from .viz import SKIN
 
-__all__ = ["Checker", "as_array", "bootstrap_mean_ci", "with_floor", "fitted_range", "show_widget", "epoch_printer"]
+__all__ = ["Checker", "as_array", "bootstrap_mean_ci", "with_floor", "fitted_range", "show_widget", "epoch_printer",
+           "library_stamp", "STAMP_PREFIX"]
+
+#: the first words of :func:`library_stamp`'s line (tests find it in the committed outputs)
+STAMP_PREFIX = "library:"
+
+
+def library_stamp(profile=None) -> str:
+    """One line naming the library these outputs come from: its version, a digest of its own
+    source (every ``cape_lite/**/*.py``, so an edit changes it where the version does not), the
+    shipped generator's file digest, and the profile. Each notebook prints it first; a test checks
+    that the committed notebooks all print the same one (one library made every output)."""
+    import hashlib
+    from pathlib import Path
+    from . import __version__
+    from .config import get_profile
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for f in sorted(root.rglob("*.py")):
+        h.update(f.relative_to(root).as_posix().encode())
+        h.update(f.read_bytes())
+    from .sample.generate import PRETRAINED_PATH
+    model = hashlib.sha256(PRETRAINED_PATH.read_bytes()).hexdigest()[:10] if PRETRAINED_PATH.exists() else "none"
+    return (f"{STAMP_PREFIX} cape_lite {__version__}, source {h.hexdigest()[:10]}, shipped generator {model}, "
+            f"profile {get_profile(profile).name!r}")
 
 
 def as_array(x) -> np.ndarray:

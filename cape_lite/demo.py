@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from ._io import atomic_write_bytes
@@ -18,8 +19,8 @@ SHAPES = {"average": [0.0], "tall": [2.0], "short-heavy": [-1.5, 0.0, 2.0], "sle
 POSES = ["a-pose", "walk", "squat", "boxer", "arms-up"]
 DRESS_POSES = ["a-pose", "walk", "arms-up"]
 DRESS_SAMPLES = 3
-#: z ~ N(0, T² I) for the demo's outfits: at T = 1 (the paper's prior) about 3 in 10 samples of the
-#: shipped model wear another clothing type's lengths, at 0.5 about 1 in 10 (notebook 05 measures it)
+#: z ~ N(0, T² I) for the demo's outfits when the model has no latent mixture: at T = 1 (the paper's
+#: prior) a sizeable share of samples wear another clothing type's lengths (notebook 05 measures it)
 DRESS_TEMPERATURE = 0.5
 
 
@@ -56,20 +57,25 @@ def run_demo(out="demo_out", body_name="openbody-7k", seed=0, dress: bool = True
     return written
 
 
-def run_dressing(out, seed=0, model=None, temperature: float = DRESS_TEMPERATURE) -> list[Path]:
-    """Dress the model's body (the shipped generator's is ``openbody-2k``) with DRESS_SAMPLES
-    draws of z ~ N(0, temperature² I) for every clothing type, in each of DRESS_POSES: one picture
-    per clothing type (rows of the same z across poses: the same outfit moving), one OBJ per mesh."""
+def run_dressing(out, seed=0, model=None, temperature: float = DRESS_TEMPERATURE, density=None) -> list[Path]:
+    """Dress the model's body (the shipped generator's is ``openbody-2k``) with DRESS_SAMPLES codes
+    for every clothing type, in each of DRESS_POSES: one picture per clothing type (rows of the same
+    z across poses: the same outfit moving), one OBJ per mesh. The codes come from the type's latent
+    mixture (``density``; by default the one the shipped checkpoint carries, the paper's Sec. 6.2
+    sampling), or from N(0, temperature² I) when there is none."""
     out = Path(out)
     if model is None:
-        model = load_pretrained()[0]
+        model, info = load_pretrained()
+        density = info.get("latent_density") if density is None else density
+    rng = np.random.default_rng(seed)
     body = load_body(model.config.body)
     faces = body.faces.numpy()
     g = torch.Generator().manual_seed(seed)
     poses = torch.cat([named_pose(p) for p in DRESS_POSES])
     written = []
     for clothing in CLOTHING_TYPES:
-        z = temperature * torch.randn(DRESS_SAMPLES, model.config.nz, generator=g)
+        z = density.sample(DRESS_SAMPLES, clothing, seed=rng) if density is not None else \
+            temperature * torch.randn(DRESS_SAMPLES, model.config.nz, generator=g)
         meshes, rgb, titles = [], [], []
         for k in range(DRESS_SAMPLES):
             d = dress(body, torch.zeros(10), poses, clothing, z=z[k], model=model)

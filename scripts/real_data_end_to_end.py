@@ -171,7 +171,8 @@ def run(smpl, cape, out, profile="ci", max_steps=4, progress=False, log=print) -
     mask = clothed_region_mask(body)                                               # 5. Table 2
     rows = evaluate.evaluate_models({"PCA": evaluate.pca_reconstructor(PCABaseline(min(mc.nz, len(parts["train"]) - 1))
                                                                        .fit(data.disp[parts["train"]])),
-                                     "CAPE": evaluate.model_reconstructor(model)}, data, parts, mask)
+                                     "CAPE": evaluate.model_reconstructor(model)}, data, parts, mask,
+                                    split_names=[s for s in evaluate.SPLITS if len(parts.get(s, ()))])  # CAPE's own data: no held-out subjects unless named
     md = table2.table2_markdown(rows)
     log("5. Table 2 on this data:\n" + md)
     dressed = sample.dress(body, torch.zeros(10), named_pose("a-pose")[0], "longlong", n=2, model=model,  # 6. dress

@@ -24,6 +24,10 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--table2", default=None, help="the evaluate run's folder (default: the cache's course-nz18)")
     ap.add_argument("--out", default=None, help="where to write (default: the package's data_samples/checkpoints)")
+    ap.add_argument("--table-only", action="store_true",
+                    help="ship the run's Table 2 and keep the shipped generator file as it is (it must be the run's seed 0)")
+    ap.add_argument("--model-only", action="store_true",
+                    help="ship the generator alone and keep the shipped Table 2 (when the run's folder holds only some rows)")
     a = ap.parse_args(argv)
     from cape_lite.train.checkpoint import attach, export_generator, load_checkpoint
     from cape_lite.config import cache_dir, data_path
@@ -41,9 +45,19 @@ def main(argv=None) -> int:
     if info["epoch"] < info["train_config"].epochs or not info["history"][-1].get("complete", 1):
         print(f"{run} is not a finished run (epoch {info['epoch']} of {info['train_config'].epochs})", file=sys.stderr)
         return 2
-    target = export_generator(run, out / "cape-course.pt")
-    density = fit_latent_density(model, data, split(data)["train"])
-    attach(target, latent_density=density)
+    target = out / "cape-course.pt"
+    if a.table_only:
+        shipped = load_checkpoint(target)[1]
+        if shipped["history"] != info["history"]:
+            print(f"{target} is not the run {run} (their training histories differ): ship both", file=sys.stderr)
+            return 2
+    else:
+        export_generator(run, target)
+        density = fit_latent_density(model, data, split(data)["train"])
+        attach(target, latent_density=density)
+    if a.model_only:
+        print(f"wrote {target} ({target.stat().st_size / 1e6:.1f} MB); the shipped Table 2 is unchanged")
+        return 0
     for name, shipped in (("table2.csv", "table2-course.csv"), ("table2_summary.csv", "table2-course-summary.csv")):
         shutil.copyfile(src / name, out / shipped)
     # every held-out frame's errors, per row and seed (float32), with the frames' sequences: the
@@ -51,10 +65,13 @@ def main(argv=None) -> int:
     import numpy as np
     from cape_lite._io import atomic_savez
     from cape_lite.train.table2 import load_runs
+    from cape_lite.train.evaluate import SPLITS
     _, frames = load_runs(src)
     arrays = {}
     for (name, seed), fr in frames.items():
-        for split_name in ("test", "unseen_pose"):
+        for split_name in SPLITS:
+            if f"{split_name}/index" not in fr:  # an empty split (no held-out subjects, say)
+                continue
             for metric in ("mean_mm", "high_mm"):
                 arrays[f"{name}|{seed}|{split_name}|{metric}"] = fr[f"{split_name}/{metric}"].astype(np.float32)
             idx = fr[f"{split_name}/index"]

@@ -9,7 +9,7 @@ from cape_lite.nn.baselines import TABLE2_MODELS, PCABaseline, PCAFileError, com
 from cape_lite.data.synthcape import load_sample
 from cape_lite.data.splits import split
 from cape_lite.train.evaluate import (
-    evaluate_models, model_reconstructor, pca_reconstructor, per_vertex_errors, summarize)
+    evaluate_models, model_reconstructor, pca_reconstructor, per_vertex_errors, summarize, SPLITS)
 from cape_lite.train.table2 import load_table2, save_table2, table2_markdown
 from cape_lite.nn.model import CAPE, clothed_region_mask, model_config
 from cape_lite.body.smpl import load_body_cached
@@ -131,13 +131,13 @@ def test_evaluate_models_table_markdown_and_csv(sample, mask, tmp_path):
         return rec
 
     rows = evaluate_models({"two": offset(2.0), "half": offset(0.5)}, data, s, mask)
-    assert [(r["name"], r["split"]) for r in rows] == [("two", "test"), ("two", "unseen_pose"),
-                                                         ("half", "test"), ("half", "unseen_pose")]
-    assert rows[0]["mean"] == pytest.approx(2.0, abs=1e-4) and rows[3]["median"] == pytest.approx(0.5, abs=1e-4)
-    assert rows[0]["n_frames"] == len(s["test"]) and rows[1]["n_frames"] == len(s["unseen_pose"])
+    three = ("test", "unseen_pose", "unseen_outfit")
+    assert [(r["name"], r["split"]) for r in rows] == [(n, sp) for n in ("two", "half") for sp in three]
+    assert rows[0]["mean"] == pytest.approx(2.0, abs=1e-4) and rows[4]["median"] == pytest.approx(0.5, abs=1e-4)
+    assert [r["n_frames"] for r in rows[:3]] == [len(s[sp]) for sp in three] and len(s["unseen_outfit"]) > 0
     md = table2_markdown(rows)
-    assert "| two | 0 | 2.00 ± 0.00 | 2.00 | 2.00 ± 0.00 | 2.00 |" in md
-    assert "held-out sequences" in md and "unseen poses" in md and "| half |" in md
+    assert "| two | 0 | 2.00 ± 0.00 | 2.00 | 2.00 ± 0.00 | 2.00 | 2.00 ± 0.00 | 2.00 |" in md
+    assert "held-out sequences" in md and "unseen poses" in md and "unseen outfits" in md and "| half |" in md
     assert len([l for l in md.splitlines() if l.startswith("|")]) == 2 + 2
     p = save_table2(rows, tmp_path / "t" / "table2.csv")
     back = load_table2(p)
@@ -188,14 +188,15 @@ def test_coma_configs_build_and_auto_encode(sample, down):
         assert m.coarse_level == 0 and m.n_coarse == data.num_vertices
     with pytest.raises(ValueError, match="down"):
         coma_config(base, 0)
+    assert coma_config(model_config("course"), down).pose_blend == 0   # CoMA has no conditions to blend
 
 
 def test_table2_variants():
     v = table2_variants("ci", nz=12, train_overrides={"max_steps": 3})
-    assert list(v) == ["PCA", "CoMA-1", "CoMA-4", "CAPE w/o discriminator", "CAPE w/o res-block",
+    assert list(v) == ["PCA", "pose-linear + PCA", "CoMA-1", "CoMA-4", "CAPE w/o discriminator", "CAPE w/o res-block",
                        "CAPE w/o edge loss", "CAPE"]
-    assert v["PCA"][0] is None
-    assert all(cfg.nz == 12 for cfg, _ in list(v.values())[1:])
+    assert v["PCA"][0] is None and v["pose-linear + PCA"][0] is None
+    assert all(cfg.nz == 12 for cfg, _ in list(v.values())[2:])
     assert all(over["max_steps"] == 3 for _, over in v.values())
     full = v["CAPE"][0]
     assert full == model_config("ci", nz=12)
@@ -226,7 +227,7 @@ def test_run_table2_tiny(sample, mask, tmp_path):
     over = {"max_steps": 2, "epochs": 1}
     rows = run_table2("ci", out, nz=8, data=data, progress=False, train_overrides=over)
     names = list(REFERENCE_ROWS) + list(TABLE2_MODELS)
-    assert [(r["name"], r["split"]) for r in rows] == [(n, sp) for n in names for sp in ("test", "unseen_pose")]
+    assert [(r["name"], r["split"]) for r in rows] == [(n, sp) for n in names for sp in SPLITS]
     assert all(np.isfinite(r["mean"]) and r["mean"] > 0 for r in rows)
     assert all(r["n_frames"] == len(s[r["split"]]) for r in rows)
     assert all(0 < r["high_mm"] and 0 < r["low_mm"] and 0 < r["normal_deg"] < 90 for r in rows)
@@ -235,6 +236,13 @@ def test_run_table2_tiny(sample, mask, tmp_path):
     ref = summarize(per_vertex_errors(pca_reconstructor(pca), data, s["test"], mask))
     pca_row = next(r for r in rows if r["name"] == "PCA" and r["split"] == "test")
     assert pca_row["mean"] == pytest.approx(ref["mean"], rel=1e-9)
+    from cape_lite.nn.baselines import PoseLinearBaseline
+    from cape_lite.train.evaluate import pose_linear_reconstructor
+    t = s["train"]
+    pl = PoseLinearBaseline(8).fit(data.disp[t], data.rot[t], data.clo_label[t])
+    pl_ref = summarize(per_vertex_errors(pose_linear_reconstructor(pl), data, s["unseen_outfit"], mask))
+    pl_row = next(r for r in rows if r["name"] == "pose-linear + PCA" and r["split"] == "unseen_outfit")
+    assert pl_row["mean"] == pytest.approx(pl_ref["mean"], rel=1e-6) and pl_row["mean"] != pca_row["mean"]
     # the pose-blind reference: every frame predicted by its sequence's first frame
     first = {int(q): idx[0] for q, idx in data.sequences().items()}
     j = np.asarray(s["test"])
@@ -246,7 +254,8 @@ def test_run_table2_tiny(sample, mask, tmp_path):
     assert len(load_table2(out / "table2.csv")) == len(rows)
     summary = load_table2(out / "table2_summary.csv")
     assert all(r["ci_lo"] <= r["mean"] + 1e-9 and r["mean"] <= r["ci_hi"] + 1e-9 for r in summary)
-    ckpts = {n: out / slug(n) / "seed-0" / "checkpoint.pt" for n in TABLE2_MODELS if n != "PCA"}
+    ckpts = {n: out / slug(n) / "seed-0" / "checkpoint.pt" for n in TABLE2_MODELS if TABLE2_MODELS[n][0] == "coma-1"
+             or TABLE2_MODELS[n][0] in ("coma-4", "cape")}
     assert all(p.exists() for p in ckpts.values())
     # a second run reuses the finished runs and their measurements: the same numbers, nothing rewritten
     stamps = {n: (p.stat().st_mtime_ns, (p.parent / "metrics.npz").stat().st_mtime_ns) for n, p in ckpts.items()}
@@ -265,7 +274,7 @@ def test_run_table2_tiny(sample, mask, tmp_path):
     assert load_checkpoint(ckpts["CoMA-4"])[1]["step"] == 2
     longer = run_table2("ci", out, nz=8, data=data, progress=False, train_overrides={**over, "max_steps": 3},
                         methods=["CoMA-4"], references=False)
-    assert [r["name"] for r in longer] == ["CoMA-4", "CoMA-4"]
+    assert [r["name"] for r in longer] == ["CoMA-4"] * len(SPLITS)
     assert load_checkpoint(ckpts["CoMA-4"])[1]["step"] == 3
     assert load_checkpoint(ckpts["CAPE"])[1]["step"] == 2          # the others untouched
     old = next(r for r in rows if r["name"] == "CoMA-4" and r["split"] == "test")["mean"]
@@ -443,3 +452,37 @@ def test_generated_fields_reconstructs_as_the_reconstructor_and_samples_seeded(s
         generated_fields(net, batch, "other")
     with pytest.raises(ValueError, match="conditional"):
         generated_fields(CAPE(coma_config(model_config("ci"), 1)), batch, "sample")
+
+
+def test_pose_linear_baseline_recovers_a_linear_pose_effect_per_type():
+    """Displacements = a type's linear map of R(θ) − I + a low-rank garment part: the baseline
+    reconstructs them (nz ≥ the garment part's rank), and a code kept while the pose changes moves
+    the clothing by exactly the type's pose effect; bad shapes are refused."""
+    import torch
+    from cape_lite.body.poses import pose_condition
+    from cape_lite.nn.baselines import PoseLinearBaseline
+    rng = np.random.default_rng(0)
+    M, N = 1600, 30  # 400 frames per type: more than the 126 pose numbers
+    pose = rng.normal(0, 0.3, (M, 72))
+    rot = pose_condition(torch.as_tensor(pose)).numpy()
+    t = rng.integers(0, 4, M)
+    clo = np.eye(4)[t]
+    A = rng.normal(0, 1e-3, (4, 126, N * 3))
+    basis = rng.normal(0, 1e-3, (3, N * 3))
+    feat = rot - np.tile(np.eye(3).reshape(9), 14)
+    disp = (np.einsum("mi,mij->mj", feat, A[t]) + rng.normal(size=(M, 3)) @ basis).reshape(M, N, 3)
+    m = PoseLinearBaseline(nz=3, alpha=1e-8).fit(disp, rot, clo)
+    np.testing.assert_allclose(m.reconstruct(disp, rot, clo), disp, atol=1e-8)
+    # the pose effect alone (a garment part correlates with the poses of a finite sample)
+    m = PoseLinearBaseline(nz=1, alpha=1e-8).fit(np.einsum("mi,mij->mj", feat, A[t]).reshape(M, N, 3), rot, clo)
+    code = m.encode(disp[:1], rot[:1], clo[:1])
+    moved = m.decode(code, rot[1:2], clo[:1]) - m.decode(code, rot[:1], clo[:1])
+    np.testing.assert_allclose(moved.reshape(-1), (feat[1] - feat[0]) @ A[t[0]], atol=1e-8)
+    with pytest.raises(ValueError, match="126"):
+        m.encode(disp[:2], rot[:2, :72], clo[:2])
+    with pytest.raises(ValueError, match="one-hot"):
+        m.encode(disp[:2], rot[:2], clo[:1])
+    with pytest.raises(RuntimeError, match="fit"):
+        PoseLinearBaseline().encode(disp[:1], rot[:1], clo[:1])
+    with pytest.raises(ValueError, match="alpha"):
+        PoseLinearBaseline(alpha=0)

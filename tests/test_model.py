@@ -359,3 +359,30 @@ def test_per_vertex_normalization():
     assert v.scale_m < g.scale_m * 1.01
     with pytest.raises(ValueError, match="normalization"):
         CAPE(model_config(base, normalization="minmax"), s)
+
+
+def test_pose_blend_shapes_are_linear_per_type_and_vanish_at_rest():
+    """pose_blend = r: the decoder adds a rank-r linear map of R(θ) − I, one per clothing type;
+    it starts at zero (the paper's decoder), gives zero at the rest pose once trained, is linear in
+    the rotations, differs between types, and survives a checkpoint's config round trip."""
+    cfg = model_config("ci", pose_blend=8)
+    torch.manual_seed(0)
+    G = CAPE(cfg, _sampling(cfg)).eval()
+    paper = CAPE(model_config("ci"), _sampling(cfg)).eval()
+    paper.load_state_dict({k: v for k, v in G.state_dict().items() if not k.startswith("blend_")})
+    z, rot = torch.randn(B, cfg.nz), torch.randn(B, POSE_DIM)
+    clo = torch.eye(N_CLOTHING)[[0, 1, 2]]
+    with torch.no_grad():
+        torch.testing.assert_close(G.decode(z, rot, clo), paper.decode(z, rot, clo))  # zero-initialised
+        G.blend_out.weight.normal_()
+        rest = torch.eye(3).reshape(9).repeat(POSE_DIM // 9).expand(B, -1)
+        assert G.pose_blend(rest, clo).abs().max() == 0
+        a, b = G.pose_blend(rot, clo), G.pose_blend(2 * rot - rest, clo)
+        torch.testing.assert_close(b, 2 * a)                                  # linear in R − I
+        same = torch.eye(N_CLOTHING)[[0, 0, 0]]
+        assert not torch.allclose(G.pose_blend(rot, same)[1], a[1])           # each type its own map
+        moved = G.decode(z, rot, clo) - paper.decode(z, rot, clo)
+        torch.testing.assert_close(moved, a * G.disp_scale)
+    assert ModelConfig.from_dict(cfg.to_dict()) == cfg and model_config("ci").pose_blend == 0
+    with pytest.raises(ValueError, match="conditional"):
+        CAPE(model_config("ci", pose_blend=4, conditional=False), _sampling(cfg))

@@ -65,3 +65,25 @@ def test_no_project_history_in_the_lessons(notebook):
             for m in re.finditer(pat, src, re.I):
                 found.append(f"cell {i}: {what}: {src[max(0, m.start() - 30):m.end() + 30]!r}")
     assert not found, f"{path.name} tells the project's history:\n" + "\n".join(found)
+
+
+def _stamp(nb):
+    from cape_lite.course import STAMP_PREFIX
+    first = _code(nb)[0][1]
+    text = "".join("".join(o.get("text", "")) for o in first.get("outputs", []) if o.get("output_type") == "stream")
+    return [line for line in text.splitlines() if line.startswith(STAMP_PREFIX)]
+
+
+def test_every_notebook_prints_which_library_made_its_outputs(notebook):
+    path, nb = notebook
+    src = _code(nb)[0][0]
+    assert "print(library_stamp())" in src, f"{path.name}: its first code cell must print course.library_stamp()"
+    assert len(_stamp(nb)) == 1, f"{path.name}: its committed first cell shows {len(_stamp(nb))} library stamps, not 1"
+
+
+def test_all_committed_outputs_come_from_one_library_and_the_course_profile():
+    stamps = {p.name: _stamp(json.loads(p.read_text())) for p in NOTEBOOKS}
+    lines = {s[0] if s else None for s in stamps.values()}
+    assert len(lines) == 1, ("the notebooks were executed by different libraries (re-run `make notebooks`): "
+                             + "; ".join(f"{k}: {v[0] if v else 'none'}" for k, v in stamps.items()))
+    assert "profile 'course'" in next(iter(lines)), "the committed outputs must be a `course` run"

@@ -35,7 +35,7 @@ def _fake(monkeypatch, targets, copy: bool):
     """Stand-ins for encode/dress: the decoded fields are the drape's own (copy) or the start
     frame's under both poses (a model that ignores the pose)."""
     body, t = targets
-    calls = iter([n for n in t if n not in ("types", "hem")])
+    calls = iter(pr._ramp_names(t))
     monkeypatch.setattr(pr, "encode", lambda model, disp, pose, kinds: (torch.zeros(len(disp), 4), None))
 
     def dress(body_, betas, pose, kinds, z, model):
@@ -51,6 +51,9 @@ def test_a_model_that_copies_the_drape_scores_one(monkeypatch, targets):
     assert {r["ramp"] for r in rows} == set(RAMPS) and {r["clothing"] for r in rows} == {"shortlong", "longlong", "all"}
     for r in rows:
         assert r["ratio"] == pytest.approx(1.0, abs=1e-9) and r["correlation"] == pytest.approx(1.0, abs=1e-9), r
+        assert r["correlation_low"] == pytest.approx(r["low_ceiling"], abs=1e-9)  # the copy against the low band
+    up = [r for r in rows if r["ramp"] == "arms up" and r["region"] == "covered" and r["clothing"] == "all"][0]
+    assert 0.2 < up["low_ceiling"] < 0.99    # the folds carry part of the change: the low band alone is not all of it
     # the quasi-static drape does not move the knees in an elbow curl: nothing to follow, no row
     assert not [r for r in rows if r["ramp"] == "elbow curl" and r["region"] == "knees"]
     assert all(r["data_mm"] >= pr.MIN_DATA_MM for r in rows)
@@ -71,3 +74,39 @@ def test_the_shipped_generator_is_measured(targets):
     assert {"covered", "hem", "elbows"} <= regions
     assert all(np.isfinite([r["data_mm"], r["model_mm"], r["ratio"], r["correlation"]]).all() for r in rows)
     assert all(-1 - 1e-9 <= r["correlation"] <= 1 + 1e-9 and r["vertices"] > 0 for r in rows)
+
+
+def test_targets_of_a_training_sets_own_outfits():
+    """outfits=: the set's seen outfits (each on its subject's body) draped through the ramps, in
+    their order; a body shape changes the drape; an unknown clothing type is refused."""
+    from cape_lite.data import synthcape
+    body = load_body_cached("openbody-2k")
+    spec = synthcape.SynthSpec.from_profile("ci")
+    seen = synthcape.outfits(spec)[:2]
+    assert all(o["subject"] < spec.subjects for o in seen) and synthcape.outfits(spec, seen=False)[0]["subject"] >= spec.subjects
+    kw = dict(ramps={"arms up": RAMPS["arms up"]}, frames=7, hold=2)
+    t = pr.ramp_targets(body, outfits=seen, **kw)
+    assert t["types"] == [o["type"] for o in seen] and t["arms up"]["disp"].shape == (2, 2, body.num_vertices, 3)
+    flat = pr.ramp_targets(body, outfits=[dict(o, betas=np.zeros(10)) for o in seen], **kw)
+    assert np.abs(t["arms up"]["disp"] - flat["arms up"]["disp"]).max() > 1e-4
+    with pytest.raises(ValueError, match="outfit type"):
+        pr.ramp_targets(body, outfits=[dict(seen[0], type="poncho")], **kw)
+
+
+def test_fig6_beside_the_drape_draws_both_on_one_scale(targets, tmp_path):
+    """The drape's |ΔD| is the targets' own (covered vertices), the model's is its decode of the
+    start frame's code under both poses; one colour scale; bad arguments are refused."""
+    body, t = targets
+    model, _ = load_pretrained()
+    pic, st = pr.fig6_beside_drape(model, body, t, outfit=1, ramp="arms up", clim_mm=15, window_size=(480, 200),
+                                   path=tmp_path / "fig6.png")
+    D, cov = t["arms up"]["disp"][1], t["arms up"]["covered"][1].all(0)
+    np.testing.assert_allclose(st["data_mm"], 1000 * np.linalg.norm((D[1] - D[0]) * cov[:, None], axis=1))
+    assert st["model_mm"].shape == (body.num_vertices,) and (st["model_mm"][~cov] == 0).all()
+    assert st["data_mm"].max() > 5 and (tmp_path / "fig6.png").stat().st_size > 1000
+    with pytest.raises(ValueError, match="ramp"):
+        pr.fig6_beside_drape(model, body, t, ramp="cartwheel")
+    with pytest.raises(ValueError, match="outfit"):
+        pr.fig6_beside_drape(model, body, t, outfit=5)
+    with pytest.raises(ValueError, match="clim_mm"):
+        pr.fig6_beside_drape(model, body, t, clim_mm=0)

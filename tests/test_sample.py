@@ -234,13 +234,25 @@ def test_fig6_difference_vanishes_for_one_pose(setup):
 
 
 def test_fig5_grid_has_every_type_and_shape(setup):
-    from cape_lite.sample.generate import fig5_samples
+    from cape_lite.sample.generate import fig5_samples, unseen_betas as S_unseen
     body, model = setup
     pic, d = fig5_samples(body, n_shapes=2, n_z=1, types=("shortlong", "longlong"), model=model, window_size=(200, 160))
     assert pic.size == (200, 160) and len(d.clothing) == 4
     assert d.clothing == ["shortlong", "longlong"] * 2
     px = np.asarray(pic.pil)
     assert (px < 250).any(axis=-1).mean() > 0.02                # something is drawn
+    # from each type's mixture: the codes of a row are its type's, in the same shape-major order
+    from cape_lite.nn.latent import GaussianMixtureArrays, LatentDensity
+    nz = model.config.nz
+    far = lambda m: GaussianMixtureArrays(np.ones(1), np.full((1, nz), m), np.eye(nz)[None] * 1e-6)  # noqa: E731
+    dens = LatentDensity(far(0.0), {"shortlong": far(3.0), "longlong": far(-3.0)})
+    _, g = fig5_samples(body, n_shapes=2, n_z=2, types=("shortlong", "longlong"), model=model, window_size=(200, 160),
+                        sampler="gmm", density=dens)
+    assert g.clothing == ["shortlong"] * 2 + ["longlong"] * 2 + ["shortlong"] * 2 + ["longlong"] * 2
+    np.testing.assert_allclose(g.z[:, 0].numpy(), [3, 3, -3, -3, 3, 3, -3, -3], atol=0.01)
+    torch.testing.assert_close(g.z[:4], g.z[4:])                # the same codes on every shape
+    ref = dress(body, S_unseen(2)[1], named_pose("a-pose")[0], "longlong", z=g.z[6], model=model)
+    torch.testing.assert_close(g.vertices[6], ref.vertices[0], atol=1e-5, rtol=0)
 
 
 def test_posterior_axes_and_factor_r2():
@@ -304,3 +316,33 @@ def test_the_shipped_generator_records_its_training_data_plan(tmp_path):
     copy = shutil.copy(PRETRAINED_PATH, tmp_path / "cape.pt")
     with pytest.raises(CheckpointError, match="not its training data"):
         attach(copy, training_data=load_sample())       # another training split: refused
+
+
+def test_dress_draws_codes_from_the_latent_mixture(setup):
+    """sampler='gmm': each pose's codes come from its clothing type's mixture (a seeded generator
+    repeats them, far from N(0, I) draws when the mixture sits elsewhere); the paper's prior stays
+    the default; a model without a density, a density of another size and a bad sampler are refused."""
+    from cape_lite.nn.latent import GaussianMixtureArrays, LatentDensity
+    body, model = setup
+    nz = model.config.nz
+    far = lambda m: GaussianMixtureArrays(np.ones(1), np.full((1, nz), m), np.eye(nz)[None] * 1e-4)  # noqa: E731
+    dens = LatentDensity(far(0.0), {"shortlong": far(5.0), "longlong": far(-5.0)})
+    pose = np.stack([named_pose("a-pose")[0]] * 2)
+    kw = dict(model=model, sampler="gmm", density=dens, n=3)
+    d = dress(body, torch.zeros(10), pose, ["shortlong", "longlong"], generator=torch.Generator().manual_seed(1), **kw)
+    assert d.z.shape == (6, nz) and d.clothing == ["shortlong"] * 3 + ["longlong"] * 3
+    torch.testing.assert_close(d.z[:3], torch.full((3, nz), 5.0), atol=0.1, rtol=0)
+    torch.testing.assert_close(d.z[3:], torch.full((3, nz), -5.0), atol=0.1, rtol=0)
+    again = dress(body, torch.zeros(10), pose, ["shortlong", "longlong"], generator=torch.Generator().manual_seed(1), **kw)
+    torch.testing.assert_close(again.z, d.z)
+    other = dress(body, torch.zeros(10), pose, ["shortlong", "longlong"], generator=torch.Generator().manual_seed(2), **kw)
+    assert not torch.equal(other.z, d.z)
+    prior = dress(body, torch.zeros(10), pose, "shortlong", n=3, model=model, generator=torch.Generator().manual_seed(1))
+    assert prior.z.abs().max() < 5                                   # N(0, I): the default
+    with pytest.raises(ValueError, match="density"):
+        dress(body, torch.zeros(10), pose, "shortlong", model=model, sampler="gmm")
+    small = LatentDensity(GaussianMixtureArrays(np.ones(1), np.zeros((1, 2)), np.eye(2)[None]))
+    with pytest.raises(ValueError, match="dimension"):
+        dress(body, torch.zeros(10), pose, "shortlong", model=model, sampler="gmm", density=small)
+    with pytest.raises(ValueError, match="sampler"):
+        dress(body, torch.zeros(10), pose, "shortlong", model=model, sampler="mixture")

@@ -403,3 +403,65 @@ def test_checkpoints_load_without_the_decimation(reference, data, tmp_path, monk
         m, info = checkpoint.load_checkpoint(p)
         torch.testing.assert_close(m(*batch)[0], want, rtol=0, atol=0)
     assert checkpoint.load_checkpoint(PRETRAINED_PATH)[1]["latent_density"] is not None
+
+
+def test_cross_frame_partners_share_the_outfit_and_are_drawn_from_the_step(data, tmp_path):
+    """cross_frame = 1: every frame's code comes from a training frame of its own outfit, drawn from
+    (seed, step) alone; 0.5 keeps about half the frames their own; the group may be the sequence."""
+    train = np.flatnonzero(np.isin(data.outfit_id, data.outfit_id[[0, 40]]))  # two outfits, every frame
+    tr = Trainer(config.model_config("ci"), _tc(cross_frame=1.0), data, train, tmp_path / "x", progress=False)
+    idx = train[::3]
+    p = tr.partners_at(idx, 7)
+    assert np.isin(p, train).all() and (data.outfit_id[p] == data.outfit_id[idx]).all()
+    assert (p != idx).mean() > 0.5                      # other frames (a group holds ≥ 12)
+    np.testing.assert_array_equal(p, tr.partners_at(idx, 7))
+    assert not np.array_equal(p, tr.partners_at(idx, 8))
+    drawn = np.stack([tr.partners_at(idx, s) for s in range(200)])
+    assert set(np.unique(drawn[:, 0])) == set(train[data.outfit_id[train] == data.outfit_id[idx[0]]])  # uniform over the group
+    half = Trainer(config.model_config("ci"), _tc(cross_frame=0.5), data, train, tmp_path / "h", progress=False)
+    kept = np.mean([(half.partners_at(idx, s) == idx).mean() for s in range(100)])
+    assert 0.45 < kept < 0.65                           # 0.5 kept, plus the swaps that drew themselves
+    seq = Trainer(config.model_config("ci"), _tc(cross_frame=1.0, cross_frame_group="sequence"), data, train,
+                  tmp_path / "s", progress=False)
+    assert (data.seq_id[seq.partners_at(idx, 3)] == data.seq_id[idx]).all()
+    with pytest.raises(ValueError, match="train_idx"):
+        tr.partners_at(np.setdiff1d(np.arange(len(data)), train)[:2], 0)
+    off = Trainer(config.model_config("ci"), _tc(), data, train, tmp_path / "o", progress=False)
+    np.testing.assert_array_equal(off.partners_at(idx, 7), idx)
+    for bad in ({"cross_frame": 1.5}, {"cross_frame": -0.1}, {"cross_frame_group": "subject"}):
+        with pytest.raises(ValueError, match="cross_frame"):
+            _tc(**bad)
+
+
+def test_cross_frame_training_decodes_the_partners_code_under_the_frames_own_pose(data, tmp_path):
+    """The step encodes the partner and decodes under the target's pose: with the encoder's input
+    replaced, the loss of the step is the loss of reconstructing the target from the partner's code;
+    the run resumes bit-identically (the partners come from the step)."""
+    train = np.flatnonzero(np.isin(data.outfit_id, data.outfit_id[[0, 40]]))
+    tc = _tc(cross_frame=1.0, epochs=2, batch_size=8)
+    ref = Trainer(config.model_config("ci"), tc, data, train, tmp_path / "ref", progress=False)
+    ref.fit()
+
+    def stop(trainer, row):
+        if row["epoch"] == 1:
+            raise KeyboardInterrupt
+    cut = Trainer(config.model_config("ci"), tc, data, train, tmp_path / "cut", progress=False, callbacks=[stop])
+    with pytest.raises(KeyboardInterrupt):
+        cut.fit()
+    resumed = Trainer(config.model_config("ci"), tc, data, train, tmp_path / "cut", progress=False)
+    resumed.fit(resume=True)
+    _assert_same_weights(resumed, ref)
+    # the generator's forward in the step: code from the partner, pose from the target
+    G = ref.model.eval()
+    idx = train[:4]
+    src = ref.partners_at(idx, 0)
+    assert (src != idx).any()
+    from cape_lite.train.steps import GeneratorStep
+    d, r, c = ref._batch_tensors(idx)
+    ds, rs, _ = ref._batch_tensors(src)
+    with torch.no_grad():
+        eps = torch.zeros(len(idx), G.config.nz)
+        out = GeneratorStep(G)(d, r, c, eps, ds, rs)[0]
+        mu, _ = G.encode(ds, rs, c)
+        torch.testing.assert_close(out, G.decode(mu, r, c))
+        assert not torch.allclose(out, GeneratorStep(G)(d, r, c, eps)[0])

@@ -24,7 +24,7 @@ from .garments import sample_factors, make_garment
 from .drape import Draper, DrapeParams, quality_report
 from .detail import detail_measures, format_detail_measures
 
-__all__ = ["SYNTH_VERSION", "SynthSpec", "synthesize", "synthcape_path", "make_synthcape", "load_sample", "SAMPLE_PATH",
+__all__ = ["SYNTH_VERSION", "SynthSpec", "outfits", "synthesize", "synthcape_path", "make_synthcape", "load_sample", "SAMPLE_PATH",
            "transfer_weights"]
 
 SYNTH_VERSION = 4  # bump whenever drape/garments/poses change what a spec generates
@@ -100,6 +100,13 @@ def _subjects_and_outfits(spec: SynthSpec, rng):
     outfits = [dict(outfit_id=s * len(CLOTHING_TYPES) + k, subject=s, type=o, factors=sample_factors(o, rng))
                for s in range(S) for k, o in enumerate(CLOTHING_TYPES)]
     return betas, outfits
+
+
+def outfits(spec: SynthSpec, seen: bool = True) -> list:
+    """The set's outfits, as the generator draws them: dicts {'outfit_id', 'subject', 'type',
+    'factors', 'betas'} of the seen subjects' outfits (``seen=False``: the unseen subjects')."""
+    betas, outs = _subjects_and_outfits(spec, np.random.default_rng(spec.seed))
+    return [dict(o, betas=betas[o["subject"]]) for o in outs if (o["subject"] < spec.subjects) == seen]
 
 
 def _sequence_plan(spec: SynthSpec):

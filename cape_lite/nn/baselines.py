@@ -24,7 +24,7 @@ from .._io import atomic_savez
 from ..config import ModelConfig, model_config, train_config
 from ..body.smpl import load_body_cached
 
-__all__ = ["PCABaseline", "PCAFileError", "coma_config", "coma4_factor", "PAPER_COMA4_COARSE", "TABLE2_MODELS", "table2_variants", "slug"]
+__all__ = ["PCABaseline", "PoseLinearBaseline", "PCAFileError", "coma_config", "coma4_factor", "PAPER_COMA4_COARSE", "TABLE2_MODELS", "table2_variants", "slug"]
 
 PCA_FORMAT = "cape_lite.pca_baseline"
 PCA_FORMAT_VERSION = 1
@@ -166,6 +166,85 @@ class PCABaseline:
 
 
 # --------------------------------------------------------------------------------------
+# the pose-conditioned linear baseline (not in the paper)
+# --------------------------------------------------------------------------------------
+
+def _pose_features(rot) -> np.ndarray:
+    """R(θ) − I of the 14 clothing joints, (M, 126) float64: zero at the rest pose."""
+    if hasattr(rot, "detach"):
+        rot = rot.detach().cpu().numpy()
+    r = np.asarray(rot, dtype=np.float64)
+    if r.ndim != 2 or r.shape[1] != 126:
+        raise ValueError(f"rot must have shape (M, 126) (poses.pose_condition), got {r.shape}")
+    return r - np.tile(np.eye(3).reshape(9), 14)
+
+
+class PoseLinearBaseline:
+    """What the condition buys, as simply as it can be had: per clothing type a ridge regression
+    from the pose condition (R(θ) − I of the 14 joints) to the displacements, then
+    :class:`PCABaseline` (``nz`` components) on what the pose leaves unexplained. ``encode``: the
+    residual's PCA code; ``decode(codes, rot, clo)``: the type's pose prediction under ``rot`` plus
+    the decoded residual. So a code kept while the pose changes moves the clothing by the
+    regression's pose effect — the linear answer to Fig. 6. Not in the paper (Table 2's extra row).
+
+    After :meth:`fit`: ``coef`` (4, 126, N·3), ``intercept`` (4, N·3) (a type without training frames
+    gets the pooled regression) and ``pca``."""
+
+    def __init__(self, nz: int = 18, alpha: float = 10.0):
+        if not (isinstance(alpha, (int, float)) and alpha > 0 and np.isfinite(alpha)):
+            raise ValueError(f"alpha (the ridge penalty) must be a positive finite number, got {alpha!r}")
+        self.nz, self.alpha = int(nz), float(alpha)
+        self.pca = PCABaseline(nz)
+        self.coef = self.intercept = None
+
+    def _types(self, clo, M) -> np.ndarray:
+        if hasattr(clo, "detach"):
+            clo = clo.detach().cpu().numpy()
+        c = np.asarray(clo)
+        if c.ndim != 2 or c.shape != (M, 4):
+            raise ValueError(f"clo must be the clothing one-hot (M, 4) of the M = {M} frames, got {c.shape}")
+        return c.argmax(1)
+
+    def _predict(self, rot, clo) -> np.ndarray:
+        if self.coef is None:
+            raise RuntimeError("this PoseLinearBaseline is not fitted: call .fit(disp, rot, clo)")
+        f = _pose_features(rot)
+        t = self._types(clo, len(f))
+        out = np.empty((len(f), self.coef.shape[2]))
+        for k in np.unique(t):  # one matrix product per type (gathering a (126, N·3) map per frame would not fit)
+            out[t == k] = f[t == k] @ self.coef[k] + self.intercept[k]
+        return out
+
+    def fit(self, disp, rot, clo) -> "PoseLinearBaseline":
+        """Fit on training frames: displacements (M, N, 3), rot (M, 126), clo (M, 4) one-hot."""
+        from sklearn.linear_model import Ridge
+        d = _as_disp(disp, what="training displacements")
+        M, N, _ = d.shape
+        f, t = _pose_features(rot), self._types(clo, M)
+        if len(f) != M:
+            raise ValueError(f"{len(f)} poses for {M} frames")
+        y = d.reshape(M, -1)
+        pooled = Ridge(alpha=self.alpha).fit(f, y)
+        self.coef, self.intercept = np.empty((4, 126, N * 3)), np.empty((4, N * 3))
+        for k in range(4):
+            r = Ridge(alpha=self.alpha).fit(f[t == k], y[t == k]) if (t == k).sum() > 1 else pooled
+            self.coef[k], self.intercept[k] = r.coef_.T, r.intercept_
+        self.pca.fit((y - self._predict(rot, clo)).reshape(M, N, 3))
+        return self
+
+    def encode(self, disp, rot, clo) -> np.ndarray:
+        d = _as_disp(disp, self.pca.num_vertices)
+        return self.pca.encode(d - self._predict(rot, clo).reshape(d.shape))
+
+    def decode(self, codes, rot, clo) -> np.ndarray:
+        r = self.pca.decode(codes)
+        return r + self._predict(rot, clo).reshape(r.shape)
+
+    def reconstruct(self, disp, rot, clo) -> np.ndarray:
+        return self.decode(self.encode(disp, rot, clo), rot, clo)
+
+
+# --------------------------------------------------------------------------------------
 # CoMA
 # --------------------------------------------------------------------------------------
 
@@ -199,7 +278,7 @@ def coma_config(base: ModelConfig, down: float) -> ModelConfig:
     name = f"coma-{int(down)}" if float(down).is_integer() else "coma-4"
     return replace(base, filters=COMA_FILTERS, pool_after=tuple(range(len(COMA_FILTERS))) if down > 1 else (),
                    ds_factor=float(down) if down > 1 else base.ds_factor, reduction=None, residual=False,
-                   encoder_residual=False, condition_encoder=False, narrow_decoder=False, conditional=False,
+                   encoder_residual=False, condition_encoder=False, narrow_decoder=False, conditional=False, pose_blend=0,
                    variational=False, discriminator=False, name=name)
 
 
@@ -208,9 +287,11 @@ def coma_config(base: ModelConfig, down: float) -> ModelConfig:
 # --------------------------------------------------------------------------------------
 
 # The rows of Table 2, in the paper's order: name → (kind, ModelConfig overrides, LossWeights overrides).
-# kind: 'pca' (PCABaseline), 'coma-<down>' (coma_config of the profile's network), 'cape'.
+# kind: 'pca' (PCABaseline), 'pose-linear' (PoseLinearBaseline: not in the paper, what the condition
+# buys a linear model), 'coma-<down>' (coma_config of the profile's network), 'cape'.
 TABLE2_MODELS = {
     "PCA": ("pca", {}, {}),
+    "pose-linear + PCA": ("pose-linear", {}, {}),
     "CoMA-1": ("coma-1", {}, {}),
     "CoMA-4": ("coma-4", {}, {}),
     "CAPE w/o discriminator": ("cape", {"discriminator": False}, {}),
@@ -235,7 +316,7 @@ def _base_loss_weights(profile, train_overrides):
 def table2_variants(profile=None, nz: int = 18, train_overrides: dict | None = None, body: str | None = None) -> dict:
     """How to build each row of Table 2 for a profile: {name: (ModelConfig, TrainConfig
     overrides)} in :data:`TABLE2_MODELS`' order; the config is None for PCA (a
-    :class:`PCABaseline` of ``nz`` components). Every network has latent size ``nz``; CoMA-1/4 use
+    :class:`PCABaseline` of ``nz`` components) and the pose-linear row (:class:`PoseLinearBaseline`). Every network has latent size ``nz``; CoMA-1/4 use
     :func:`coma_config` of the profile's network; 'CAPE w/o edge loss' sets the edge weight of
     the profile's loss weights to 0. ``train_overrides`` (e.g. ``{'max_steps': 10}``) are merged
     into every row's overrides; ``body`` replaces the configs' body (the data's body)."""
@@ -244,7 +325,7 @@ def table2_variants(profile=None, nz: int = 18, train_overrides: dict | None = N
     out = {}
     for name, (kind, mover, lover) in TABLE2_MODELS.items():
         over = dict(train_overrides)
-        if kind == "pca":
+        if kind in ("pca", "pose-linear"):
             out[name] = (None, over)
             continue
         if kind == "coma-4":  # the paper's bottleneck size (~27 vertices), not its factor, on this body

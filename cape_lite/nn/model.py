@@ -183,6 +183,17 @@ class CAPE(nn.Module):
         with torch.no_grad():
             self.out.weight.mul_(OUTPUT_INIT_SCALE)
         self.out_bias = nn.Parameter(torch.zeros(self.num_vertices, 3))  # a per-vertex output bias
+        # a tiled global condition reaches every vertex through a graph conv as nearly the same
+        # vector, so a pose effect local to the hem or an elbow must be carried by the coarse linear
+        # layer alone; blend shapes give the pose a direct, per-vertex path (SMPL's pose correctives)
+        if c.pose_blend:
+            if not c.conditional:
+                raise ValueError("pose_blend needs a conditional model (conditional=True)")
+            self.blend_in = nn.Linear(POSE_DIM * N_CLOTHING, c.pose_blend, bias=False)
+            self.blend_out = nn.Linear(c.pose_blend, self.num_vertices * 3, bias=False)
+            nn.init.zeros_(self.blend_out.weight)  # starts as the paper's decoder
+        else:
+            self.blend_in = self.blend_out = None
         self.register_buffer("_sizes", torch.tensor(sampling.sizes), persistent=False)
         # the networks see standardised displacements (as CoMA's data loader): raw D is a few mm,
         # so an encoder fed metres gives μ ~ 1e-3 next to ε ~ 1 and the decoder learns only the mean
@@ -268,7 +279,17 @@ class CAPE(nn.Module):
             x = block(torch.cat([x, _tile(h, x.shape[1])], -1) if h is not None else x)
         if h is not None and c.condition_output:
             x = torch.cat([x, _tile(h, x.shape[1])], -1)
-        return (self.out(x) + self.out_bias) * self.disp_scale + self.disp_mean
+        y = self.out(x) + self.out_bias
+        if self.blend_out is not None:
+            y = y + self.pose_blend(rot, clo)
+        return y * self.disp_scale + self.disp_mean
+
+    def pose_blend(self, rot, clo):
+        """(B, N, 3) the blend shapes' displacement (standardised units) for the poses ``rot``: zero
+        at the rest pose (R = I), linear in R(θ) − I, one map per clothing type (``clo``)."""
+        eye = torch.eye(3, dtype=rot.dtype, device=rot.device).reshape(9).repeat(POSE_DIM // 9)
+        f = ((rot - eye)[:, None, :] * clo[:, :, None]).reshape(len(rot), -1)
+        return self.blend_out(self.blend_in(f)).reshape(len(rot), self.num_vertices, 3)
 
     def forward(self, disp, rot=None, clo=None, sample: bool | None = None):
         """Auto-encode: returns (reconstruction (B, N, 3), μ, log σ²). z is drawn by the

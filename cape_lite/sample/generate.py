@@ -84,7 +84,8 @@ def check_z(z, nz: int) -> torch.Tensor:
 
 
 def dress(body: BodyModel, betas, pose, clothing_type, z=None, n: int = 1, model=None,
-          generator: torch.Generator | None = None, temperature: float = 1.0, check_limits: bool = True) -> Dressed:
+          generator: torch.Generator | None = None, temperature: float = 1.0, check_limits: bool = True,
+          sampler: str = "prior", density=None) -> Dressed:
     """Dress ``body`` with the generator (the shipped one when ``model`` is None).
 
     betas (10,) or (B, 10); pose (72,), (B, 72) or (B, 24, 3); clothing_type a name in
@@ -95,8 +96,14 @@ def dress(body: BodyModel, betas, pose, clothing_type, z=None, n: int = 1, model
     z ~ N(0, temperature² I): 1 is the paper's prior; below 1 the samples stay nearer the training
     garments and honour the clothing type more often (notebook 05 measures how often). A pose
     outside ``poses.JOINT_LIMITS`` raises ``PoseError`` (``check_limits=False`` accepts it, e.g. for
-    real captured poses beyond the course's limits). Returns a :class:`Dressed`.
+    real captured poses beyond the course's limits). ``sampler``: where drawn codes come from —
+    ``'prior'``, N(0, temperature² I), the paper's; ``'gmm'``, the clothing type's Gaussian mixture
+    fitted to the training codes after training (``density``, a
+    :class:`~cape_lite.nn.latent.LatentDensity`; default the one the shipped checkpoint carries),
+    whose samples look like the training garments more often (notebook 06). Returns a :class:`Dressed`.
     """
+    if sampler not in ("prior", "gmm"):
+        raise ValueError(f"sampler must be 'prior' (N(0, I)) or 'gmm' (the latent mixture), got {sampler!r}")
     if not (isinstance(temperature, (int, float)) and temperature >= 0 and np.isfinite(temperature)):
         raise ValueError(f"temperature must be a finite number ≥ 0, got {temperature!r}")
     if model is None:
@@ -116,7 +123,10 @@ def dress(body: BodyModel, betas, pose, clothing_type, z=None, n: int = 1, model
     if z is None:
         if n < 1:
             raise ValueError(f"n (samples per pose) must be ≥ 1, got {n}")
-        z = float(temperature) * torch.randn(B * n, nz, generator=generator)
+        if sampler == "gmm":
+            z = _mixture_codes(model, density, clothing_type, B, n, generator, temperature)
+        else:
+            z = float(temperature) * torch.randn(B * n, nz, generator=generator)
         pose = pose.repeat_interleave(n, 0)
     else:
         z = _as_rows(z, nz, "z", f"({nz},) or (M, {nz})")
@@ -166,6 +176,27 @@ UNSEEN_BETA_SEED = 20_060  # β for Fig. 5 come from this seed, which no SynthCA
 
 def _model(model):
     return load_pretrained()[0] if model is None else model
+
+
+def _mixture_codes(model, density, clothing_type, B: int, n: int, generator, temperature: float) -> torch.Tensor:
+    """(B·n, nz) codes from the mixture of each pose's clothing type (pose-major), the draws seeded
+    from ``generator`` (a fresh seed when None), so that a seeded call repeats."""
+    if density is None:
+        shipped, info = load_pretrained()
+        if model is not shipped:
+            raise ValueError("sampler='gmm' needs the model's latent density: pass density= (a LatentDensity, "
+                             "cape_lite.nn.latent.fit_latent_density, or info['latent_density'] of its checkpoint)")
+        density = info.get("latent_density")
+        if density is None:
+            raise ValueError("the shipped checkpoint carries no latent density: sample with sampler='prior'")
+    if density.dim != model.config.nz:
+        raise ValueError(f"the latent density has dimension {density.dim}, the model's codes {model.config.nz}")
+    types = [clothing_type] * B if isinstance(clothing_type, (str, int, np.integer)) else list(clothing_type)
+    if len(types) != B:
+        raise ValueError(f"{len(types)} clothing types for {B} poses: give one, or one per pose")
+    seed = int(torch.randint(0, 2**62, (1,), generator=generator))
+    rng = np.random.default_rng(seed)
+    return torch.cat([density.sample(n, t, seed=rng, temperature=temperature) for t in types])
 
 
 def dress_grid(body: BodyModel, betas, poses, z, clothing_types, model=None) -> Dressed:
@@ -336,16 +367,30 @@ def _cloth_rgb(body, disp):
 
 
 def fig5_samples(body: BodyModel, n_shapes: int = 3, n_z: int = 3, types=CLOTHING_TYPES, pose="a-pose", model=None,
-                 seed: int = 0, temperature: float = 1.0, beta_scale: float = 1.0, window_size=None, path=None):
+                 seed: int = 0, temperature: float = 1.0, beta_scale: float = 1.0, window_size=None, path=None,
+                 sampler: str = "prior", density=None):
     """CAPE's Fig. 5: ``n_shapes`` unseen body shapes (:func:`unseen_betas`) × ``n_z`` codes per
     clothing type, one row per type, all in one scene (one scale, one floor per row). Returns
-    (Picture, Dressed) with the meshes in :func:`dress_grid` order (shape, pose, type, code)."""
+    (Picture, Dressed) with the meshes in :func:`dress_grid` order (shape, pose, type, code).
+    ``sampler='prior'``: the same ``n_z`` codes from N(0, temperature² I) for every type;
+    ``'gmm'``: each type's codes from its mixture (``density``, as :func:`dress`)."""
     model = _model(model)
     g = torch.Generator().manual_seed(int(seed))
-    z = temperature * torch.randn(n_z, model.config.nz, generator=g)
     betas = unseen_betas(n_shapes, beta_scale, num_betas=body.num_betas)
     p = named_pose(pose) if isinstance(pose, str) else pose
-    d = dress_grid(body, betas, p, z, list(types), model=model)
+    if sampler == "gmm":
+        zs = _mixture_codes(model, density, list(types), len(types), n_z, g, temperature).view(len(types), n_z, -1)
+        parts = [dress_grid(body, betas, p, zs[t], [ty], model=model) for t, ty in enumerate(types)]
+        S_, K_ = n_shapes, n_z
+        order = [torch.arange(len(types) * S_ * K_).view(len(types), S_, K_).permute(1, 0, 2).reshape(-1)]
+        cat = lambda f: torch.cat([getattr(q, f) for q in parts])[order[0]]  # noqa: E731  (type-major → shape-major)
+        d = Dressed(cat("vertices"), cat("body_vertices"), cat("disp"), cat("z"), cat("pose"),
+                    [parts[t].clothing[0] for s in range(S_) for t in range(len(types)) for _ in range(K_)], parts[0].faces)
+    elif sampler == "prior":
+        z = temperature * torch.randn(n_z, model.config.nz, generator=g)
+        d = dress_grid(body, betas, p, z, list(types), model=model)
+    else:
+        raise ValueError(f"sampler must be 'prior' (N(0, I)) or 'gmm' (the latent mixture), got {sampler!r}")
     S, T, K = n_shapes, len(types), n_z
     v = d.vertices.view(S, T, K, -1, 3)
     D = d.disp.view(S, T, K, -1, 3)

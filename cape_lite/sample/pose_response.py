@@ -11,7 +11,11 @@ knees, armpits):
 * ``data_mm`` / ``model_mm``: mean |ΔD| per vertex (mm) of the drape and of the model;
 * ``ratio``: model_mm / data_mm — 1 when the model moves the clothing as much as the drape;
 * ``correlation``: Σ ⟨ΔD_model, ΔD_data⟩ / (‖ΔD_model‖ ‖ΔD_data‖) over the region's vertices (the
-  cosine of the two stacked change fields, uncentred): 1 when the model moves it the same way.
+  cosine of the two stacked change fields, uncentred): 1 when the model moves it the same way;
+* ``correlation_low``: the same against the drape's change without its fold texture (the low band
+  of the graph spectrum, :mod:`cape_lite.data.detail`), and ``low_ceiling`` the correlation of
+  that low band with the whole change — what a model that got the garment-scale change exactly
+  right and the folds not at all would score as ``correlation``.
 
 The drape is quasi-static (a frame draped through its ramp is within a fraction of a millimetre of
 the same frame draped alone); each ramp still holds the A-pose before it and its end pose after it,
@@ -27,12 +31,13 @@ import torch
 from ..body.poses import NAMED_POSES
 from ..body.smpl import JOINT_NAMES, load_body_cached
 from ..data.clothing import CLOTHING_TYPES
+from ..data.detail import spectral_basis
 from ..data.drape import Draper
 from ..data.garments import make_garment, sample_factors
 from ..data.synthcape import transfer_weights
 from .generate import dress, encode
 
-__all__ = ["RAMPS", "REGIONS", "MIN_DATA_MM", "ramp_poses", "ramp_targets", "pose_response"]
+__all__ = ["RAMPS", "REGIONS", "MIN_DATA_MM", "ramp_poses", "ramp_targets", "pose_response", "fig6_beside_drape"]
 
 #: a region whose drape moves by less than this (mean |ΔD|, mm) along a ramp has nothing to follow
 MIN_DATA_MM = 0.05
@@ -76,29 +81,49 @@ def ramp_poses(end, frames: int = 20, hold: int = 6) -> np.ndarray:
 
 
 def ramp_targets(out_body, types=CLOTHING_TYPES, outfits_per_type: int = 2, ramps=None, frames: int = 20,
-                 hold: int = 6, seed: int = 0, sim_body=None, progress: bool = False) -> dict:
+                 hold: int = 6, seed: int = 0, sim_body=None, progress: bool = False, outfits=None) -> dict:
     """The drape's ground truth: fresh outfits (``outfits_per_type`` of each type, factors drawn
     with ``seed``, average shape) draped on ``sim_body`` (default the out body) through every
     ramp and transferred to ``out_body`` as SynthCAPE is. Returns {'types': [S], 'hem': (S, N)
-    bool, ramp: {'pose': (2, 72), 'disp': (S, 2, N, 3) start and end, 'covered': (S, 2, N)}}."""
+    bool, 'betas': (S, 10) the bodies' shapes, ramp: {'pose': (2, 72), 'disp': (S, 2, N, 3) start and end, 'covered': (S, 2, N)}}.
+
+    ``outfits``: instead of fresh ones, these outfits — dicts with 'type', 'factors' and 'betas'
+    (the subject's shape), e.g. :func:`cape_lite.data.synthcape.outfits` of a training set: the
+    model's outfits in poses it never saw them in."""
     ramps = RAMPS if ramps is None else ramps
     sim = sim_body if sim_body is not None else out_body
-    rng = np.random.default_rng(seed)
-    kinds = [t for t in types for _ in range(outfits_per_type)]
-    garments = [make_garment(sim, np.zeros(10), sample_factors(t, rng)) for t in kinds]
+    if outfits is None:
+        rng = np.random.default_rng(seed)
+        outfits = [dict(type=t, factors=sample_factors(t, rng), betas=np.zeros(10))
+                   for t in types for _ in range(outfits_per_type)]
+    for o in outfits:
+        if o.get("type") not in CLOTHING_TYPES:
+            raise ValueError(f"outfit type must be one of {CLOTHING_TYPES}, got {o.get('type')!r}")
+    kinds = [o["type"] for o in outfits]
+    shapes = np.stack([np.asarray(o.get("betas", np.zeros(10)), np.float64).reshape(10) for o in outfits])
+    garments = [make_garment(sim, b, o["factors"]) for o, b in zip(outfits, shapes)]
     idx, w = transfer_weights(sim, out_body) if sim is not out_body else (None, None)
     to_out = (lambda a: np.einsum("nk,...nkc->...nc", w, a[..., idx, :])) if idx is not None else (lambda a: a)
     hem = np.stack([g.hem for g in garments]).astype(np.float64)[..., None]
-    out = {"types": kinds, "hem": to_out(hem)[..., 0] >= 0.5}
+    out = {"types": kinds, "hem": to_out(hem)[..., 0] >= 0.5, "betas": shapes}
     draper = Draper(sim)
     for name, end in ramps.items():
         poses = ramp_poses(end, frames, hold)
-        r = draper.drape(garments, np.zeros((len(garments), 10)), np.repeat(poses[None], len(garments), 0), progress=progress)
+        r = draper.drape(garments, shapes, np.repeat(poses[None], len(garments), 0), progress=progress)
         ends = [hold - 1, frames - 1]  # both settled: a drape's first frames still carry its start
         D = r.disp[:, ends].double().cpu().numpy()
         cov = r.covered[:, ends].cpu().numpy().astype(np.float64)[..., None]
         out[name] = {"pose": poses[ends], "disp": to_out(D), "covered": to_out(cov)[..., 0] >= 0.5}
     return out
+
+
+def _cos(a, b) -> float:
+    d = np.linalg.norm(a) * np.linalg.norm(b)
+    return float((a * b).sum() / d) if d > 0 else float("nan")
+
+
+def _ramp_names(targets) -> list:
+    return [k for k in targets if k not in ("types", "hem", "betas")]
 
 
 def _region_masks(body, hem) -> dict:
@@ -119,7 +144,7 @@ def _region_masks(body, hem) -> dict:
 
 def pose_response(model, targets: dict | None = None, body=None, **target_kw) -> list:
     """Rows {'ramp', 'clothing', 'region', 'vertices', 'data_mm', 'model_mm', 'ratio',
-    'correlation'} per ramp × clothing type × region that the drape moves (by ``MIN_DATA_MM`` or
+    'correlation', 'correlation_low', 'low_ceiling'} per ramp × clothing type × region that the drape moves (by ``MIN_DATA_MM`` or
     more), and per ramp over every type (``clothing='all'``). ``targets`` from :func:`ramp_targets` (made here with ``target_kw`` when
     None, on the model's body). The model encodes each outfit's start frame (μ) and decodes it
     under the ramp's start and end poses."""
@@ -129,8 +154,9 @@ def pose_response(model, targets: dict | None = None, body=None, **target_kw) ->
     kinds = targets["types"]
     S = len(kinds)
     regions = _region_masks(body, targets["hem"])
+    basis = spectral_basis(body.faces.cpu().numpy(), body.num_vertices)
     rows = []
-    for name in (k for k in targets if k not in ("types", "hem")):
+    for name in _ramp_names(targets):
         t = targets[name]
         D = t["disp"]                                              # (S, 2, N, 3)
         mu, _ = encode(model, D[:, 0], np.repeat(t["pose"][:1], S, 0), kinds)
@@ -139,11 +165,13 @@ def pose_response(model, targets: dict | None = None, body=None, **target_kw) ->
                     model=model).disp.double().numpy().reshape(S, 2, -1, 3)
         d_data, d_model = D[:, 1] - D[:, 0], dec[:, 1] - dec[:, 0]
         both = t["covered"][:, 0] & t["covered"][:, 1]              # (S, N)
+        # the drape's change without its fold texture (the graph spectrum's low band)
+        low = basis.split(d_data * both[..., None])[0]
         for clothing in list(dict.fromkeys(kinds)) + ["all"]:
             rows_s = [s for s in range(S) if clothing in ("all", kinds[s])]
             for region, m in regions.items():
                 sel = both[rows_s] if m is None else both[rows_s] & (m[rows_s] if m.ndim == 2 else m[None])
-                a, b = d_model[rows_s][sel], d_data[rows_s][sel]
+                a, b, lo = d_model[rows_s][sel], d_data[rows_s][sel], low[rows_s][sel]
                 if len(a) == 0:
                     continue
                 data_mm, model_mm = 1000 * np.linalg.norm(b, axis=1).mean(), 1000 * np.linalg.norm(a, axis=1).mean()
@@ -153,5 +181,47 @@ def pose_response(model, targets: dict | None = None, body=None, **target_kw) ->
                 rows.append({"ramp": name, "clothing": clothing, "region": region, "vertices": int(sel.sum()),
                              "data_mm": float(data_mm), "model_mm": float(model_mm),
                              "ratio": float(model_mm / data_mm),
-                             "correlation": float((a * b).sum() / denom) if denom > 0 else float("nan")})
+                             "correlation": float((a * b).sum() / denom) if denom > 0 else float("nan"),
+                             "correlation_low": _cos(a, lo), "low_ceiling": _cos(lo, b)})
     return rows
+
+
+def fig6_beside_drape(model, body, targets: dict, outfit: int = 0, ramp: str = "arms up", clim_mm: float = 20.0,
+                      window_size=(1400, 520), path=None):
+    """CAPE's Fig. 6 with its ground truth beside it: one outfit of ``targets`` (from
+    :func:`ramp_targets`) at the ramp's end pose, as the drape made it and as the model decodes the
+    code μ of its start frame; then |ΔD| (mm, end − start) of the drape and of the model on the
+    canonical body, **on one fixed colour scale** 0 … ``clim_mm`` (an automatic scale would make any
+    change look large). Returns (Picture, {'data_mm', 'model_mm': (N,) |ΔD| per vertex, 'covered':
+    (N,) bool, 'data', 'model': (N, 3) ΔD in metres, 'hem': (N,) bool})."""
+    from ..viz import render_meshes
+    if ramp not in targets:
+        raise ValueError(f"no ramp {ramp!r} in the targets: they hold {_ramp_names(targets)}")
+    if not 0 <= outfit < len(targets["types"]):
+        raise ValueError(f"outfit must index the targets' {len(targets['types'])} outfits, got {outfit}")
+    if not (isinstance(clim_mm, (int, float)) and clim_mm > 0):
+        raise ValueError(f"clim_mm must be a positive number of millimetres, got {clim_mm!r}")
+    t, kind = targets[ramp], targets["types"][outfit]
+    betas = torch.as_tensor(targets.get("betas", np.zeros((len(targets["types"]), 10)))[outfit], dtype=torch.float32)
+    D = t["disp"][outfit]                                                     # (2, N, 3)
+    mu, _ = encode(model, D[:1], t["pose"][:1], [kind])
+    dec = dress(body, betas, t["pose"], [kind, kind], z=mu.repeat(2, 1), model=model)
+    cov = t["covered"][outfit, 0] & t["covered"][outfit, 1]
+    d_data = (D[1] - D[0]) * cov[:, None]
+    d_model = (dec.disp[1] - dec.disp[0]).double().numpy() * cov[:, None]
+    with torch.no_grad():
+        end = torch.as_tensor(t["pose"][1:], dtype=torch.float32)
+        drape_end = body(betas[None], end, displacements=torch.as_tensor(D[1:], dtype=torch.float32)).vertices[0]
+        cano = body(betas[None], torch.zeros(1, 72)).vertices[0]
+    mm = lambda d: 1000 * np.linalg.norm(d, axis=1)  # noqa: E731
+    from ..viz import clothing_rgb
+    pic = render_meshes([drape_end, dec.vertices[1], cano, cano], dec.faces,
+                        titles=[f"{kind}, {ramp}: the drape", "the model (code of the start frame)",
+                                "|ΔD| of the drape (mm)", "|ΔD| of the model (mm)"],
+                        scalars=[None, None, mm(d_data), mm(d_model)],
+                        rgb=[clothing_rgb(body.part_labels, torch.as_tensor(D[1])), clothing_rgb(body.part_labels, dec.disp[1]),
+                             None, None],
+                        clim=(0.0, float(clim_mm)), cmap="viridis", scalar_bar_title="|ΔD| (mm)",
+                        window_size=window_size, path=path)
+    return pic, {"data_mm": mm(d_data), "model_mm": mm(d_model), "covered": cov, "data": d_data, "model": d_model,
+                 "hem": np.asarray(targets["hem"][outfit], bool)}

@@ -16,7 +16,8 @@ Shapes (M = frames, N = body vertices, K = clothed vertices = ``mask.sum()``):
 * :func:`bootstrap_mean_ci` — an interval for a mean over frames that resamples whole sequences;
 * Table 2 reports, per method and split, mean ± std and median of those errors over every
   clothed vertex of every frame: on held-out sequences ('test') and on held-out motion types
-  ('unseen_pose'), as in the paper.
+  ('unseen_pose'), as in the paper, and on held-out subjects' outfits ('unseen_outfit', which the
+  paper's Table 2 does not have).
 """
 from __future__ import annotations
 
@@ -31,11 +32,11 @@ from ..nn.model import PatchDiscriminator
 from ..data.clothing import CLOTHING_TYPES, clothing_one_hot
 
 __all__ = ["per_vertex_errors", "frame_metrics", "model_reconstructor", "pca_reconstructor", "summarize",
-           "evaluate_models", "bootstrap_mean_ci", "generated_fields", "observer_accuracy", "ClothingTypeJudge", "sample_type_accuracy", "SPLITS",
+           "evaluate_models", "pose_linear_reconstructor", "bootstrap_mean_ci", "generated_fields", "observer_accuracy", "ClothingTypeJudge", "sample_type_accuracy", "SPLITS",
            "SPLIT_TITLES"]
 
-SPLITS = ("test", "unseen_pose")
-SPLIT_TITLES = {"test": "held-out sequences", "unseen_pose": "unseen poses"}
+SPLITS = ("test", "unseen_pose", "unseen_outfit")
+SPLIT_TITLES = {"test": "held-out sequences", "unseen_pose": "unseen poses", "unseen_outfit": "unseen outfits"}
 
 
 def _batch(data, j: np.ndarray) -> dict:
@@ -261,6 +262,14 @@ def pca_reconstructor(pca):
     return reconstruct
 
 
+def pose_linear_reconstructor(model):
+    """A reconstructor for a fitted :class:`~cape_lite.nn.baselines.PoseLinearBaseline` (it reads
+    the batch's ``rot`` and ``clo_label``)."""
+    def reconstruct(batch):
+        return torch.from_numpy(model.reconstruct(batch["disp"], batch["rot"], batch["clo_label"]))
+    return reconstruct
+
+
 def summarize(err) -> dict:
     """{'mean', 'std', 'median'} (mm) over every vertex of every frame of ``err`` (any shape,
     e.g. (M, K) from :func:`per_vertex_errors`); NaN for an empty array."""
@@ -273,7 +282,8 @@ def summarize(err) -> dict:
 def evaluate_models(models: dict, data, splits: dict, mask=None, split_names=SPLITS, batch_size: int = 64,
                     progress: bool = False) -> list:
     """Table 2's numbers: for each ``name → reconstruct`` of ``models`` and each split of
-    ``split_names`` ('test': held-out sequences, 'unseen_pose': held-out motion types; index
+    ``split_names`` ('test': held-out sequences, 'unseen_pose': held-out motion types,
+    'unseen_outfit': held-out subjects' outfits; index
     arrays from :func:`~cape_lite.data.datasets.split`), a row dict ``name, split, mean, std,
     median`` (mm, over the masked vertices of every frame) and ``n_frames``. An empty split
     gives NaN numbers and n_frames 0."""

@@ -21,7 +21,8 @@ __all__ = ["GeneratorStep", "DiscriminatorStep", "StepContext", "discriminator_u
 
 
 class GeneratorStep(nn.Module):
-    """The generator's training forward with ε given: z = μ + σ·ε, the reconstruction, μ, log σ².
+    """The generator's training forward with ε given: z = μ + σ·ε, the reconstruction, μ, log σ²
+    (the code encoded from ``enc_disp`` / ``enc_rot`` when given: cross-frame training).
     (``CAPE.forward`` draws ε from the global RNG; the trainer draws it from its own generator, for
     the whole global batch, so that 1 and N processes see the same numbers.) The module DDP wraps."""
 
@@ -29,8 +30,9 @@ class GeneratorStep(nn.Module):
         super().__init__()
         self.G = G
 
-    def forward(self, disp, rot, clo, eps):
-        mu, logvar = self.G.encode(disp, rot, clo)
+    def forward(self, disp, rot, clo, eps, enc_disp=None, enc_rot=None):
+        # cross-frame training encodes another frame (enc_disp, enc_rot) and decodes under rot
+        mu, logvar = self.G.encode(disp if enc_disp is None else enc_disp, rot if enc_rot is None else enc_rot, clo)
         z = mu + torch.exp(0.5 * logvar) * eps if logvar is not None else mu
         return self.G.decode(z, rot, clo), mu, logvar
 

@@ -8,8 +8,8 @@ that show what the data makes easy, and the paper's own numbers alongside. Taugh
   ``out_dir/<row>/seed-<s>/`` and measure it there (``metrics.npz``: each held-out frame's
   errors); the table is assembled from every finished run found in ``out_dir``, so several
   processes can share one folder, each training its own rows and seeds.
-* the measures, per frame of the 'test' (held-out sequences) and 'unseen_pose' (held-out motion
-  types) splits, over the clothed region (:func:`~cape_lite.train.evaluate.frame_metrics`): mean
+* the measures, per frame of the 'test' (held-out sequences), 'unseen_pose' (held-out motion
+  types) and 'unseen_outfit' (held-out subjects' outfits) splits, over the clothed region (:func:`~cape_lite.train.evaluate.frame_metrics`): mean
   per-vertex Euclidean error (Table 2's number), its error in the high band of the graph
   spectrum (``high_mm``: what smoothing loses, :mod:`cape_lite.data.detail`), and the angle between
   true and reconstructed surface normals (``normal_deg``);
@@ -39,8 +39,9 @@ from pathlib import Path
 import numpy as np
 
 from .._io import atomic_savez, atomic_write_bytes
-from .evaluate import SPLITS, SPLIT_TITLES, bootstrap_mean_ci, frame_metrics, model_reconstructor, pca_reconstructor
-from ..nn.baselines import TABLE2_MODELS, PCABaseline, PCAFileError, slug, table2_variants
+from .evaluate import (SPLITS, SPLIT_TITLES, bootstrap_mean_ci, frame_metrics, model_reconstructor, pca_reconstructor,
+                       pose_linear_reconstructor)
+from ..nn.baselines import TABLE2_MODELS, PCABaseline, PCAFileError, PoseLinearBaseline, slug, table2_variants
 from .checkpoint import dataset_hash, index_hash, relevant_model_dict, relevant_train_dict, CheckpointError
 from ..config import train_config, cache_dir, get_profile
 from .trainer import Trainer
@@ -385,8 +386,8 @@ def run_table2(profile=None, out_dir=None, nz: int = 18, data=None, retrain: boo
     a subset of the row names) and each of ``seeds`` (the networks' ``TrainConfig.seed``; PCA
     is deterministic and runs once), fit PCA or train the network into
     ``out_dir/<row>/seed-<s>/`` (a finished run is reused unless ``retrain``; an unfinished one
-    with the same configuration and data is resumed) and measure it on 'test' and 'unseen_pose'
-    over the clothed region (``metrics.npz`` there; reused when its run and data are the same).
+    with the same configuration and data is resumed) and measure it on 'test', 'unseen_pose' and
+    'unseen_outfit' (an empty split gets a row of NaN) over the clothed region (``metrics.npz`` there; reused when its run and data are the same).
     ``references``: the two :data:`REFERENCE_ROWS` too. Writes ``table2.csv`` (every measured
     run found in ``out_dir``, per seed), ``table2_summary.csv`` and ``table2.md``
     (:func:`summarize_table2`) and returns the per-seed rows of this call's runs.
@@ -411,7 +412,7 @@ def run_table2(profile=None, out_dir=None, nz: int = 18, data=None, retrain: boo
     splits = split(data) if splits is None else splits
     for s in ("train",) + SPLITS:
         if s not in splits:
-            raise ValueError(f"splits lacks {s!r}: expected {{'train', 'test', 'unseen_pose'}} index arrays (splits.split)")
+            raise ValueError(f"splits lacks {s!r}: expected {{'train', 'test', 'unseen_pose', 'unseen_outfit'}} index arrays (splits.split)")
     train_idx = np.asarray(splits["train"], dtype=np.int64)
     if train_idx.size == 0:
         raise ValueError("the training split is empty")
@@ -442,6 +443,12 @@ def run_table2(profile=None, out_dir=None, nz: int = 18, data=None, retrain: boo
             if not retrain and _load_metrics(folder, key) is not None:
                 continue
             rec = (first_frame_reconstructor if name == REFERENCE_ROWS[0] else sequence_mean_reconstructor)(data)
+        elif TABLE2_MODELS[name][0] == "pose-linear":  # seconds to fit: measured again when its run changed
+            key = {**eval_key, "run": _run_key(None, {"nz": nz, "pose_linear": True}, data, train_idx)}
+            if not retrain and _load_metrics(folder, key) is not None:
+                continue
+            t = train_idx
+            rec = pose_linear_reconstructor(PoseLinearBaseline(nz).fit(data.disp[t], data.rot[t], data.clo_label[t]))
         elif cfg is None:
             pca = _fit_pca(folder, nz, data, train_idx, retrain)
             key = {**eval_key, "run": _read_run(folder)["key"]}

@@ -172,6 +172,7 @@ class Trainer:
         self._arrays = tuple(torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))
                              for a in (data.disp, data.rot, data.clo_label))
         self._order = (None, None)
+        self._groups = self._partner_groups() if tc.cross_frame > 0 else None
         self._saved_step, self._last_save = None, time.monotonic()  # the checkpoint's step, when written
         # a second fresh fit() must start from these, not from the weights the first one left
         # (serialised: deepcopy cannot copy the sparse CSR sampling matrices)
@@ -234,6 +235,38 @@ class Trainer:
         epoch, b = divmod(int(step), self.steps_per_epoch)
         return self._epoch_batches(epoch)[b]
 
+    def _partner_groups(self):
+        """For cross-frame training: the training frames sorted by group (outfit or sequence), and
+        for every frame of the data the start and size of its group's run among them."""
+        tc, data = self.train_config, self.data
+        if tc.cross_frame_group == "outfit" and getattr(data, "outfit_id", None) is not None:
+            key = np.asarray(data.outfit_id, dtype=np.int64)
+        else:  # no outfit ids recorded: a sequence is one garment in CAPE's data and SynthCAPE's
+            key = np.asarray(data.seq_id, dtype=np.int64)
+        order = self.train_idx[np.argsort(key[self.train_idx], kind="stable")]
+        keys, start, count = np.unique(key[order], return_index=True, return_counts=True)
+        pos = np.searchsorted(keys, key[self.train_idx])
+        first, size = np.zeros(len(key), np.int64), np.zeros(len(key), np.int64)
+        first[self.train_idx], size[self.train_idx] = start[pos], count[pos]
+        return order, first, size
+
+    def partners_at(self, idx, step: int) -> np.ndarray:
+        """The frames whose codes the global batch ``idx`` is decoded from at optimiser step
+        ``step``: each frame itself, or with probability ``cross_frame`` a training frame of its
+        group drawn uniformly (itself included). From a generator seeded by (seed, step) alone:
+        every process, and a resumed run, draws the same partners."""
+        idx = np.asarray(idx)
+        if self._groups is None:
+            return idx
+        order, first, size = self._groups
+        rng = np.random.default_rng([int(self.train_config.seed), int(step), 0xC0DE])
+        swap, u = rng.random(len(idx)) < self.train_config.cross_frame, rng.random(len(idx))
+        if (size[idx] == 0).any():
+            raise ValueError("cross-frame training draws partners among the training frames: every frame of the "
+                             "batch must be one of train_idx")
+        other = order[first[idx] + np.minimum((u * size[idx]).astype(np.int64), size[idx] - 1)]
+        return np.where(swap, other, idx)
+
     def _batch_tensors(self, idx):
         t = torch.from_numpy(np.asarray(idx))
         cuda = self.device.type == "cuda"
@@ -285,13 +318,17 @@ class Trainer:
         weight = len(local) * self.world_size / len(idx)
         share = len(local) / len(idx)
         disp, rot, clo = self._batch_tensors(local)
+        enc_disp = enc_rot = None
+        if self._groups is not None:  # cross-frame training: codes from partner frames
+            src = self.partners_at(idx, self.step)[start:start + len(local)]
+            enc_disp, enc_rot, _ = self._batch_tensors(src)
         eps = None
         if self.model_config.variational:
             eps = torch.randn(len(idx), self.model_config.nz, generator=gen)[start:start + len(local)]
             eps = eps.to(self.device, non_blocking=True)
         G.train()
         with self._autocast():
-            recon, mu, logvar = ctx.g_step(disp, rot, clo, eps)
+            recon, mu, logvar = ctx.g_step(disp, rot, clo, eps, enc_disp, enc_rot)
         recon = recon.float()
         out, fake_logits = {}, None
         if D is not None:

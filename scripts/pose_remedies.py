@@ -1,0 +1,116 @@
+"""Why does CAPE's generator ignore the pose, and what makes it use it? Short course runs on
+SynthCAPE, each a switch of the configuration, measured by the pose response against the drape
+(:mod:`cape_lite.sample.pose_response`), the held-out reconstruction and the KL. The measurement
+behind the course profile's ``cross_frame`` (notebooks 04–05):
+
+    OMP_NUM_THREADS=1 python scripts/pose_remedies.py VARIANT --steps 400 --out DIR
+
+Appends a row per variant to ``--jsonl`` (default the shipped ``course-measurements.jsonl``).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import pickle
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+VARIANTS = {
+    # name: (ModelConfig overrides, TrainConfig overrides, LossWeights overrides), on top of the
+    # course profile as it stood when these were measured (the paper's objective: cross_frame 0)
+    "paper-objective": ({}, {"cross_frame": 0.0}, {}),
+    "kl-x10": ({}, {"cross_frame": 0.0}, {"kl": 8e-3}),
+    "kl-x100": ({}, {"cross_frame": 0.0}, {"kl": 8e-2}),
+    "condition-encoder": ({"condition_encoder": True}, {"cross_frame": 0.0}, {}),
+    "cross-outfit-0.5": ({}, {"cross_frame": 0.5}, {}),
+    "cross-outfit-1.0": ({}, {"cross_frame": 1.0}, {}),
+    "cross-sequence-1.0": ({}, {"cross_frame": 1.0, "cross_frame_group": "sequence"}, {}),
+    "cross-outfit-1.0-x1": ({}, {"cross_frame": 1.0, "disc_updates": 1}, {}),
+    "cross-outfit-1.0-nodisc": ({"discriminator": False}, {"cross_frame": 1.0}, {}),
+    "blend64": ({"pose_blend": 64}, {"cross_frame": 0.0}, {}),
+    "cross-outfit-1.0-blend64": ({"pose_blend": 64}, {"cross_frame": 1.0}, {}),
+    "cross-outfit-0.5-blend64": ({"pose_blend": 64}, {"cross_frame": 0.5}, {}),
+}
+
+
+def summarise(rows) -> dict:
+    """Over every type and covered vertex: per ramp (ratio, correlation), and their means."""
+    per = {r["ramp"]: (round(r["ratio"], 3), round(r["correlation"], 3)) for r in rows
+           if r["clothing"] == "all" and r["region"] == "covered"}
+    return {"pose_response": per,
+            "mean_ratio": round(float(np.mean([v[0] for v in per.values()])), 3),
+            "mean_correlation": round(float(np.mean([v[1] for v in per.values()])), 3)}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("variant", choices=sorted(VARIANTS))
+    ap.add_argument("--steps", type=int, default=400)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--val", type=int, default=512, help="held-out frames for the reconstruction error")
+    ap.add_argument("--targets", default=None, help="a pickle of ramp_targets to reuse (made and saved when missing)")
+    ap.add_argument("--jsonl", default=None)
+    a = ap.parse_args(argv)
+    import torch
+    from cape_lite.body.smpl import load_body_cached
+    from cape_lite.config import data_path, model_config, train_config
+    from cape_lite.data.splits import split
+    from cape_lite.data.synthcape import SynthSpec, make_synthcape
+    from cape_lite.sample import pose_response as pr
+    from cape_lite.train.trainer import Trainer
+    mo, to, lo = VARIANTS[a.variant]
+    tc0 = train_config("course")
+    tc = replace(tc0, seed=a.seed, max_steps=a.steps, loss_weights=replace(tc0.loss_weights, **lo), **to)
+    mc = model_config("course", **mo)
+    _, data = make_synthcape(SynthSpec.from_profile("course"), progress=False)
+    sp = split(data)
+    rng = np.random.default_rng(0)
+    val = {k: np.sort(rng.choice(sp[k], size=min(a.val, len(sp[k])), replace=False))
+           for k in ("test", "unseen_pose", "unseen_outfit")}
+    tr = Trainer(mc, tc, data, sp["train"], a.out, val_idx=val["test"], progress=False)
+    t0 = time.time()
+    tr.fit()
+    seconds = time.time() - t0
+    body = load_body_cached(mc.body)
+    tpath = Path(a.targets) if a.targets else None
+    if tpath is not None and tpath.exists():
+        targets = pickle.loads(tpath.read_bytes())
+    else:
+        targets = pr.ramp_targets(body, sim_body=load_body_cached("openbody-7k"))
+        if tpath is not None:
+            tpath.write_bytes(pickle.dumps(targets))
+    G = tr.model.eval()
+    with torch.no_grad():
+        rows = pr.pose_response(G, targets, body=body)
+        kl = _kl_nats(G, tr, val["test"])
+    row = {"variant": a.variant, "study": "pose_response", "steps": a.steps, "seed": a.seed, "s": round(seconds, 1),
+           "cross_frame": tc.cross_frame, "cross_frame_group": tc.cross_frame_group, "kl_weight": tc.loss_weights.kl,
+           "discriminator": mc.discriminator, "disc_updates": tc.disc_updates, "condition_encoder": mc.condition_encoder,
+           **{f"val_{k}_mm": round(tr.validate(v), 4) for k, v in val.items()},
+           "kl_nats": round(kl, 2), **summarise(rows)}
+    print(json.dumps(row))
+    out = Path(a.jsonl) if a.jsonl else data_path("checkpoints", "course-measurements.jsonl")
+    with open(out, "a") as f:
+        f.write(json.dumps(row) + "\n")
+    return 0
+
+
+def _kl_nats(G, tr, idx) -> float:
+    """The mean KL(q(z|x) ‖ N(0, I)) per frame, in nats, over the frames ``idx``."""
+    import torch
+    tot, n = 0.0, 0
+    for i in range(0, len(idx), 64):
+        disp, rot, clo = tr._batch_tensors(idx[i:i + 64])
+        mu, logvar = G.encode(disp, rot, clo)
+        tot += float((0.5 * (mu ** 2 + logvar.exp() - 1 - logvar)).sum())
+        n += len(disp)
+    return tot / n
+
+
+if __name__ == "__main__":
+    sys.exit(main())
