@@ -52,7 +52,8 @@ NB ?= [0-9][0-9]_*.ipynb
 notebooks: setup
 	cd notebooks && for nb in $(NB); do \
 		echo "== $$nb"; CAPE_LITE_PROFILE=$(PROFILE) ../$(BIN)/jupyter nbconvert --to notebook --execute --inplace \
-		--ExecutePreprocessor.timeout=1800 "$$nb" || exit 1; done
+		--ExecutePreprocessor.timeout=1800 "$$nb" || exit 1; \
+		../$(BIN)/python ../scripts/strip_dead_views.py "$$nb"; done
 
 bench: setup
 	for b in benchmarks/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done

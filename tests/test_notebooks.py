@@ -87,3 +87,11 @@ def test_all_committed_outputs_come_from_one_library_and_the_course_profile():
     assert len(lines) == 1, ("the notebooks were executed by different libraries (re-run `make notebooks`): "
                              + "; ".join(f"{k}: {v[0] if v else 'none'}" for k, v in stamps.items()))
     assert "profile 'course'" in next(iter(lines)), "the committed outputs must be a `course` run"
+
+
+def test_no_views_of_dead_servers(notebook):
+    # an iframe to a kernel's local trame server is dead once the kernel stops (make notebooks strips them)
+    path, nb = notebook
+    import re
+    assert not re.search(r"<iframe src='http://(127\.0\.0\.1|localhost):\d+", json.dumps(nb)), \
+        f"{path.name}: a saved output or widget state embeds a view of a local server (python scripts/strip_dead_views.py)"
