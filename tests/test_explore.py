@@ -184,7 +184,7 @@ def test_cli_explore_refuses_a_missing_or_foreign_checkpoint(tmp_path, capsys):
 def test_temperature_rescales_the_random_draw(ex):
     ex.random()
     z1 = ex.z.copy()
-    ex.set(temperature=0.0)                    # the same draw, no offset: the mixture component's mean
+    ex.set(temperature=0.0)                    # the same draw, no offset: the type's mean code
     z0 = ex.z.copy()
     ex.set(temperature=2.0)
     z2 = ex.z.copy()

@@ -24,7 +24,7 @@ flight per browser session in the app.
 The sliders move z along the principal axes of the training posterior
 (:func:`cape_lite.sample.generate.posterior_axes`), in posterior stds; "random z" draws from the
 checkpoint's latent mixture (``cape_lite.nn.latent``) when there is one, else from N(0, T² I); the
-temperature T rescales the current random draw at once (the same draw, its offset scaled).
+temperature T rescales the current random draw at once (the same draw, its offset from the type's mean code scaled).
 """
 from __future__ import annotations
 
@@ -113,9 +113,15 @@ class FrameMaker:
 
     def random_z(self, clothing: str, seed: int, temperature: float) -> np.ndarray:
         """The random code of draw ``seed`` at ``temperature``: the same seed at another T is the
-        same draw with its offset rescaled (a scikit-learn mixture ignores T)."""
+        same draw with its offset from the type's mean code rescaled (the prior's mean is 0; a
+        mixture's is its weighted mean of the component means — its components can be as tight as
+        one training outfit each, so scaling the offset within a component would barely move the
+        outfit); a scikit-learn mixture ignores T."""
         if self.gmm is not None and hasattr(self.gmm, "per_type"):  # a cape_lite.nn.latent.LatentDensity
-            return self.gmm.sample(1, clothing_type=clothing, seed=seed, temperature=temperature)[0].numpy()
+            g = self.gmm.mixture(clothing)
+            draw = self.gmm.sample(1, clothing_type=clothing, seed=seed)[0].numpy().astype(np.float64)
+            centre = (np.asarray(g.weights)[:, None] * np.asarray(g.means)).sum(0)
+            return (centre + temperature * (draw - centre)).astype(np.float32)
         if self.gmm is not None:  # scikit-learn's GaussianMixture (e.g. the release's pretrained_gmm.pkl)
             self.gmm.random_state = seed
             return np.asarray(self.gmm.sample(1)[0], np.float32).reshape(-1)
