@@ -102,12 +102,11 @@ def main(argv=None) -> int:
 
 def _kl_nats(G, tr, idx) -> float:
     """The mean KL(q(z|x) ‖ N(0, I)) per frame, in nats, over the frames ``idx``."""
-    import torch
+    from cape_lite.nn.losses import kl_divergence  # Eq. 7, the batch's mean
     tot, n = 0.0, 0
     for i in range(0, len(idx), 64):
         disp, rot, clo = tr._batch_tensors(idx[i:i + 64])
-        mu, logvar = G.encode(disp, rot, clo)
-        tot += float((0.5 * (mu ** 2 + logvar.exp() - 1 - logvar)).sum())
+        tot += float(kl_divergence(*G.encode(disp, rot, clo))) * len(disp)
         n += len(disp)
     return tot / n
 
