@@ -46,14 +46,12 @@ test: setup
 	CAPE_LITE_PROFILE=$(TEST_PROFILE) $(BIN)/python -m pytest tests -q
 	CAPE_LITE_PROFILE=$(TEST_PROFILE) $(BIN)/python -m pytest --nbval-lax --nbval-current-env notebooks -q -p no:cacheprovider
 
-# execute every notebook under the course profile and save its outputs (what is committed);
+# execute every notebook under the course profile and save its outputs (what is committed), with
+# each one's wall time in notebooks/timings.json (chapter 00 runs last and prints them);
 # `make notebooks NB=06_sampling_and_latent_space.ipynb` runs one
-NB ?= [0-9][0-9]_*.ipynb
+NB ?=
 notebooks: setup
-	cd notebooks && for nb in $(NB); do \
-		echo "== $$nb"; CAPE_LITE_PROFILE=$(PROFILE) ../$(BIN)/jupyter nbconvert --to notebook --execute --inplace \
-		--ExecutePreprocessor.timeout=1800 "$$nb" || exit 1; \
-		../$(BIN)/python ../scripts/strip_dead_views.py "$$nb"; done
+	$(BIN)/python scripts/run_notebooks.py --profile $(PROFILE) $(NB)
 
 bench: setup
 	for b in benchmarks/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done

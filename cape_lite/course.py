@@ -9,7 +9,7 @@ from .train.evaluate import bootstrap_mean_ci  # the notebooks' interval (it liv
 from .viz import SKIN
 
 __all__ = ["Checker", "as_array", "bootstrap_mean_ci", "with_floor", "fitted_range", "show_widget", "epoch_printer",
-           "library_stamp", "STAMP_PREFIX"]
+           "library_stamp", "STAMP_PREFIX", "Claim", "Scorecard", "VERDICTS"]
 
 #: the first words of :func:`library_stamp`'s line (tests find it in the committed outputs)
 STAMP_PREFIX = "library:"
@@ -182,3 +182,107 @@ def epoch_printer(total_epochs: int):
         print(f"epoch {int(row['epoch']):>3d}/{total_epochs} | step {int(row.get('step', trainer.step)):>5d}{loss_s}{val_s}"
               f" | {time.perf_counter() - t0[0]:.0f} s", flush=True)
     return callback
+
+
+# ---------------------------------------------------------------------------------------------
+# the chapter's scorecard: which of the paper's claims this chapter tests, and how they came out
+
+#: the verdicts :class:`Claim` can give, in the order a scorecard lists them
+VERDICTS = ("reproduced", "reversed", "inconclusive", "not testable here")
+
+
+class Claim:
+    """One claim of the paper, stated as a measured quantity and the side of a threshold the paper
+    puts it on: ``holds_if='<'`` means the paper claims ``value < threshold`` (e.g. CAPE's error
+    minus PCA's below 0). The verdict comes from the interval, never from the point value alone:
+    *reproduced* when the whole interval is on the paper's side, *reversed* when the whole
+    interval is on the other side, *inconclusive* when it straddles the threshold. ``value=None``
+    is a claim this chapter cannot test; ``why`` says why (required then).
+
+    ``paper`` is the paper's own number or wording, as cited (a string: it is quoted, not
+    measured)."""
+
+    def __init__(self, claim: str, paper: str, value=None, interval=None, holds_if: str = "<",
+                 threshold: float = 0.0, unit: str = "", why: str = "", digits: int = 2):
+        if holds_if not in ("<", ">"):
+            raise ValueError(f"Claim {claim!r}: holds_if must be '<' or '>', got {holds_if!r}")
+        if value is None:
+            if not why:
+                raise ValueError(f"Claim {claim!r}: a claim without a value needs why= (why it is not testable here)")
+            interval = None
+        else:
+            value = float(value)
+            if not np.isfinite(value):
+                raise ValueError(f"Claim {claim!r}: value must be finite, got {value}")
+            if interval is None:
+                raise ValueError(f"Claim {claim!r}: a measured claim needs its interval=(low, high) "
+                                 "(the verdict is read from the interval)")
+            lo, hi = (float(v) for v in interval)
+            if not (np.isfinite(lo) and np.isfinite(hi) and lo <= hi):
+                raise ValueError(f"Claim {claim!r}: interval must be finite (low, high) with low ≤ high, got {interval}")
+            interval = (lo, hi)
+        self.claim, self.paper, self.value, self.interval = claim, paper, value, interval
+        self.holds_if, self.threshold, self.unit, self.why, self.digits = holds_if, float(threshold), unit, why, digits
+
+    @property
+    def verdict(self) -> str:
+        if self.value is None:
+            return "not testable here"
+        lo, hi = self.interval
+        on_side = (lambda v: v < self.threshold) if self.holds_if == "<" else (lambda v: v > self.threshold)
+        if on_side(lo) and on_side(hi):
+            return "reproduced"
+        if not on_side(lo) and not on_side(hi) and lo != self.threshold and hi != self.threshold:
+            return "reversed"
+        return "inconclusive"
+
+    def ours(self) -> str:
+        if self.value is None:
+            return self.why
+        f = f"{{:+.{self.digits}f}}" if self.threshold == 0 else f"{{:.{self.digits}f}}"
+        u = f" {self.unit}" if self.unit else ""
+        lo, hi = self.interval
+        return f"{f.format(self.value)}{u} [{f.format(lo)}, {f.format(hi)}] (paper's side: {self.holds_if} {self.threshold:g})"
+
+    def __repr__(self):
+        return f"Claim({self.claim!r}: {self.verdict})"
+
+
+class Scorecard:
+    """The paper's claims a chapter tests, with ours beside the paper's and a verdict each. Shown
+    as a Markdown table in a notebook (and as plain text elsewhere); every cell of it is generated
+    from the numbers passed in, so a re-run cannot leave it stale."""
+
+    def __init__(self, chapter: str, claims):
+        claims = list(claims)
+        if not claims or not all(isinstance(c, Claim) for c in claims):
+            raise TypeError("Scorecard needs a non-empty list of Claim objects")
+        self.chapter, self.claims = chapter, claims
+
+    @property
+    def verdicts(self) -> dict:
+        return {c.claim: c.verdict for c in self.claims}
+
+    def counts(self) -> dict:
+        out = {v: 0 for v in VERDICTS}
+        for c in self.claims:
+            out[c.verdict] += 1
+        return out
+
+    def _rows(self):
+        esc = lambda s: str(s).replace("|", "\\|")
+        return [(esc(c.claim), esc(c.paper), esc(c.ours()), c.verdict) for c in self.claims]
+
+    def _repr_markdown_(self) -> str:
+        n = self.counts()
+        head = (f"**Scorecard — {self.chapter}:** " + ", ".join(f"{k} {v}" for k, v in n.items() if v) + "\n\n"
+                "| the paper's claim | the paper | ours [95 % interval] | verdict |\n|---|---|---|---|\n")
+        return head + "\n".join(f"| {a} | {b} | {c} | **{d}** |" for a, b, c, d in self._rows())
+
+    def __str__(self) -> str:
+        lines = [f"Scorecard — {self.chapter}"]
+        for a, b, c, d in self._rows():
+            lines.append(f"  [{d}] {a}\n      paper: {b}\n      ours:  {c}")
+        return "\n".join(lines)
+
+    __repr__ = __str__

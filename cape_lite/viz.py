@@ -17,7 +17,8 @@ if not os.environ.get("DISPLAY") and "VTK_DEFAULT_OPENGL_WINDOW" not in os.envir
     os.environ["VTK_DEFAULT_OPENGL_WINDOW"] = "vtkOSOpenGLRenderWindow"
 
 __all__ = ["to_polydata", "render_meshes", "side_by_side", "Picture", "SKIN", "part_colors", "VIEWS", "NEUTRAL",
-           "NEUTRAL_MATERIAL", "render_grid", "render_frames", "render_neutral", "camera_framing", "clothing_rgb"]
+           "NEUTRAL_MATERIAL", "render_grid", "render_frames", "render_neutral", "camera_framing", "clothing_rgb",
+           "closeup", "scale_bar", "render_closeups"]
 
 SKIN = "#d9b8a0"
 # head, neck, torso, pelvis, upper arm, forearm, hand, thigh, shin, foot
@@ -322,30 +323,87 @@ def render_neutral(meshes, faces, titles=None, view="front", window_size=(900, 6
     return render_meshes(meshes, faces, titles=titles, view=view, window_size=window_size, color=NEUTRAL, path=path)
 
 
+def closeup(vertices, faces, centre, radius: float = 0.2, view="side", values=None, clim=None, cmap="YlOrRd",
+            size: int = 340, supersample: int = 3) -> np.ndarray:
+    """A (size, size, 3) uint8 close-up of a whole mesh (N, 3) around ``centre`` (3,): a parallel
+    camera from ``view`` (one of ``VIEWS``) frames a square ``2 · radius`` metres wide, so the picture
+    has a known metric scale (:func:`scale_bar`) and no cut edges; rendered at ``supersample`` × the
+    size and downsampled (anti-aliased). Without ``values`` the neutral material (folds read from the
+    shading); with per-vertex ``values`` (N,) coloured by ``cmap`` on the fixed range ``clim``."""
+    import pyvista as pv
+    from PIL import Image
+    v = _np(vertices).astype(np.float64)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"closeup: vertices must be (N, 3), got {v.shape}")
+    if view not in VIEWS:
+        raise ValueError(f"closeup: view must be one of {sorted(VIEWS)}, got {view!r}")
+    if not radius > 0:
+        raise ValueError(f"closeup: radius must be > 0 (metres), got {radius}")
+    c = _np(centre).astype(np.float64).reshape(3)
+    d = np.asarray(VIEWS[view], dtype=np.float64)
+    d /= np.linalg.norm(d)
+    pl = pv.Plotter(off_screen=True, window_size=(supersample * size, supersample * size), border=False)
+    pl.set_background("white")
+    mesh = to_polydata(v, faces)
+    if values is None:
+        pl.add_mesh(mesh, **NEUTRAL_MATERIAL)
+    else:
+        vals = _np(values).astype(np.float64).reshape(-1)
+        if len(vals) != len(v):
+            raise ValueError(f"closeup: values must be one per vertex ({len(v)}), got {len(vals)}")
+        if clim is None:
+            raise ValueError("closeup: values need a fixed clim=(low, high) (pictures compared side by side share it)")
+        mesh["values"] = vals
+        pl.add_mesh(mesh, scalars="values", cmap=cmap, clim=list(clim), show_scalar_bar=False,
+                    smooth_shading=True, ambient=0.18, diffuse=0.85, specular=0.15)
+    up = (0.0, 0.0, -1.0) if view == "top" else (0.0, 1.0, 0.0)
+    pl.camera_position = [tuple(c + 2.0 * d), tuple(c), up]
+    pl.enable_parallel_projection()
+    pl.camera.parallel_scale = radius   # half the picture's height, in metres
+    img = Image.fromarray(pl.screenshot(return_img=True)).resize((size, size), Image.LANCZOS)
+    pl.close()
+    return np.asarray(img.convert("RGB"))
+
+
+def scale_bar(ax, radius: float, size: int, cm: float = 5.0, color="black") -> None:
+    """Draw a ``cm`` centimetre bar in the lower left of a matplotlib axis showing a
+    :func:`closeup` of ``radius`` metres rendered at ``size`` pixels."""
+    px = cm / 100 * size / (2 * radius)
+    x0, y0 = 0.06 * size, 0.94 * size
+    ax.plot([x0, x0 + px], [y0, y0], color=color, lw=3, solid_capstyle="butt")
+    ax.text(x0 + px / 2, y0 - 0.02 * size, f"{cm:g} cm", ha="center", va="bottom", fontsize=8, color=color)
+
+
 def render_closeups(meshes, faces, centers, radius: float = 0.18, titles=None, view="front",
-                    window_size=(900, 450), path=None) -> Picture:
-    """Shaded close-ups in the neutral material (folds read from the shading; no colours):
-    each mesh (N, 3) cropped to the triangles within ``radius`` (m) of its centre (3,), one
-    panel each, the camera framing the crop. ``view``: one of ``VIEWS`` or one per panel.
+                    size: int = 300, values=None, clim=None, bar_cm: float = 5.0, path=None) -> Picture:
+    """Close-ups (:func:`closeup`) of each mesh (N, 3) round its centre (3,), side by side, each
+    titled and with a ``bar_cm`` scale bar. ``view``: one of ``VIEWS`` or one per panel;
+    ``values``: None or one (N,) array per mesh, all on the one range ``clim``.
     Used by notebook 02 for elbows and knees."""
-    f = _np(faces).astype(np.int64)
-    crops = []
-    for v, c in zip(meshes, centers):
-        v = _np(v).astype(np.float64)
-        near = np.linalg.norm(v - _np(c).astype(np.float64).reshape(1, 3), axis=1) < radius
-        keep = near[f].all(1)
-        if not keep.any():
-            raise ValueError(f"render_closeups: no triangle within {radius} m of the centre {np.round(_np(c), 3)}")
-        used = np.unique(f[keep])
-        remap = np.full(len(v), -1, np.int64)
-        remap[used] = np.arange(len(used))
-        crops.append((v[used], remap[f[keep]]))
-    # panels share faces in render_meshes: render each crop alone and put them side by side
-    pics = [render_meshes([cv], cf, titles=[titles[i]] if titles else None,
-                          view=view[i] if isinstance(view, (list, tuple)) else view,
-                          window_size=(window_size[0] // len(crops), window_size[1]), color=NEUTRAL)
-            for i, (cv, cf) in enumerate(crops)]
-    pic = side_by_side(pics)
+    import matplotlib
+    import matplotlib.pyplot as plt
+    from PIL import Image
+    import io
+    n = len(meshes)
+    views = list(view) if isinstance(view, (list, tuple)) else [view] * n
+    vals = list(values) if values is not None else [None] * n
+    if not (len(centers) == len(views) == len(vals) == n) or (titles is not None and len(titles) != n):
+        raise ValueError("render_closeups: one centre, view, values array and title per mesh")
+    with matplotlib.rc_context({"figure.dpi": 100}):
+        fig, axes = plt.subplots(1, n, figsize=(n * size / 100, size / 100 + (0.3 if titles else 0)), squeeze=False)
+        for i, ax in enumerate(axes[0]):
+            ax.imshow(closeup(meshes[i], faces, centers[i], radius, views[i], vals[i], clim, size=size))
+            scale_bar(ax, radius, size, bar_cm)
+            if titles:
+                ax.set_title(titles[i], fontsize=9)
+            ax.set_axis_off()
+        fig.tight_layout(pad=0.2)
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", facecolor="white")
+        plt.close(fig)
+    pic = Picture(Image.open(io.BytesIO(buf.getvalue())).convert("RGB"))
     if path is not None:
         pic.save(path)
     return pic
+
+

@@ -184,3 +184,37 @@ def test_notebook05_train_from_scratch_path(tmp_path):
     assert "epoch   1/" in text                                   # the per-epoch lines of epoch_printer
     assert "per-vertex errors equal the library's: True" in text
     assert "this run, held-out sequences" in text
+
+
+def test_scorecard_verdicts_come_from_the_interval():
+    from cape_lite.course import Claim, Scorecard
+    better = Claim("CAPE beats PCA", paper="5.54 vs 5.65 mm", value=-0.13, interval=(-0.17, -0.09), unit="mm")
+    worse = Claim("the discriminator helps", paper="5.54 vs 5.65 mm", value=0.37, interval=(0.35, 0.39), unit="mm")
+    unsure = Claim("edge loss helps", paper="5.54 vs 5.93 mm", value=-0.30, interval=(-0.5, 0.1), unit="mm")
+    fools = Claim("samples fool raters", paper="35 %", value=0.05, interval=(0.03, 0.07), holds_if=">", threshold=0.2)
+    untested = Claim("real scans", paper="Table 2", why="needs the CAPE scans")
+    card = Scorecard("chapter 05", [better, worse, unsure, fools, untested])
+    assert [c.verdict for c in card.claims] == ["reproduced", "reversed", "inconclusive", "reversed", "not testable here"]
+    assert card.counts() == {"reproduced": 1, "reversed": 2, "inconclusive": 1, "not testable here": 1}
+    md = card._repr_markdown_()
+    assert md.count("\n|") == 7  # header, rule, five claims
+    assert "**reversed**" in md and "[-0.17, -0.09]" in md
+    assert "needs the CAPE scans" in str(card)
+    # the point value alone never decides: a point on the paper's side with a straddling interval is inconclusive
+    assert Claim("c", "p", value=-0.2, interval=(-0.4, 0.0)).verdict == "inconclusive"
+
+
+def test_scorecard_rejects_claims_it_cannot_judge():
+    from cape_lite.course import Claim, Scorecard
+    with pytest.raises(ValueError, match="interval"):
+        Claim("c", "p", value=1.0)
+    with pytest.raises(ValueError, match="why"):
+        Claim("c", "p")
+    with pytest.raises(ValueError, match="holds_if"):
+        Claim("c", "p", value=1.0, interval=(0, 2), holds_if="=")
+    with pytest.raises(ValueError, match="finite"):
+        Claim("c", "p", value=float("nan"), interval=(0, 1))
+    with pytest.raises(ValueError, match="low ≤ high"):
+        Claim("c", "p", value=1.0, interval=(2, 0))
+    with pytest.raises(TypeError, match="Claim"):
+        Scorecard("x", [])

@@ -486,3 +486,12 @@ def test_pose_linear_baseline_recovers_a_linear_pose_effect_per_type():
         PoseLinearBaseline().encode(disp[:1], rot[:1], clo[:1])
     with pytest.raises(ValueError, match="alpha"):
         PoseLinearBaseline(alpha=0)
+
+
+def test_the_papers_table2_is_cited_under_the_course_row_names():
+    from cape_lite.nn.baselines import TABLE2_MODELS
+    from cape_lite.train.table2 import PAPER_TABLE2
+    assert set(PAPER_TABLE2) <= set(TABLE2_MODELS)
+    # what the paper claims: CAPE lowest on both sexes among its rows
+    for sex in (0, 1):
+        assert min(PAPER_TABLE2, key=lambda k: PAPER_TABLE2[k][sex]) == "CAPE"

@@ -220,3 +220,18 @@ def test_the_fits_take_the_callers_config_and_never_read_the_environment(body, e
         smplify(body, examples.keypoints, examples.camera, None)
     with pytest.raises(TypeError, match="FitConfig"):
         smplify_cape(body, examples.keypoints, examples.masks, examples.camera, examples.clothing, None)
+
+
+@pytest.mark.slow
+def test_table3_names_the_generator_and_data_it_measured(tmp_path):
+    # a Table 3 file is read beside the generator shipped with it: its header must say which one
+    import hashlib
+    from cape_lite.fit.table3 import run_table3
+    from cape_lite.sample.generate import PRETRAINED_PATH
+    out = tmp_path / "t3.csv"
+    res = run_table3("ci", n=4, out=out, progress=False)
+    head = out.read_text().splitlines()[0]
+    digest = hashlib.sha256(PRETRAINED_PATH.read_bytes()).hexdigest()[:10]
+    assert f"generator={digest}" in head and "profile=ci" in head and "n=4" in head
+    assert len(res["rows"]) == 4 and all(r["smplify_m2"] > 0 and r["smplify_cape_m2"] > 0 for r in res["rows"])
+    assert not list(tmp_path.glob("*.tmp*")), "the file is written atomically"

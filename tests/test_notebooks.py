@@ -95,3 +95,44 @@ def test_no_views_of_dead_servers(notebook):
     import re
     assert not re.search(r"<iframe src='http://(127\.0\.0\.1|localhost):\d+", json.dumps(nb)), \
         f"{path.name}: a saved output or widget state embeds a view of a local server (python scripts/strip_dead_views.py)"
+
+
+def test_every_number_in_the_prose_is_printed_beside_it(notebook):
+    # a sentence that quotes a measured number must stay true when its cells are re-run: the
+    # number comes from an output of its section, or is declared as the paper's / a setting
+    from _notebook_numbers import problems
+    path, nb = notebook
+    found = problems(nb)
+    assert not found, f"{path.name}: prose numbers no output beside them prints:\n" + "\n".join(found)
+
+
+def _nb(*cells):
+    out = []
+    for kind, src, printed in cells:
+        c = {"cell_type": kind, "source": src, "metadata": {}}
+        if kind == "code":
+            c["outputs"] = [{"output_type": "stream", "name": "stdout", "text": printed}]
+        out.append(c)
+    return {"cells": out}
+
+
+def test_the_number_check_sees_stale_rounded_declared_and_sectioned_numbers():
+    from _notebook_numbers import problems
+    ok = _nb(("markdown", "## Table 2", ""), ("code", "", "CAPE 2.4812 mm, fooling 0.157"),
+             ("markdown", "CAPE: 2.48 mm, raters fooled 15.7 % of the time (95 % interval).", ""))
+    assert problems(ok) == []
+    stale = _nb(("markdown", "## Table 2", ""), ("code", "", "CAPE 2.4812 mm"), ("markdown", "CAPE: 2.44 mm.", ""))
+    assert len(problems(stale)) == 1 and "2.44" in problems(stale)[0]
+    # precision: 2.5 mm is what 2.4812 rounds to, 2.4 mm is not
+    assert problems(_nb(("code", "", "2.4812"), ("markdown", "about 2.5 mm", ""))) == []
+    assert len(problems(_nb(("code", "", "2.4812"), ("markdown", "about 2.4 mm", "")))) == 1
+    # another section's output does not count
+    other = _nb(("code", "", "CAPE 2.48 mm"), ("markdown", "## Next", ""), ("markdown", "CAPE: 2.48 mm.", ""))
+    assert len(problems(other)) == 1
+    # declared numbers pass only with a reason and only while the text still quotes them
+    cited = "<!-- not measured here: 5.54 mm (the paper's Table 2) -->\nThe paper: 5.54 mm."
+    assert problems(_nb(("markdown", cited, ""))) == []
+    assert len(problems(_nb(("markdown", "<!-- not measured here: 5.54 mm -->\nThe paper: 5.54 mm.", "")))) == 1
+    assert len(problems(_nb(("markdown", "<!-- not measured here: 5.54 mm (paper) -->\nThe paper: 5.65 mm.", "")))) == 2
+    # code spans and LaTeX are not prose
+    assert problems(_nb(("markdown", "`sigma = 5 mm` and $\\theta = 90°$", ""))) == []

@@ -1,6 +1,8 @@
 """cape_lite.fit.render: camera, hard rasteriser, soft silhouette (forward, gradients, culling)."""
 import math
 
+import numpy as np
+
 import pytest
 import torch
 
@@ -173,3 +175,27 @@ def test_bad_input(body, posed):
         Camera(torch.zeros(1, 2), torch.zeros(1, 2), torch.eye(3)[None], torch.zeros(1, 3), (8, 8))
     with pytest.raises(RenderError, match="shapes"):
         mask_iou(torch.zeros(1, 4, 4), torch.zeros(1, 4, 5))
+
+
+def test_closeup_has_a_known_metric_scale_and_whole_mesh():
+    # a 10 cm × 10 cm square seen face-on in a 20 cm picture fills the middle half of each side
+    from cape_lite.viz import closeup, render_closeups
+    xs = np.linspace(-0.05, 0.05, 11)
+    X, Y = np.meshgrid(xs, xs)
+    v = np.stack([X.ravel(), Y.ravel(), np.zeros(X.size)], 1)
+    idx = np.arange(121).reshape(11, 11)
+    f = np.concatenate([np.stack([idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[:-1, 1:].ravel()], 1),
+                        np.stack([idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()], 1)])
+    img = closeup(v, f, (0, 0, 0), radius=0.1, view="front", size=120, supersample=2)
+    assert img.shape == (120, 120, 3) and img.dtype == np.uint8
+    covered = (img < 245).any(axis=2)
+    rows, cols = np.where(covered)
+    assert abs(rows.min() - 30) <= 3 and abs(rows.max() - 90) <= 3 and abs(cols.min() - 30) <= 3 and abs(cols.max() - 90) <= 3
+    hot = closeup(v, f, (0, 0, 0), 0.1, "front", values=np.full(121, 20.0), clim=(0, 20), size=60, supersample=1)
+    assert (hot[30, 30].astype(int)[0] - hot[30, 30].astype(int)[2]) > 60, "values at the top of clim are red"
+    with pytest.raises(ValueError, match="clim"):
+        closeup(v, f, (0, 0, 0), values=np.zeros(121))
+    with pytest.raises(ValueError, match="view"):
+        closeup(v, f, (0, 0, 0), view="sideways")
+    pic = render_closeups([v, v], f, [(0, 0, 0)] * 2, radius=0.1, titles=["a", "b"], size=80)
+    assert pic.pil.size[0] >= 160

@@ -369,6 +369,35 @@ def test_study_render_is_cached_and_identical_for_identical_input(tmp_path):
     assert im.shape == (90, 60, 3) and (im < 250).any() and (im[0, 0] == 255).all()
 
 
+def test_study_pairs_share_one_garment_colouring(tmp_path):
+    # colours from where either field is cloth: the same on both images, so only geometry differs
+    from PIL import Image
+    from cape_lite.body.smpl import load_body_cached
+    from cape_lite.study import RenderSettings, pair_colours, render_study_image, study_camera
+    from cape_lite.viz import TOP_RGB
+    body = load_body_cached("openbody-2k")
+    v = body(np.zeros((1, 10)), np.zeros((1, 72))).vertices[0].numpy()
+    labels = np.asarray(body.part_labels)
+    from cape_lite.body.smpl import PART_NAMES
+    torso = labels == PART_NAMES.index("torso")
+    real, fake = np.zeros((len(v), 3)), np.zeros((len(v), 3))
+    real[torso, 2], fake[torso & (v[:, 1] > np.median(v[torso, 1])), 2] = 0.01, 0.01   # the fake covers less
+    rgb = pair_colours(body, real, fake)
+    assert (rgb == pair_colours(body, fake, real)).all(), "the colouring does not depend on which image is real"
+    assert (rgb[torso] == TOP_RGB).all() and not (rgb[~torso] == TOP_RGB).all(axis=1).any()
+    st = RenderSettings(size=(60, 90))
+    cam = study_camera(v, st)
+    coloured = np.asarray(Image.open(tmp_path / render_study_image(v, body.faces, cam, tmp_path, st, rgb)).convert("RGB"), float)
+    grey = np.asarray(Image.open(tmp_path / render_study_image(v, body.faces, cam, tmp_path, RenderSettings(size=(60, 90), garment_colours=False), rgb)).convert("RGB"), float)
+    blue = (coloured[..., 2] - coloured[..., 0]) > 30
+    assert blue.sum() > 50, "the shirt is blue in the picture"
+    assert not ((grey[..., 2] - grey[..., 0]) > 30).any(), "garment_colours=False renders grey clay"
+    with pytest.raises(ValueError, match="per-vertex colours"):
+        render_study_image(v, body.faces, cam, tmp_path, st, rgb[:10])
+    with pytest.raises(ValueError, match="one shape"):
+        pair_colours(body, real, fake[:10])
+
+
 def test_judge_table_catches_noise_and_not_real_data():
     from cape_lite.body.smpl import load_body_cached
     from cape_lite.nn.model import clothed_region_mask

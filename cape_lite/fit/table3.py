@@ -181,8 +181,13 @@ def run_table3(profile=None, n: int | None = None, out=None, progress: bool = Tr
                      "smplify_silhouette_m2": float(e["silhouette"][i])})
     summary = summarise(rows)
     path = Path(out) if out is not None else data_path("checkpoints", f"table3-{prof.name}.csv")
-    write_table3(path, rows, summary, meta={"profile": prof.name, "data": Path(data_name).name, "n": len(ex), "seconds": round(secs, 1),
-                                             "seconds_per_image": round(secs / len(ex), 2)})
+    # which generator dressed the fits: the shipped file's digest (what load_pretrained gave smplify_cape),
+    # so that a table cannot be read as the measure of a generator it was not made with
+    from ..sample.generate import PRETRAINED_PATH
+    import hashlib
+    generator = hashlib.sha256(PRETRAINED_PATH.read_bytes()).hexdigest()[:10] if PRETRAINED_PATH.exists() else "none"
+    write_table3(path, rows, summary, meta={"profile": prof.name, "data": Path(data_name).name, "generator": generator,
+                                             "n": len(ex), "seconds": round(secs, 1), "seconds_per_image": round(secs / len(ex), 2)})
     return {"rows": rows, "summary": summary, "path": path, "seconds": secs, "results": res, "examples": ex}
 
 

@@ -17,14 +17,14 @@ from .stats import (
     summary)
 from .build import (
     RenderSettings, StudyFields, catch_field, generator_data, heldout_frames, make_study, pair_fields,
-    render_study_image, study_camera)
+    pair_colours, render_study_image, study_camera)
 from .widget import NotebookRater
 from .judge import DisplacementJudge, judge_models, judge_table, run_judge, sample_generator, simulate_answers, two_afc
 
 __all__ = ["CASES", "KINDS", "Item", "PlanError", "StudyPlan", "Trial", "make_plan", "AnswerError", "SCHEMA_VERSION",
            "Store", "StoreError", "bootstrap_ci", "exclude_by_catch", "fooling_rate", "mixed_model", "plot_study",
            "raters_needed", "rates_by", "side_bias", "summary", "RenderSettings", "StudyFields", "catch_field",
-           "generator_data", "heldout_frames", "make_study", "pair_fields", "render_study_image", "study_camera", "DisplacementJudge",
+           "generator_data", "heldout_frames", "make_study", "pair_fields", "pair_colours", "render_study_image", "study_camera", "DisplacementJudge",
            "judge_table", "sample_generator", "simulate_answers", "two_afc", "judge_models", "run_judge", "NotebookRater", "create_app", "serve"]
 
 

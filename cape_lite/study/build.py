@@ -4,8 +4,10 @@ Taught in ``notebooks/07_user_study.ipynb``.
 
 Renders: one camera, light and material for real and fake. The camera is set from the
 *minimally-clothed* body of the pair (identical for both), so neither image is framed by its
-own clothing; the material is a neutral grey with smooth shading and a fixed key + fill light,
-so folds show as shading, not colour. Each PNG is named by the sha256 of what it shows (vertices,
+own clothing; the material is matte with smooth shading and a fixed key + fill light, so folds
+show as shading. Garments are coloured as in the course's other pictures (shirt blue, trousers
+green, skin elsewhere), and both images of a pair get the *same* colouring — from where either
+field is cloth — so a colour boundary cannot tell the real one from the fake. Each PNG is named by the sha256 of what it shows (vertices,
 faces, camera, settings) and written once: a rebuilt study reuses its renders.
 """
 from __future__ import annotations
@@ -31,10 +33,10 @@ from ..body.poses import named_pose, pose_condition
 from ..body.smpl import load_body_cached
 from ..sample.generate import find_training_data, load_pretrained
 
-__all__ = ["RenderSettings", "study_camera", "render_study_image", "pair_fields", "make_study", "StudyFields",
+__all__ = ["RenderSettings", "study_camera", "render_study_image", "pair_colours", "pair_fields", "make_study", "StudyFields",
            "catch_field", "heldout_frames", "generator_data"]
 
-RENDER_VERSION = 1
+RENDER_VERSION = 2  # 2: garment colours
 GREY = (0.72, 0.72, 0.72)
 
 
@@ -46,6 +48,7 @@ class RenderSettings:
     color: tuple = GREY
     specular: float = 0.25
     ambient: float = 0.12
+    garment_colours: bool = True   # False: every vertex in ``color`` (grey clay)
 
 
 def study_camera(body_vertices, settings: RenderSettings = RenderSettings()):
@@ -60,9 +63,11 @@ def study_camera(body_vertices, settings: RenderSettings = RenderSettings()):
     return (tuple(c + dist * d), tuple(c), (0.0, 1.0, 0.0))
 
 
-def _key(vertices, faces, camera, settings):
+def _key(vertices, faces, camera, settings, rgb=None):
     h = hashlib.sha256()
     h.update(f"study-render-v{RENDER_VERSION}".encode())
+    if rgb is not None:
+        h.update(np.ascontiguousarray(rgb, dtype=np.uint8).tobytes())
     h.update(np.round(np.asarray(vertices, dtype=np.float64), 5).astype(np.float32).tobytes())
     h.update(np.asarray(faces, dtype=np.int64).tobytes())
     h.update(json.dumps([list(map(float, x)) for x in camera]).encode())
@@ -70,10 +75,30 @@ def _key(vertices, faces, camera, settings):
     return h.hexdigest()[:24]
 
 
-def render_study_image(vertices, faces, camera, out_dir, settings: RenderSettings = RenderSettings()) -> str:
+def pair_colours(body, real, fake, threshold: float = 0.0025) -> np.ndarray:
+    """(N, 3) uint8 colours for both images of a pair: cloth wherever *either* field (N, 3)
+    displaces the body by more than ``threshold`` (m; :func:`cape_lite.viz.clothing_rgb`), so the
+    two images share one colouring and only their geometry differs."""
+    from ..viz import clothing_rgb
+    real, fake = np.asarray(real, dtype=np.float64), np.asarray(fake, dtype=np.float64)
+    if real.shape != fake.shape or real.ndim != 2 or real.shape[1] != 3:
+        raise ValueError(f"pair_colours needs two (N, 3) fields of one shape, got {real.shape} and {fake.shape}")
+    larger = np.where((np.linalg.norm(real, axis=1) >= np.linalg.norm(fake, axis=1))[:, None], real, fake)
+    return clothing_rgb(body.part_labels, larger, threshold)
+
+
+def render_study_image(vertices, faces, camera, out_dir, settings: RenderSettings = RenderSettings(), rgb=None) -> str:
     """Render one mesh in the study's look into ``out_dir`` (cached by content hash); returns
-    the PNG's file name."""
-    name = _key(vertices, faces, camera, settings) + ".png"
+    the PNG's file name. ``rgb``: (N, 3) uint8 per-vertex colours (:func:`pair_colours`), used
+    when ``settings.garment_colours``; otherwise (or when None) the whole mesh is ``settings.color``."""
+    V = np.asarray(vertices, dtype=np.float64)
+    if rgb is not None:
+        rgb = np.asarray(rgb)
+        if rgb.shape != (len(V), 3):
+            raise ValueError(f"rgb must be (N, 3) per-vertex colours for the {len(V)} vertices, got {rgb.shape}")
+    if not settings.garment_colours:
+        rgb = None
+    name = _key(vertices, faces, camera, settings, rgb) + ".png"
     path = Path(out_dir) / name
     if path.exists():
         return name
@@ -83,8 +108,13 @@ def render_study_image(vertices, faces, camera, out_dir, settings: RenderSetting
     W, H = map(int, settings.size)
     pl = pv.Plotter(off_screen=True, window_size=(W, H), lighting="none")
     pl.set_background("white")
-    pl.add_mesh(to_polydata(np.asarray(vertices, dtype=np.float64), faces), color=settings.color, smooth_shading=True,
-                specular=settings.specular, specular_power=20, ambient=settings.ambient, diffuse=0.85)
+    mesh = to_polydata(V, faces)
+    look = dict(smooth_shading=True, specular=settings.specular, specular_power=20, ambient=settings.ambient, diffuse=0.85)
+    if rgb is None:
+        pl.add_mesh(mesh, color=settings.color, **look)
+    else:
+        mesh.point_data["rgb"] = np.ascontiguousarray(rgb, dtype=np.uint8)
+        pl.add_mesh(mesh, scalars="rgb", rgb=True, **look)
     pos, foc, up = camera
     pl.camera_position = [pos, foc, up]
     pl.camera.view_angle = settings.view_angle
@@ -236,12 +266,13 @@ def make_study(out_dir, profile=None, data=None, model=None, seed: int = 0, n_ra
             real_v, bare = _posed(body, f.betas[m], f.pose[m], f.real[m])
             fake_v, _ = _posed(body, f.betas[m], f.pose[m], f.fake[m])
             cam = study_camera(bare, settings)
+            rgb = pair_colours(body, f.real[m], f.fake[m]) if settings.garment_colours else None
             rid, fid = f"{case}-{m:03d}-real", f"{case}-{m:03d}-fake"
-            items[rid] = Item(rid, "real", f.clothing[m], render_study_image(real_v, body.faces, cam, renders, settings),
+            items[rid] = Item(rid, "real", f.clothing[m], render_study_image(real_v, body.faces, cam, renders, settings, rgb),
                               {"frame": int(f.frame[m]), "case": case})
             bar.update()
             src = "catch" if kind == "catch" else "cape"
-            items[fid] = Item(fid, src, f.clothing[m], render_study_image(fake_v, body.faces, cam, renders, settings),
+            items[fid] = Item(fid, src, f.clothing[m], render_study_image(fake_v, body.faces, cam, renders, settings, rgb),
                               {"frame": int(f.frame[m]), "case": case, "seed": seed})
             bar.update()
             groups[kind].append({"real": rid, "fake": fid, "clothing": f.clothing[m], "case": case,

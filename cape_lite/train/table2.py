@@ -20,6 +20,8 @@ that show what the data makes easy, and the paper's own numbers alongside. Taugh
   predicted by its own first frame: knows the garment, not the pose) and the *sequence mean*
   (an oracle that knows every frame of the sequence): a model that does not beat the first is
   not using the pose at all;
+* :data:`PAPER_TABLE2` — the paper's own Table 2 (mean per-vertex error in mm, male / female),
+  cited beside the course's rows.
 * :data:`RELEASE_TABLE2` — the official release's Table 2 (its README: the paper's networks
   retrained on the public CAPE dataset, 6890 vertices, n_z = 18), for reading the course's
   table next to it.
@@ -51,7 +53,7 @@ from ..data.synthcape import SynthSpec, make_synthcape
 from ..nn.model import clothed_region_mask
 
 __all__ = ["run_table2", "summarize_table2", "table2_markdown", "save_table2", "load_table2", "load_runs",
-           "first_frame_reconstructor", "sequence_mean_reconstructor", "REFERENCE_ROWS", "RELEASE_TABLE2",
+           "first_frame_reconstructor", "sequence_mean_reconstructor", "REFERENCE_ROWS", "RELEASE_TABLE2", "PAPER_TABLE2",
            "release_table2_markdown",
            "CSV_FIELDS", "SUMMARY_FIELDS", "FRAME_METRICS"]
 
@@ -62,6 +64,12 @@ FRAME_METRICS = ("mean_mm", "high_mm", "low_mm", "normal_deg")
 _RUN_FILE = "table2_run.json"
 _METRICS_FILE = "metrics.npz"
 METRICS_VERSION = 1
+
+#: the paper's Table 2 (Ma et al., CVPR 2020): mean per-vertex error in mm on the CAPE scans,
+#: (male, female), under the course's row names — cited, never measured here
+PAPER_TABLE2 = {"PCA": (5.65, 4.82), "CoMA-1": (6.23, 4.69), "CoMA-4": (6.87, 4.86), "CAPE": (5.54, 4.21),
+                "CAPE w/o discriminator": (5.65, 4.31), "CAPE w/o res-block": (5.60, 4.27),
+                "CAPE w/o edge loss": (5.93, 4.32)}
 
 #: what a table row measures against: not models, but what the data gives away
 REFERENCE_ROWS = ("first frame (pose-blind)", "sequence mean (oracle)")
