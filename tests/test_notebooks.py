@@ -136,3 +136,35 @@ def test_the_number_check_sees_stale_rounded_declared_and_sectioned_numbers():
     assert len(problems(_nb(("markdown", "<!-- not measured here: 5.54 mm (paper) -->\nThe paper: 5.65 mm.", "")))) == 2
     # code spans and LaTeX are not prose
     assert problems(_nb(("markdown", "`sigma = 5 mm` and $\\theta = 90°$", ""))) == []
+
+
+def _run_notebooks_script():
+    import importlib.util
+    path = Path(__file__).resolve().parent.parent / "scripts" / "run_notebooks.py"
+    spec = importlib.util.spec_from_file_location("run_notebooks", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_make_notebooks_runs_appendices_after_their_chapter_and_00_last(tmp_path, monkeypatch):
+    rn = _run_notebooks_script()
+    names = ["00_welcome.ipynb", "A5_x.ipynb", "05_t.ipynb", "02_c.ipynb", "A2_y.ipynb", "08_f.ipynb", "01_s.ipynb"]
+    assert rn.order(names) == ["01_s.ipynb", "02_c.ipynb", "A2_y.ipynb", "05_t.ipynb", "A5_x.ipynb", "08_f.ipynb",
+                               "00_welcome.ipynb"]
+    # the timings file: one entry updated at a time, written atomically, reset for another profile
+    monkeypatch.setattr(rn, "TIMINGS", tmp_path / "timings.json")
+    rn.write_timings({"01_s.ipynb": 12.5}, "course")
+    rn.write_timings({"02_c.ipynb": 40.0}, "course")
+    t = json.loads((tmp_path / "timings.json").read_text())
+    assert t["01_s.ipynb"] == 12.5 and t["02_c.ipynb"] == 40.0 and t["profile"] == "course" and t["cores"] >= 1
+    rn.write_timings({"02_c.ipynb": 3.0}, "ci")
+    assert json.loads((tmp_path / "timings.json").read_text()) == {"02_c.ipynb": 3.0, "profile": "ci", "cores": t["cores"]}
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_the_committed_time_table_is_a_course_run_of_every_notebook():
+    t = json.loads((NOTEBOOKS[0].parent / "timings.json").read_text())
+    assert t["profile"] == "course"
+    missing = [p.name for p in NOTEBOOKS if not t.get(p.name, 0) > 0]
+    assert not missing, f"notebooks/timings.json lacks {missing} (run `make notebooks`)"
