@@ -6,6 +6,7 @@ convolution replaced by PyG's ``ChebConv`` (same weights), measured in the same 
     python benchmarks/bench_train.py --quick     # course only, 3 steps
     python benchmarks/bench_train.py --configs course --steps 10
     python benchmarks/bench_train.py --quick --time-to-quality   # + retrain the course model, timed
+    python benchmarks/bench_train.py --quick --time-to-quality --processes 2   # the same in 2 data-parallel processes
     python benchmarks/bench_train.py --ddp --configs ci,course   # data-parallel scaling only (gloo, CPU)
 
 ``--ddp``: the Trainer's own step (``Trainer.train_step``) at one global batch of 16 in 1 process
@@ -32,6 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_body import machine_line, print_table  # noqa: E402
 
 BATCH = 16
+IMPL_NAMES = {"ours": "cape_lite", "stacked": "cape_lite, terms stacked", "pyg": "PyG ChebConv"}
 
 
 def _rss_mib():
@@ -62,55 +64,90 @@ def _use_pyg(model):
         m.weight = m.bias = None
 
 
-def worker(config: str, impl: str, steps: int) -> dict:
-    """One (config, impl): build, warm up, time ``steps`` training steps; print a JSON line."""
-    import numpy as np
+def _stacked_forward(m):
+    """A ChebConv forward that stacks the K Chebyshev terms and lays them out as (B, N, K·F) for
+    one product with all K weight matrices (the layout cape_lite used before it summed per-term
+    products): the peer that shows what the layout costs, with the same weights."""
     import torch
+    from cape_lite.mesh.graph import _as, sparse_matmul
+
+    def forward(x):
+        B, N, F = x.shape
+        L = _as(m.L, x, m._cast)
+        t0 = x.permute(1, 0, 2).reshape(N, B * F)
+        terms = [t0]
+        if m.K > 1:
+            t1 = sparse_matmul(L, t0)
+            terms.append(t1)
+            for _ in range(2, m.K):
+                t2 = 2 * sparse_matmul(L, t1) - t0
+                terms.append(t2)
+                t0, t1 = t1, t2
+        T = torch.stack(terms, 0).reshape(m.K, N, B, F).permute(2, 1, 0, 3).reshape(B, N, m.K * F)
+        out = T @ m.weight.reshape(m.K * F, m.out_channels)
+        return out + m.bias if m.bias is not None else out
+    return forward
+
+
+def _sample_on(body_name: str):
+    """The shipped sample's frames (poses, outfits, sequences) on ``body_name``: the sample
+    itself on its own body, otherwise its frames with displacements of that body's size (a
+    training step's cost does not depend on the values)."""
+    from dataclasses import replace
+    import numpy as np
     from cape_lite.body.smpl import load_body_cached
-    from cape_lite.mesh.geometry import mesh_edges
-    from cape_lite.config import LossWeights, model_config
-    from cape_lite.nn.losses import discriminator_gan_loss, generator_loss
-    from cape_lite.nn.model import CAPE, PatchDiscriminator, clothed_region_mask
-    torch.manual_seed(0)
-    cfg = model_config(config)
-    body = load_body_cached(cfg.body)
-    G, D = CAPE(cfg), PatchDiscriminator(cfg)
-    if impl == "pyg":
-        _use_pyg(G)
-        _use_pyg(D)
-    G.train(), D.train()
-    opt_g = torch.optim.Adam([p for p in G.parameters() if p is not None], 1e-3)
-    opt_d = torch.optim.Adam([p for p in D.parameters() if p is not None], 1e-4)
-    mask = torch.as_tensor(clothed_region_mask(body))
-    edges = torch.as_tensor(mesh_edges(body.faces))
-    N = body.num_vertices
-    g = torch.Generator().manual_seed(1)
-    disp = 0.02 * torch.randn(BATCH, N, 3, generator=g)
-    rot = torch.randn(BATCH, 126, generator=g)
-    clo = torch.eye(4)[torch.randint(0, 4, (BATCH,), generator=g)]
-    w = LossWeights()
+    from cape_lite.data.synthcape import load_sample
+    data = load_sample()
+    body = load_body_cached(body_name)
+    if body.num_vertices == data.num_vertices:
+        return data
+    g = np.random.default_rng(0)
+    return replace(data, disp=(0.01 * g.standard_normal((len(data), body.num_vertices, 3))).astype(np.float32),
+                   covered=None, templates=None, meta={**data.meta, "body": {"name": body.name}})
 
-    def step():
-        recon, mu, logvar = G(disp, rot, clo)
-        opt_d.zero_grad(set_to_none=True)
-        discriminator_gan_loss(D(disp, rot, clo), D(recon.detach(), rot, clo)).backward()
-        opt_d.step()
-        opt_g.zero_grad(set_to_none=True)
-        generator_loss(recon, disp, mu, logvar, edges, mask, fake_logits=D(recon, rot, clo), weights=w)["total"].backward()
-        opt_g.step()
 
-    step()  # warm-up: caches, allocator
-    rss0 = _rss_mib()
-    times = []
-    for _ in range(steps):
-        t0 = time.perf_counter()
-        step()
-        times.append(time.perf_counter() - t0)
+def worker(config: str, impl: str, steps: int) -> dict:
+    """One (config, impl): the Trainer's own training step (``Trainer.train_step``: cross-frame
+    codes, pose blend shapes, the discriminator's and the generator's updates, as the course
+    model was trained) at batch 16 on the shipped sample; build, warm up, time ``steps`` steps;
+    print a JSON line. ``impl``: 'ours', 'pyg' (every ChebConv replaced by PyG's, same weights)
+    or 'stacked' (cape_lite's convolutions with the stacked-terms layout)."""
+    import tempfile
+    import numpy as np
+    from cape_lite.config import model_config, train_config
+    from cape_lite.data.synthcape import load_sample
+    from cape_lite.mesh.graph import ChebConv
+    from cape_lite.train.trainer import Trainer
+    data = _sample_on(model_config(config).body)
+    tc = train_config(config, epochs=1000, batch_size=BATCH)
+    with tempfile.TemporaryDirectory() as d:
+        tr = Trainer(model_config(config), tc, data, np.arange(len(data)), d, progress=False)
+        G, D, st = tr.state.model, tr.state.discriminator, tr.state
+        if impl == "pyg":
+            for net in (G, D):
+                if net is not None:
+                    _use_pyg(net)
+            # the optimisers must hold the PyG modules' weights (the originals were popped)
+            st.optimizer = tr._make_optimizer([p for p in G.parameters() if p is not None], tc.lr)
+            if D is not None:
+                st.disc_optimizer = tr._make_optimizer([p for p in D.parameters() if p is not None], tc.disc_lr)
+        elif impl == "stacked":
+            for net in (G, D):
+                for m in (net.modules() if net is not None else ()):
+                    if isinstance(m, ChebConv):
+                        m.forward = _stacked_forward(m)
+        tr.train_step(tr.batch_at(0))  # warm-up: caches, allocator
+        rss0 = _rss_mib()
+        times = []
+        for s in range(1, steps + 1):
+            t0 = time.perf_counter()
+            tr.train_step(tr.batch_at(s))
+            times.append(time.perf_counter() - t0)
+        n_params = sum(p.numel() for net in (G, D) if net is not None for p in net.parameters() if p is not None)
     import resource
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    n_params = sum(p.numel() for p in G.parameters() if p is not None) + sum(p.numel() for p in D.parameters() if p is not None)
     return {"config": config, "impl": impl, "median_s": float(np.median(times)), "max_over_min": max(times) / min(times),
-            "peak_mib": peak, "step_mib": peak - rss0, "params": n_params, "N": N}
+            "peak_mib": peak, "step_mib": peak - rss0, "params": n_params, "N": data.num_vertices}
 
 
 def ddp_worker(config: str, steps: int, compile_: bool = False) -> dict | None:
@@ -198,18 +235,21 @@ def shipped_training_time():
     return (f"shipped checkpoint ({PRETRAINED_PATH.name}, {info['model_config'].name} network): trained {last.get('epoch')} "
             f"epochs, {last.get('step')} steps in {sum(secs) / 60:.1f} min as logged (epochs took {min(secs):.0f}–"
             f"{max(secs):.0f} s: the slow ones shared the CPU; fastest epoch × epochs = {len(secs) * min(secs) / 60:.1f} min); "
-            f"held-out sequences {last.get('val_recon_mm', float('nan')):.2f} mm (target: that quality in ≤ 15 min)")
+            f"held-out sequences {last.get('val_recon_mm', float('nan')):.2f} mm (target: that quality in ≤ 20 min on 2 cores)")
 
 
-def time_to_quality():
-    """Train the course network on the course SynthCAPE from scratch (as the shipped model was) and
-    report the wall time until its held-out error first reaches the shipped checkpoint's."""
+def _ttq_train() -> dict | None:
+    """Train the course network on the course SynthCAPE from scratch (as the shipped model was:
+    its training frames, validated on the held-out sequences) in this process — or, under torchrun,
+    in each process on its share of every batch; rank 0 returns the wall time until the held-out
+    error first reached the shipped checkpoint's, the whole schedule's, and the last error."""
     import tempfile
     from cape_lite.config import model_config, train_config
     from cape_lite.data.splits import split
     from cape_lite.data.synthcape import SynthSpec, make_synthcape
     from cape_lite.sample.generate import load_pretrained
-    from cape_lite.train.trainer import Trainer
+    from cape_lite.train.trainer import Trainer, init_distributed
+    rank, world, _ = init_distributed()
     _, info = load_pretrained()
     target = info["history"][-1]["val_recon_mm"]
     _, data = make_synthcape(SynthSpec.from_profile("course"), progress=False)
@@ -220,14 +260,42 @@ def time_to_quality():
         if row["val_recon_mm"] <= target + 1e-6 and not reached:
             reached.update(minutes=(time.perf_counter() - t0) / 60, epoch=row["epoch"])
     with tempfile.TemporaryDirectory() as d:
-        Trainer(model_config("course"), train_config("course"), data, parts["train"], d, val_idx=parts["test"],
-                progress=False, callbacks=[stop_at_target]).fit()
+        hist = Trainer(model_config("course"), train_config("course"), data, parts["train"], d, val_idx=parts["test"],
+                       progress=False, callbacks=[stop_at_target]).fit()
     total = (time.perf_counter() - t0) / 60
-    if reached:
-        print(f"time to the shipped quality ({target:.2f} mm held-out): {reached['minutes']:.1f} min (epoch "
-              f"{reached['epoch']}); whole schedule {total:.1f} min (target ≤ 15 min)")
+    if world > 1:
+        import torch.distributed as dist
+        dist.destroy_process_group()
+    if rank:
+        return None
+    return {"target": target, "reached": reached or None, "total_min": total, "last_mm": hist[-1]["val_recon_mm"],
+            "world": world, "epochs_mm": [round(r["val_recon_mm"], 3) for r in hist]}
+
+
+def time_to_quality(processes: int = 1):
+    """Retrain the course model from scratch in 1 process (``threads`` = all cores) or in
+    ``processes`` data-parallel processes of one thread each (torchrun, gloo: the same global
+    batch, the gradients averaged), and print the wall time to the shipped checkpoint's quality."""
+    if processes == 1:
+        r = _ttq_train()
     else:
-        print(f"the shipped quality ({target:.2f} mm) was not reached in {total:.1f} min")
+        env = {**os.environ, "OMP_NUM_THREADS": "1"}
+        out = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", str(processes),
+                              "--master-port", str(_free_port()), __file__, "--ttq-worker"],
+                             capture_output=True, text=True, env=env)
+        if out.returncode != 0:
+            print(f"time to quality with {processes} processes failed:\n{out.stderr[-2000:]}")
+            return
+        r = json.loads([line for line in out.stdout.splitlines() if line.startswith("{")][-1])
+    how = "1 process" if r["world"] == 1 else f"{r['world']} processes × 1 thread (torchrun, gloo)"
+    line = (f"{how}: held-out error per epoch {', '.join(f'{v:.2f}' for v in r['epochs_mm'])} mm; whole schedule "
+            f"{r['total_min']:.1f} min (target ≤ 20 min on 2 cores)")
+    if r["reached"]:
+        print(f"time to the shipped quality ({r['target']:.2f} mm held-out), {how}: {r['reached']['minutes']:.1f} min "
+              f"(epoch {r['reached']['epoch']})\n  {line}")
+    else:
+        print(f"the shipped quality ({r['target']:.2f} mm) was not reached, {how}: last epoch "
+              f"{r['last_mm']:.2f} mm\n  {line}")
 
 
 def main():
@@ -236,15 +304,23 @@ def main():
     ap.add_argument("--configs", default=None, help="comma-separated: course,paper")
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--time-to-quality", action="store_true",
-                    help="also retrain the course model from scratch and time it to the shipped checkpoint's quality (~13 min)")
+                    help="also retrain the course model from scratch and time it to the shipped checkpoint's quality (~20 min)")
     ap.add_argument("--worker", nargs=2, metavar=("CONFIG", "IMPL"), help=argparse.SUPPRESS)
     ap.add_argument("--ddp", action="store_true", help="only the data-parallel scaling table (1 vs 2 processes)")
     ap.add_argument("--compile", action="store_true", help="with --ddp: add a torch.compile row")
     ap.add_argument("--ddp-worker", metavar="CONFIG", help=argparse.SUPPRESS)
+    ap.add_argument("--ttq-worker", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--processes", type=int, default=1,
+                    help="with --time-to-quality: train in this many data-parallel processes of one thread each")
     a = ap.parse_args()
     steps = a.steps or (3 if a.quick else 5)
     if a.worker:
         print(json.dumps(worker(a.worker[0], a.worker[1], steps)))
+        return
+    if a.ttq_worker:
+        r = _ttq_train()
+        if r is not None:
+            print(json.dumps(r))
         return
     if a.ddp_worker:
         r = ddp_worker(a.ddp_worker, steps, a.compile)
@@ -258,9 +334,9 @@ def main():
     configs = (a.configs or ("course" if a.quick else "course,paper")).split(",")
     try:
         import torch_geometric  # noqa: F401
-        impls = ["ours", "pyg"]
+        impls = ["ours", "stacked", "pyg"]
     except ImportError:
-        impls = ["ours"]
+        impls = ["ours", "stacked"]
         print("torch_geometric not installed: no PyG peer (pip install -e '.[test]')")
     print(machine_line())
     print(f"batch {BATCH}, {steps} timed steps after one warm-up step, Adam, float32 CPU\n")
@@ -275,7 +351,7 @@ def main():
             res[c, impl] = json.loads(out.stdout.strip().splitlines()[-1])
     rows, noisy = [], []
     for c in configs:
-        base = res.get((c, "pyg"))
+        base, stacked = res.get((c, "pyg")), res.get((c, "stacked"))
         for impl in impls:
             r = res.get((c, impl))
             if r is None:
@@ -283,17 +359,20 @@ def main():
             if r["max_over_min"] > 1.5:
                 noisy.append(f"{c}/{impl}")
             ratio = f"{base['median_s'] / r['median_s']:.2f}×" if base else "—"
-            rows.append([f"{c} ({r['N']} v, {r['params'] / 1e6:.1f} M params)", "cape_lite" if impl == "ours" else "PyG ChebConv",
+            vs_stacked = f"{stacked['median_s'] / r['median_s']:.2f}×" if stacked else "—"
+            rows.append([f"{c} ({r['N']} v, {r['params'] / 1e6:.1f} M params)", IMPL_NAMES[impl],
                          f"{1000 * r['median_s']:.0f}", f"{1 / r['median_s']:.2f}", f"{BATCH / r['median_s']:.1f}",
-                         f"{r['peak_mib']:.0f}", f"{r['step_mib']:.0f}", ratio])
-    print_table("Training step (discriminator + generator update), batch 16",
-                ["config", "convolutions", "ms/step", "steps/s", "meshes/s", "peak MiB", "Δ MiB in steps", "speed vs PyG"],
-                rows, noisy)
+                         f"{r['peak_mib']:.0f}", f"{r['step_mib']:.0f}", ratio, vs_stacked])
+    if not rows:
+        raise SystemExit("no configuration ran (see the failures above)")
+    print_table(f"Training step (Trainer.train_step: discriminator + generator update), batch {BATCH}",
+                ["config", "convolutions", "ms/step", "steps/s", "meshes/s", "peak MiB", "Δ MiB in steps", "speed vs PyG",
+                 "speed vs stacked terms"], rows, noisy)
     line = shipped_training_time()
     if line:
         print(line)
     if a.time_to_quality:
-        time_to_quality()
+        time_to_quality(a.processes)
 
 
 if __name__ == "__main__":

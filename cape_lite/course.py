@@ -29,8 +29,8 @@ def library_stamp(profile=None) -> str:
     for f in sorted(root.rglob("*.py")):
         h.update(f.relative_to(root).as_posix().encode())
         h.update(f.read_bytes())
-    from .sample.generate import PRETRAINED_PATH
-    model = hashlib.sha256(PRETRAINED_PATH.read_bytes()).hexdigest()[:10] if PRETRAINED_PATH.exists() else "none"
+    from .sample.generate import pretrained_digest
+    model = pretrained_digest()
     return (f"{STAMP_PREFIX} cape_lite {__version__}, source {h.hexdigest()[:10]}, shipped generator {model}, "
             f"profile {get_profile(profile).name!r}")
 

@@ -375,31 +375,56 @@ def scale_bar(ax, radius: float, size: int, cm: float = 5.0, color="black") -> N
 
 
 def render_closeups(meshes, faces, centers, radius: float = 0.18, titles=None, view="front",
-                    size: int = 300, values=None, clim=None, bar_cm: float = 5.0, path=None) -> Picture:
-    """Close-ups (:func:`closeup`) of each mesh (N, 3) round its centre (3,), side by side, each
-    titled and with a ``bar_cm`` scale bar. ``view``: one of ``VIEWS`` or one per panel;
-    ``values``: None or one (N,) array per mesh, all on the one range ``clim``.
-    Used by notebook 02 for elbows and knees."""
+                    size: int = 300, values=None, clim=None, bar_cm: float = 5.0, path=None, ncols: int | None = None,
+                    row_labels=None, values_label: str = "|ΔD| (mm)", cmap: str = "YlOrRd") -> Picture:
+    """Close-ups (:func:`closeup`) of each mesh (N, 3) round its centre (3,), in rows of ``ncols``
+    panels (default: one row), each titled and with a ``bar_cm`` scale bar. ``faces``: one (F, 3)
+    array for all meshes or one per mesh (meshes of different bodies side by side); ``view``: one
+    of ``VIEWS`` or one per panel; ``values``: None or one (N,) array or None per mesh, all on the
+    one range ``clim`` (a row with values gets a colour bar labelled ``values_label``);
+    ``row_labels``: one per row. Used by notebook 02 for elbows and knees."""
     import matplotlib
     import matplotlib.pyplot as plt
     from PIL import Image
     import io
     n = len(meshes)
+    ncols = n if ncols is None else int(ncols)
+    if not 1 <= ncols <= max(n, 1):
+        raise ValueError(f"render_closeups: ncols must be between 1 and the number of meshes ({n}), got {ncols}")
+    nrows = -(-n // ncols)
+    per_mesh_faces = isinstance(faces, (list, tuple))
+    face_list = list(faces) if per_mesh_faces else [faces] * n
     views = list(view) if isinstance(view, (list, tuple)) else [view] * n
     vals = list(values) if values is not None else [None] * n
-    if not (len(centers) == len(views) == len(vals) == n) or (titles is not None and len(titles) != n):
-        raise ValueError("render_closeups: one centre, view, values array and title per mesh")
+    if not (len(centers) == len(views) == len(vals) == len(face_list) == n) or (titles is not None and len(titles) != n):
+        raise ValueError("render_closeups: one centre, view, values array, title (and faces, when given per mesh) per mesh")
+    if row_labels is not None and len(row_labels) != nrows:
+        raise ValueError(f"render_closeups: {nrows} rows of {ncols} panels need {nrows} row labels, got {len(row_labels)}")
     with matplotlib.rc_context({"figure.dpi": 100}):
-        fig, axes = plt.subplots(1, n, figsize=(n * size / 100, size / 100 + (0.3 if titles else 0)), squeeze=False)
-        for i, ax in enumerate(axes[0]):
-            ax.imshow(closeup(meshes[i], faces, centers[i], radius, views[i], vals[i], clim, size=size))
+        fig, axes = plt.subplots(nrows, ncols, figsize=(ncols * size / 100 + 0.6, nrows * (size / 100 + (0.3 if titles else 0))),
+                                 squeeze=False)
+        for i, ax in enumerate(axes.flat):
+            if i >= n:
+                ax.set_axis_off()
+                continue
+            ax.imshow(closeup(meshes[i], face_list[i], centers[i], radius, views[i], vals[i], clim, cmap=cmap, size=size))
             scale_bar(ax, radius, size, bar_cm)
             if titles:
                 ax.set_title(titles[i], fontsize=9)
-            ax.set_axis_off()
-        fig.tight_layout(pad=0.2)
+            ax.set_xticks([]), ax.set_yticks([])
+            for sp in ax.spines.values():
+                sp.set_visible(False)
+            if row_labels is not None and i % ncols == 0:
+                ax.set_ylabel(row_labels[i // ncols], fontsize=9)
+        bars = [r for r in range(nrows) if any(v is not None for v in vals[r * ncols:(r + 1) * ncols])]
+        # the colour bars get a strip of their own at the right, so that every panel keeps one size
+        fig.tight_layout(pad=0.2, rect=(0, 0, 0.93 if bars else 1, 1))
+        for r in bars:
+            box = axes[r, 0].get_position()
+            cax = fig.add_axes((0.945, box.y0 + 0.1 * box.height, 0.012, 0.8 * box.height))
+            fig.colorbar(plt.cm.ScalarMappable(norm=plt.Normalize(*clim), cmap=cmap), cax=cax, label=values_label)
         buf = io.BytesIO()
-        fig.savefig(buf, format="png", facecolor="white")
+        fig.savefig(buf, format="png", facecolor="white", bbox_inches="tight", pad_inches=0.05)
         plt.close(fig)
     pic = Picture(Image.open(io.BytesIO(buf.getvalue())).convert("RGB"))
     if path is not None:

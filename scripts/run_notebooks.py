@@ -17,6 +17,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "scripts"))
+from strip_dead_views import strip  # noqa: E402  (the saved notebooks must not point at dead servers)
 NOTEBOOKS = ROOT / "notebooks"
 TIMINGS = NOTEBOOKS / "timings.json"
 
@@ -61,7 +63,7 @@ def main(argv=None) -> int:
         if r.returncode:
             return r.returncode
         write_timings({name: round(time.perf_counter() - t0, 1)}, a.profile)
-        subprocess.run([sys.executable, str(ROOT / "scripts" / "strip_dead_views.py"), str(NOTEBOOKS / name)], check=True)
+        strip(NOTEBOOKS / name)
     return 0
 
 

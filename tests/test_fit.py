@@ -235,3 +235,36 @@ def test_table3_names_the_generator_and_data_it_measured(tmp_path):
     assert f"generator={digest}" in head and "profile=ci" in head and "n=4" in head
     assert len(res["rows"]) == 4 and all(r["smplify_m2"] > 0 and r["smplify_cape_m2"] > 0 for r in res["rows"])
     assert not list(tmp_path.glob("*.tmp*")), "the file is written atomically"
+    # read back by the library's reader (what chapter 08 uses), and the same digest helper
+    from cape_lite.fit.table3 import read_table3
+    from cape_lite.sample.generate import pretrained_digest
+    t3 = read_table3(out)
+    assert t3["meta"]["generator"] == pretrained_digest() == digest
+    assert [r["example"] for r in t3["rows"]] == [r["example"] for r in res["rows"]]
+    assert t3["summary"][0]["group"] == "all" and t3["summary"][0]["n"] == 4
+
+
+def test_table3_file_round_trips_and_bad_files_are_named(tmp_path):
+    from cape_lite.fit.table3 import Table3FileError, read_table3, summarise, write_table3
+    rows = [{"example": i, "clothing": c, "looseness_mm": 10.0 + i, "smplify_m2": 0.007 + 1e-4 * i,
+             "smplify_cape_m2": 0.006, "smplify_silhouette_m2": 0.0065} for i, c in enumerate(["shortlong", "longlong"] * 2)]
+    path = write_table3(tmp_path / "t3.csv", rows, summarise(rows), meta={"profile": "ci", "generator": "abc123", "n": 4})
+    t3 = read_table3(path)
+    assert t3["meta"] == {"profile": "ci", "generator": "abc123", "n": "4"}
+    assert len(t3["rows"]) == 4 and t3["rows"][3]["smplify_m2"] == pytest.approx(0.0073)
+    assert {s["group"] for s in t3["summary"]} >= {"all", "shortlong", "longlong"}
+    assert next(s for s in t3["summary"] if s["group"] == "all")["gain_percent"] == pytest.approx(
+        100 * (1 - 0.006 / np.mean([r["smplify_m2"] for r in rows])), rel=1e-5)
+    with pytest.raises(Table3FileError, match="no Table 3 file"):
+        read_table3(tmp_path / "missing.csv")
+    bad = tmp_path / "bad.csv"
+    bad.write_text("group,n\nall,4\n")
+    with pytest.raises(Table3FileError, match="not a Table 3 file"):
+        read_table3(bad)
+    text = path.read_text().splitlines()
+    bad.write_text("\n".join(text[: text.index("")]) + "\n")  # cut after the summary
+    with pytest.raises(Table3FileError, match="truncated"):
+        read_table3(bad)
+    bad.write_text("\n".join(text[:-1] + [text[-1].replace(text[-1].split(",")[3], "oops")]) + "\n")
+    with pytest.raises(Table3FileError, match="not a number"):
+        read_table3(bad)

@@ -199,3 +199,12 @@ def test_closeup_has_a_known_metric_scale_and_whole_mesh():
         closeup(v, f, (0, 0, 0), view="sideways")
     pic = render_closeups([v, v], f, [(0, 0, 0)] * 2, radius=0.1, titles=["a", "b"], size=80)
     assert pic.pil.size[0] >= 160
+    # rows of panels, faces per mesh, values on one scale with a colour bar per row that has them
+    grid = render_closeups([v, v, v, v], [f] * 4, [(0, 0, 0)] * 4, radius=0.1, titles=list("abcd"), size=80, ncols=2,
+                           values=[None, None, np.full(121, 10.0), None], clim=(0, 20), row_labels=["shading", "mm"])
+    w, h = grid.pil.size
+    assert h >= 160 and w >= 160 and h > pic.pil.size[1] * 1.6, "two rows are about twice one row's height"
+    with pytest.raises(ValueError, match="row labels"):
+        render_closeups([v, v], f, [(0, 0, 0)] * 2, radius=0.1, ncols=1, row_labels=["one"])
+    with pytest.raises(ValueError, match="ncols"):
+        render_closeups([v, v], f, [(0, 0, 0)] * 2, radius=0.1, ncols=3)

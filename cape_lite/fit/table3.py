@@ -27,7 +27,8 @@ from ..data.synthcape import SynthSpec, load_sample, make_synthcape
 from ..data.datasets import load
 from .._io import atomic_write_bytes
 
-__all__ = ["Examples", "select_examples", "make_examples", "fit_examples", "run_table3", "summarise", "write_table3"]
+__all__ = ["Examples", "select_examples", "make_examples", "fit_examples", "run_table3", "summarise", "write_table3", "read_table3",
+           "Table3FileError"]
 
 
 @dataclass
@@ -183,9 +184,8 @@ def run_table3(profile=None, n: int | None = None, out=None, progress: bool = Tr
     path = Path(out) if out is not None else data_path("checkpoints", f"table3-{prof.name}.csv")
     # which generator dressed the fits: the shipped file's digest (what load_pretrained gave smplify_cape),
     # so that a table cannot be read as the measure of a generator it was not made with
-    from ..sample.generate import PRETRAINED_PATH
-    import hashlib
-    generator = hashlib.sha256(PRETRAINED_PATH.read_bytes()).hexdigest()[:10] if PRETRAINED_PATH.exists() else "none"
+    from ..sample.generate import pretrained_digest
+    generator = pretrained_digest()
     write_table3(path, rows, summary, meta={"profile": prof.name, "data": Path(data_name).name, "generator": generator,
                                              "n": len(ex), "seconds": round(secs, 1), "seconds_per_image": round(secs / len(ex), 2)})
     return {"rows": rows, "summary": summary, "path": path, "seconds": secs, "results": res, "examples": ex}
@@ -231,3 +231,50 @@ def write_table3(path, rows, summary, meta) -> Path:
         w.writerow([r["example"], r["clothing"], r["looseness_mm"], f"{r['smplify_m2']:.6g}",
                     f"{r['smplify_cape_m2']:.6g}", f"{r['smplify_silhouette_m2']:.6g}"])
     return atomic_write_bytes(path, buf.getvalue().encode())
+
+
+class Table3FileError(ValueError):
+    """A Table 3 file that is missing, truncated or not in :func:`write_table3`'s layout."""
+
+
+_SUMMARY_FIELDS = ("group", "n", "smplify_mean", "smplify_std", "smplify_cape_mean", "smplify_cape_std",
+                   "smplify_silhouette_mean", "smplify_silhouette_std", "gain_percent", "cape_better_fraction")
+_ROW_FIELDS = ("example", "clothing", "looseness_mm", "smplify_m2", "smplify_cape_m2", "smplify_silhouette_m2")
+
+
+def read_table3(path) -> dict:
+    """The inverse of :func:`write_table3`: {'meta': the header's key=value pairs (profile, data,
+    generator, n, seconds, seconds_per_image) as strings, 'summary': a dict per group, 'rows': a
+    dict per example}, numbers as float (``n``, ``example`` as int). Raises Table3FileError naming
+    what was expected when the file is missing or not a Table 3 file."""
+    import re
+    path = Path(path)
+    if not path.exists():
+        raise Table3FileError(f"no Table 3 file at {path}: run `python -m cape_lite fit` to make it")
+    lines = path.read_text().splitlines()
+    if not lines or not lines[0].startswith("# Table 3 replica"):
+        raise Table3FileError(f"{path} is not a Table 3 file: expected a first line '# Table 3 replica …' "
+                              f"(as write_table3 writes), got {lines[0][:60] if lines else 'an empty file'!r}")
+    meta = dict(re.findall(r"(\w+)=([^,;]+)", lines[0].rsplit(";", 1)[-1]))
+    try:
+        gap = lines.index("", 1)
+    except ValueError:
+        raise Table3FileError(f"{path} is truncated: expected a summary, an empty line, then the examples") from None
+
+    def block(part, fields, ints):
+        got = list(csv.reader(part))
+        if not got or tuple(got[0]) != fields:
+            raise Table3FileError(f"{path}: expected the columns {', '.join(fields)}, got {got[0] if got else 'none'}")
+        out = []
+        for r in got[1:]:
+            if len(r) != len(fields):
+                raise Table3FileError(f"{path}: a row of {len(r)} values where {len(fields)} were expected: {r}")
+            try:
+                out.append({k: (int(v) if k in ints else v if k in ("group", "clothing") else float(v))
+                            for k, v in zip(fields, r)})
+            except ValueError as e:
+                raise Table3FileError(f"{path}: not a number in {r}: {e}") from None
+        return out
+    summary = block(lines[1:gap], _SUMMARY_FIELDS, {"n"})
+    rows = block(lines[gap + 1:], _ROW_FIELDS, {"example"})
+    return {"meta": meta, "summary": summary, "rows": rows}

@@ -150,8 +150,8 @@ class ChebConv(nn.Module):
     """Chebyshev graph convolution Σ_{k<K} T_k(L̃) X Θ_k + b on (B, N, F) features.
 
     Each Chebyshev order is one sparse–dense product of L̃ (N × N, CSR) with all features laid
-    out as (N, B·F); the K weight matrices are applied at once to the stacked (B, N, K·F)
-    polynomial terms. Equals ``torch_geometric.nn.ChebConv(in, out, K, normalization='sym')``
+    out as (N, B·F); each order's weight matrix Θ_k is applied to its term in that layout and
+    the K products are summed. Equals ``torch_geometric.nn.ChebConv(in, out, K, normalization='sym')``
     with ``lambda_max=2`` (tests copy weights across). Taught in notebook 03.
 
     laplacian: L̃ as a scipy sparse matrix, or ``faces`` of the mesh (then L̃ is built).
@@ -181,19 +181,22 @@ class ChebConv(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         _check_features(x, self.num_vertices, "ChebConv")
         B, N, F = x.shape
-        L = _as(self.L, x, self._cast)
-        # (B, N, F) → (N, B·F): one sparse product per order serves the whole batch
-        t0 = x.permute(1, 0, 2).reshape(N, B * F)
-        terms = [t0]
+        W = self.weight
+        out = x @ W[0]  # T_0(L̃) X = X: applied in the input's own (B, N, F) layout
         if self.K > 1:
-            t1 = sparse_matmul(L, t0)
-            terms.append(t1)
-            for _ in range(2, self.K):
-                t2 = 2 * sparse_matmul(L, t1) - t0
-                terms.append(t2)
-                t0, t1 = t1, t2
-        T = torch.stack(terms, 0).reshape(self.K, N, B, F).permute(2, 1, 0, 3).reshape(B, N, self.K * F)
-        out = T @ self.weight.reshape(self.K * F, self.out_channels)
+            L = _as(self.L, x, self._cast)
+            # (B, N, F) → (N, B·F): one sparse product per order serves the whole batch; each
+            # term's weights are applied in that layout and summed (addmm), so the K terms are
+            # never stacked and laid back out as (B, N, K·F): those two copies took a third of
+            # a training step (benchmarks/bench_train.py)
+            t_prev = x.transpose(0, 1).reshape(N, B * F)
+            t_cur = sparse_matmul(L, t_prev)
+            acc = t_cur.view(N * B, F) @ W[1]
+            for k in range(2, self.K):
+                t_next = 2 * sparse_matmul(L, t_cur) - t_prev
+                acc = torch.addmm(acc, t_next.view(N * B, F), W[k])
+                t_prev, t_cur = t_cur, t_next
+            out = out + acc.view(N, B, self.out_channels).transpose(0, 1)
         return out + self.bias if self.bias is not None else out
 
 
@@ -285,7 +288,9 @@ class _ChannelNorm(nn.Module):
     def forward(self, x):
         if self.kind == "none":
             return x
-        return self.norm(x.transpose(1, 2)).transpose(1, 2)
+        # laid back out contiguously: the convolutions and activations after it run 10–15 % faster
+        # on contiguous (B, N, C) features than on the transposed view (benchmarks/bench_train.py)
+        return self.norm(x.transpose(1, 2)).transpose(1, 2).contiguous()
 
 
 _ACTIVATIONS = {"elu": nn.ELU, "relu": nn.ReLU, "leaky_relu": lambda: nn.LeakyReLU(0.2)}

@@ -27,11 +27,20 @@ from ..data.synthcape import SynthSpec, make_synthcape, synthcape_path
 __all__ = ["PRETRAINED_PATH", "load_pretrained", "dress", "Dressed", "clothing_one_hot", "dress_grid", "encode",
            "lerp", "slerp", "interpolate", "switch_type", "retarget", "animate", "write_obj", "unseen_betas",
            "fig5_samples", "fig6_pose_dependence", "posterior_codes", "posterior_axes", "factor_r2", "check_z",
-           "UNSEEN_BETA_SEED", "find_training_data", "training_data"]
+           "UNSEEN_BETA_SEED", "find_training_data", "training_data", "pretrained_digest"]
 
 PRETRAINED_PATH = data_path("checkpoints", "cape-course.pt")
 DECODE_CHUNK = 4  # meshes per decoder call in dress(): the fastest per mesh on a 2-core CPU (bench_sample.py)
 _PRETRAINED = {}
+
+
+def pretrained_digest(path=None) -> str:
+    """The first 10 hex digits of the SHA-256 of a generator file (default the shipped one), or
+    'none' when there is no such file: the one name of a generator that the notebooks' stamp,
+    Table 3's file and chapter 08 compare."""
+    import hashlib
+    p = Path(path) if path is not None else PRETRAINED_PATH
+    return hashlib.sha256(p.read_bytes()).hexdigest()[:10] if p.exists() else "none"
 
 
 def load_pretrained(path=None, map_location="cpu"):
