@@ -115,19 +115,20 @@ def worker(config: str, impl: str, steps: int) -> dict:
     import tempfile
     import numpy as np
     from cape_lite.config import model_config, train_config
-    from cape_lite.data.synthcape import load_sample
     from cape_lite.mesh.graph import ChebConv
     from cape_lite.train.trainer import Trainer
     data = _sample_on(model_config(config).body)
     tc = train_config(config, epochs=1000, batch_size=BATCH)
     with tempfile.TemporaryDirectory() as d:
-        tr = Trainer(model_config(config), tc, data, np.arange(len(data)), d, progress=False)
+        # on the CPU even where CUDA exists: the table is a CPU measurement (and PyG's copies are built there)
+        tr = Trainer(model_config(config), tc, data, np.arange(len(data)), d, progress=False, device="cpu")
         G, D, st = tr.state.model, tr.state.discriminator, tr.state
         if impl == "pyg":
             for net in (G, D):
                 if net is not None:
                     _use_pyg(net)
-            # the optimisers must hold the PyG modules' weights (the originals were popped)
+            # the optimisers must hold the PyG modules' weights (the originals were popped); only
+            # train_step runs here, so the learning-rate schedulers (never stepped) keep the old ones
             st.optimizer = tr._make_optimizer([p for p in G.parameters() if p is not None], tc.lr)
             if D is not None:
                 st.disc_optimizer = tr._make_optimizer([p for p in D.parameters() if p is not None], tc.disc_lr)
@@ -286,7 +287,11 @@ def time_to_quality(processes: int = 1):
         if out.returncode != 0:
             print(f"time to quality with {processes} processes failed:\n{out.stderr[-2000:]}")
             return
-        r = json.loads([line for line in out.stdout.splitlines() if line.startswith("{")][-1])
+        found = [line for line in out.stdout.splitlines() if line.startswith("{")]
+        if not found:
+            print(f"time to quality with {processes} processes printed no result:\n{out.stdout[-2000:]}")
+            return
+        r = json.loads(found[-1])
     how = "1 process" if r["world"] == 1 else f"{r['world']} processes × 1 thread (torchrun, gloo)"
     line = (f"{how}: held-out error per epoch {', '.join(f'{v:.2f}' for v in r['epochs_mm'])} mm; whole schedule "
             f"{r['total_min']:.1f} min (target ≤ 20 min on 2 cores)")
@@ -313,6 +318,8 @@ def main():
     ap.add_argument("--processes", type=int, default=1,
                     help="with --time-to-quality: train in this many data-parallel processes of one thread each")
     a = ap.parse_args()
+    if a.processes < 1:
+        ap.error(f"--processes must be ≥ 1, got {a.processes}")
     steps = a.steps or (3 if a.quick else 5)
     if a.worker:
         print(json.dumps(worker(a.worker[0], a.worker[1], steps)))
