@@ -186,8 +186,7 @@ def ddp_table(configs, steps, compile_=False):
     res, rows, noisy = {}, [], []
     for c in configs:
         runs = [("1 process", [sys.executable, __file__, "--ddp-worker", c]),
-                ("2 processes (gloo)", [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2",
-                                        "--master-port", str(_free_port()), __file__, "--ddp-worker", c])]
+                ("2 processes (gloo)", _torchrun(2, "--ddp-worker", c))]
         if compile_:
             runs.append(("1 process, torch.compile", [sys.executable, __file__, "--ddp-worker", c, "--compile"]))
         for name, cmd in runs:
@@ -196,7 +195,10 @@ def ddp_table(configs, steps, compile_=False):
             if out.returncode != 0:
                 print(f"{c}/{name} failed:\n{out.stderr[-2000:]}")
                 continue
-            res[c, name] = r = json.loads([l for l in out.stdout.splitlines() if l.startswith("{")][-1])
+            res[c, name] = r = _last_json(out.stdout)
+            if r is None:
+                print(f"{c}/{name} printed no result:\n{out.stdout[-2000:]}")
+                continue
             if r["max_over_min"] > 1.5:
                 noisy.append(f"{c}/{name}")
         one = res.get((c, "1 process"))
@@ -211,6 +213,18 @@ def ddp_table(configs, steps, compile_=False):
     print_table(f"Data-parallel training, global batch {BATCH} (Trainer.train_step; torch.distributed, gloo, CPU)",
                 ["config", "processes", "ms/step", "steps/s", "meshes/s", "speed-up vs 1 process",
                  "scaling efficiency", "first step s"], rows, noisy)
+
+
+def _torchrun(processes: int, *args) -> list:
+    """The command that runs this file with ``args`` in ``processes`` processes (torchrun, a free port)."""
+    return [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", str(processes),
+            "--master-port", str(_free_port()), __file__, *args]
+
+
+def _last_json(stdout: str):
+    """A worker's result: the last JSON line it printed (None when it printed none)."""
+    found = [line for line in stdout.splitlines() if line.startswith("{")]
+    return json.loads(found[-1]) if found else None
 
 
 def _free_port() -> int:
@@ -281,17 +295,14 @@ def time_to_quality(processes: int = 1):
         r = _ttq_train()
     else:
         env = {**os.environ, "OMP_NUM_THREADS": "1"}
-        out = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", str(processes),
-                              "--master-port", str(_free_port()), __file__, "--ttq-worker"],
-                             capture_output=True, text=True, env=env)
+        out = subprocess.run(_torchrun(processes, "--ttq-worker"), capture_output=True, text=True, env=env)
         if out.returncode != 0:
             print(f"time to quality with {processes} processes failed:\n{out.stderr[-2000:]}")
             return
-        found = [line for line in out.stdout.splitlines() if line.startswith("{")]
-        if not found:
+        r = _last_json(out.stdout)
+        if r is None:
             print(f"time to quality with {processes} processes printed no result:\n{out.stdout[-2000:]}")
             return
-        r = json.loads(found[-1])
     how = "1 process" if r["world"] == 1 else f"{r['world']} processes × 1 thread (torchrun, gloo)"
     line = (f"{how}: held-out error per epoch {', '.join(f'{v:.2f}' for v in r['epochs_mm'])} mm; whole schedule "
             f"{r['total_min']:.1f} min (target ≤ 20 min on 2 cores)")
@@ -355,7 +366,11 @@ def main():
             if out.returncode != 0:
                 print(f"{c}/{impl} failed:\n{out.stderr[-2000:]}")
                 continue
-            res[c, impl] = json.loads(out.stdout.strip().splitlines()[-1])
+            r = _last_json(out.stdout)
+            if r is None:
+                print(f"{c}/{impl} printed no result:\n{out.stdout[-2000:]}")
+                continue
+            res[c, impl] = r
     rows, noisy = [], []
     for c in configs:
         base, stacked = res.get((c, "pyg")), res.get((c, "stacked"))

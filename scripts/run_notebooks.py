@@ -19,6 +19,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "scripts"))
 from strip_dead_views import strip  # noqa: E402  (the saved notebooks must not point at dead servers)
+from cape_lite._io import atomic_write_bytes  # noqa: E402
 NOTEBOOKS = ROOT / "notebooks"
 TIMINGS = NOTEBOOKS / "timings.json"
 
@@ -38,9 +39,8 @@ def write_timings(entries: dict, profile: str) -> None:
         old = {}  # times of another profile or machine are not comparable: start over
     old.update(entries)  # {notebook file name: wall seconds}, beside "profile" and "cores"
     old.update(profile=profile, cores=os.cpu_count())
-    tmp = TIMINGS.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(old, indent=1, sort_keys=True) + "\n")
-    os.replace(tmp, TIMINGS)  # atomic: an interrupted run keeps the previous table
+    # atomic: an interrupted run keeps the previous table
+    atomic_write_bytes(TIMINGS, (json.dumps(old, indent=1, sort_keys=True) + "\n").encode())
 
 
 def main(argv=None) -> int:
