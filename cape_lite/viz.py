@@ -392,7 +392,8 @@ def render_closeups(meshes, faces, centers, radius: float = 0.18, titles=None, v
     if not 1 <= ncols <= max(n, 1):
         raise ValueError(f"render_closeups: ncols must be between 1 and the number of meshes ({n}), got {ncols}")
     nrows = -(-n // ncols)
-    per_mesh_faces = isinstance(faces, (list, tuple))
+    # one face array per mesh, or one (F, 3) array for all (which may itself come as a nested list)
+    per_mesh_faces = isinstance(faces, (list, tuple)) and len(faces) > 0 and np.ndim(faces[0]) == 2
     face_list = list(faces) if per_mesh_faces else [faces] * n
     views = list(view) if isinstance(view, (list, tuple)) else [view] * n
     vals = list(values) if values is not None else [None] * n

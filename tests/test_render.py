@@ -208,3 +208,6 @@ def test_closeup_has_a_known_metric_scale_and_whole_mesh():
         render_closeups([v, v], f, [(0, 0, 0)] * 2, radius=0.1, ncols=1, row_labels=["one"])
     with pytest.raises(ValueError, match="ncols"):
         render_closeups([v, v], f, [(0, 0, 0)] * 2, radius=0.1, ncols=3)
+    # one face array given as a nested list is still one array for all meshes
+    listed = render_closeups([v, v], f.tolist(), [(0, 0, 0)] * 2, radius=0.1, titles=["a", "b"], size=80)
+    assert listed.pil.size == pic.pil.size

@@ -251,7 +251,7 @@ def read_table3(path) -> dict:
     path = Path(path)
     if not path.exists():
         raise Table3FileError(f"no Table 3 file at {path}: run `python -m cape_lite fit` to make it")
-    lines = path.read_text().splitlines()
+    lines = path.read_text(encoding="utf-8").splitlines()
     if not lines or not lines[0].startswith("# Table 3 replica"):
         raise Table3FileError(f"{path} is not a Table 3 file: expected a first line '# Table 3 replica …' "
                               f"(as write_table3 writes), got {lines[0][:60] if lines else 'an empty file'!r}")
@@ -266,7 +266,7 @@ def read_table3(path) -> dict:
         if not got or tuple(got[0]) != fields:
             raise Table3FileError(f"{path}: expected the columns {', '.join(fields)}, got {got[0] if got else 'none'}")
         out = []
-        for r in got[1:]:
+        for r in (r for r in got[1:] if r):  # a trailing empty line is not a row
             if len(r) != len(fields):
                 raise Table3FileError(f"{path}: a row of {len(r)} values where {len(fields)} were expected: {r}")
             try:
