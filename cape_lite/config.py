@@ -96,6 +96,9 @@ class ModelConfig:
     # of rank `pose_blend` from the pose condition R(θ) − I, per clothing type, to every vertex's
     # displacement, added to the decoder's output; 0: none (the paper's decoder)
     pose_blend: int = 0
+    # the blend shapes' coefficients also read the code z (bilinear in R(θ) − I and [c, z]): each
+    # garment its own correctives (where it ends, how its folds move) instead of one map per clothing type
+    pose_blend_code: bool = False
     name: str = "cape"
 
     def to_dict(self) -> dict:

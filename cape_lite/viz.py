@@ -69,6 +69,13 @@ def _font_file():
     return os.path.join(matplotlib.get_data_path(), "fonts", "ttf", "DejaVuSans.ttf")
 
 
+def _vtk_text(text) -> str:
+    """Text for a VTK text actor. VTK's text renderer drops the ASCII bar '|' (a title "|ΔD| (mm)"
+    would read "ΔD (mm)", a vector for its length), so bars are drawn as U+2223 '∣', which
+    DejaVu Sans has and which looks the same."""
+    return str(text).replace("|", "\u2223")
+
+
 def _use_font(text_property):
     import vtk
     text_property.SetFontFamily(vtk.VTK_FONT_FILE)
@@ -156,10 +163,10 @@ def render_meshes(meshes, faces, titles=None, scalars=None, cmap="coolwarm", cli
             pl.add_points(_np(points[i]).astype(np.float64), color=point_color, point_size=point_size or max(4.0, H / 45),
                           render_points_as_spheres=True)
         if titles:
-            actor = pl.add_text(titles[i], font_size=max(6, round(H / 60)), color="black", position="upper_edge")
+            actor = pl.add_text(_vtk_text(titles[i]), font_size=max(6, round(H / 60)), color="black", position="upper_edge")
             _use_font(actor.GetTextProperty())
         if has_bar and i == n - 1:
-            bar = pl.add_scalar_bar(title=scalar_bar_title or "", mapper=scalar_actor.mapper, vertical=True, position_x=0.80, position_y=0.2,
+            bar = pl.add_scalar_bar(title=_vtk_text(scalar_bar_title or ""), mapper=scalar_actor.mapper, vertical=True, position_x=0.80, position_y=0.2,
                                     width=0.07, height=0.6, color="black", label_font_size=max(7, round(H / 55)),
                                     title_font_size=max(7, round(H / 50)), n_labels=5, fmt="%.3g",
                                     unconstrained_font_size=True)
@@ -285,7 +292,7 @@ def render_grid(rows, faces, rgb=None, row_labels=None, gap: float = 0.15, row_g
         for r, text in enumerate(row_labels):
             coord.SetValue(0.0, (R - 1 - r) * height + 0.5 * (height - row_gap), 0.0)
             py = coord.GetComputedDisplayValue(pl.renderer)[1]
-            actor = pl.add_text(str(text), position=(6, int(py)), font_size=max(8, H // (40 * max(R, 1)) + 6), color="black")
+            actor = pl.add_text(_vtk_text(text), position=(6, int(py)), font_size=max(8, H // (40 * max(R, 1)) + 6), color="black")
             _use_font(actor.GetTextProperty())
     return _picture(pl, path)
 

@@ -5,6 +5,13 @@ behind the course profile's ``cross_frame`` (notebooks 04–05):
 
     OMP_NUM_THREADS=1 python scripts/pose_remedies.py VARIANT --steps 400 --out DIR
 
+and at full length on the training set's own outfits (notebook A5's code-reading blend shapes; the
+``course`` rows there are Table 2's CAPE seeds, measured with ``--checkpoint``):
+
+    OMP_NUM_THREADS=1 python scripts/pose_remedies.py course-blend-code --steps 2016 --seed 0 --outfits seen --out DIR
+    OMP_NUM_THREADS=1 python scripts/pose_remedies.py course --steps 2016 --seed 0 --outfits seen \
+        --checkpoint TABLE2_DIR/cape/seed-0/checkpoint.pt --out DIR
+
 Appends a row per variant to ``--jsonl`` (default the shipped ``course-measurements.jsonl``).
 """
 from __future__ import annotations
@@ -34,16 +41,23 @@ VARIANTS = {
     "blend64": ({"pose_blend": 64}, {"cross_frame": 0.0}, {}),
     "cross-outfit-1.0-blend64": ({"pose_blend": 64}, {"cross_frame": 1.0}, {}),
     "cross-outfit-0.5-blend64": ({"pose_blend": 64}, {"cross_frame": 0.5}, {}),
+    # the course profile as shipped (pose_blend 64, cross_frame 1.0), and with blend shapes that
+    # read the code z: each garment its own correctives (bare skin, fold texture)
+    "course": ({}, {}, {}),
+    "course-blend-code": ({"pose_blend_code": True}, {}, {}),
 }
 
 
 def summarise(rows) -> dict:
-    """Over every type and covered vertex: per ramp (ratio, correlation), and their means."""
+    """Over every type and covered vertex: per ramp (ratio, correlation), and their means; per
+    ramp the model's mean |ΔD| on the skin the drape leaves bare (mm)."""
     per = {r["ramp"]: (round(r["ratio"], 3), round(r["correlation"], 3)) for r in rows
            if r["clothing"] == "all" and r["region"] == "covered"}
+    bare = {r["ramp"]: round(r["bare_mm"], 3) for r in rows if r["clothing"] == "all" and r["region"] == "covered"}
     return {"pose_response": per,
             "mean_ratio": round(float(np.mean([v[0] for v in per.values()])), 3),
-            "mean_correlation": round(float(np.mean([v[1] for v in per.values()])), 3)}
+            "mean_correlation": round(float(np.mean([v[1] for v in per.values()])), 3),
+            "bare_mm": bare}
 
 
 def main(argv=None) -> int:
@@ -54,13 +68,17 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--val", type=int, default=512, help="held-out frames for the reconstruction error")
     ap.add_argument("--targets", default=None, help="a pickle of ramp_targets to reuse (made and saved when missing)")
+    ap.add_argument("--outfits", choices=("fresh", "seen"), default="fresh",
+                    help="fresh outfits on the average body, or the training set's own (two subjects', as notebook 06)")
+    ap.add_argument("--checkpoint", default=None,
+                    help="measure this trained run of VARIANT's configuration (e.g. a Table 2 seed) instead of training one")
     ap.add_argument("--jsonl", default=None)
     a = ap.parse_args(argv)
     import torch
     from cape_lite.body.smpl import load_body_cached
     from cape_lite.config import data_path, model_config, train_config
     from cape_lite.data.splits import split
-    from cape_lite.data.synthcape import SynthSpec, make_synthcape
+    from cape_lite.data.synthcape import SynthSpec, make_synthcape, outfits as synthcape_outfits
     from cape_lite.sample import pose_response as pr
     from cape_lite.train.trainer import Trainer
     mo, to, lo = VARIANTS[a.variant]
@@ -73,15 +91,26 @@ def main(argv=None) -> int:
     val = {k: np.sort(rng.choice(sp[k], size=min(a.val, len(sp[k])), replace=False))
            for k in ("test", "unseen_pose", "unseen_outfit")}
     tr = Trainer(mc, tc, data, sp["train"], a.out, val_idx=val["test"], progress=False)
-    t0 = time.time()
-    tr.fit()
-    seconds = time.time() - t0
+    if a.checkpoint:
+        from cape_lite.train.checkpoint import load_checkpoint
+        G0, info = load_checkpoint(a.checkpoint)
+        if G0.config != mc or getattr(info.get("train_config"), "seed", a.seed) != a.seed:
+            raise SystemExit(f"{a.checkpoint} is not a run of {a.variant!r} with seed {a.seed}: its model config or seed differs")
+        tr.model.load_state_dict(G0.state_dict())
+        log = Path(a.checkpoint).with_name("log.csv")
+        seconds = float(np.genfromtxt(log, delimiter=",", names=True)["seconds"].sum()) if log.exists() else float("nan")
+    else:
+        t0 = time.time()
+        tr.fit()
+        seconds = time.time() - t0
     body = load_body_cached(mc.body)
     tpath = Path(a.targets) if a.targets else None
     if tpath is not None and tpath.exists():
         targets = pickle.loads(tpath.read_bytes())
     else:
-        targets = pr.ramp_targets(body, sim_body=load_body_cached("openbody-7k"))
+        spec = SynthSpec.from_profile("course")
+        seen = [o for o in synthcape_outfits(spec) if o["subject"] < 2] if a.outfits == "seen" else None
+        targets = pr.ramp_targets(body, sim_body=load_body_cached(spec.sim_body), outfits=seen)
         if tpath is not None:
             tpath.write_bytes(pickle.dumps(targets))
     G = tr.model.eval()
@@ -89,6 +118,7 @@ def main(argv=None) -> int:
         rows = pr.pose_response(G, targets, body=body)
         kl = _kl_nats(G, tr, val["test"])
     row = {"variant": a.variant, "study": "pose_response", "steps": a.steps, "seed": a.seed, "s": round(seconds, 1),
+           "outfits": a.outfits, "pose_blend": mc.pose_blend, "pose_blend_code": mc.pose_blend_code,
            "cross_frame": tc.cross_frame, "cross_frame_group": tc.cross_frame_group, "kl_weight": tc.loss_weights.kl,
            "discriminator": mc.discriminator, "disc_updates": tc.disc_updates, "condition_encoder": mc.condition_encoder,
            **{f"val_{k}_mm": round(tr.validate(v), 4) for k, v in val.items()},

@@ -2,7 +2,8 @@
 (:func:`cape_lite.sample.pose_response.pose_response`) of one or more checkpoints beside the drape's
 ground truth: per ramp (and with ``--per-type`` per clothing type), over every covered vertex, the
 drape's mean |ΔD|, the model's, their ratio, the direction correlation, the correlation with the
-drape's garment-scale (low-band) change and that low band's own ceiling. Outfits: the course set's
+drape's garment-scale (low-band) change, that low band's own ceiling, and the model's change on the skin
+the drape leaves bare (where the drape's is zero). Outfits: the course set's
 own (``seen``: two subjects' four outfits, on their bodies, in poses the set never shows them in),
 fresh ones (``fresh``: two per type, average shape) or both.
 
@@ -40,8 +41,9 @@ def main(argv=None) -> int:
         sets["seen"] = pr.ramp_targets(body, sim_body=sim, outfits=[o for o in outfits(spec) if o["subject"] < 2])
     if a.outfits in ("fresh", "both"):
         sets["fresh"] = pr.ramp_targets(body, sim_body=sim)
-    print("| model | outfits | ramp | clothing | drape (mm) | model (mm) | ratio | correlation | corr. low band | low-band ceiling |")
-    print("|---|---|---|---|---:|---:|---:|---:|---:|---:|")
+    print("| model | outfits | ramp | clothing | drape (mm) | model (mm) | ratio | correlation | corr. low band | low-band ceiling "
+          "| bare skin, model (mm) |")
+    print("|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|")
     for name, model in models:
         for label, targets in sets.items():
             with torch.no_grad():
@@ -49,10 +51,12 @@ def main(argv=None) -> int:
                         and (a.per_type or r["clothing"] == "all")]
             for r in rows:
                 print(f"| {name} | {label} | {r['ramp']} | {r['clothing']} | {r['data_mm']:.2f} | {r['model_mm']:.2f} | "
-                      f"{r['ratio']:.2f} | {r['correlation']:+.2f} | {r['correlation_low']:+.2f} | {r['low_ceiling']:.2f} |")
+                      f"{r['ratio']:.2f} | {r['correlation']:+.2f} | {r['correlation_low']:+.2f} | {r['low_ceiling']:.2f} | "
+                      f"{r['bare_mm']:.2f} |")
             every = [r for r in rows if r["clothing"] == "all"]
             print(f"| {name} | {label} | **mean of the ramps** | all | | | {np.mean([r['ratio'] for r in every]):.2f} | "
-                  f"{np.mean([r['correlation'] for r in every]):+.2f} | {np.mean([r['correlation_low'] for r in every]):+.2f} | |")
+                  f"{np.mean([r['correlation'] for r in every]):+.2f} | {np.mean([r['correlation_low'] for r in every]):+.2f} | | "
+                  f"{np.mean([r['bare_mm'] for r in every]):.2f} |")
     return 0
 
 

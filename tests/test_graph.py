@@ -208,6 +208,9 @@ def test_feature_size_mismatch():
         conv(torch.zeros(1, 7, 3))
     with pytest.raises(ValueError, match=r"\(B, N, F\)"):
         conv(torch.zeros(len(m.vertices), 3))
+    for K in (1, 3):   # the wrong number of features per vertex is named, whatever the order
+        with pytest.raises(ValueError, match="in_channels = 3 .* F = 5"):
+            ChebConv(3, 3, K, faces=m.faces, num_vertices=len(m.vertices))(torch.zeros(2, len(m.vertices), 5))
 
 
 def test_sampling_round_trips_through_arrays_without_decimating(body2k, tmp_path, monkeypatch):

@@ -386,3 +386,34 @@ def test_pose_blend_shapes_are_linear_per_type_and_vanish_at_rest():
     assert ModelConfig.from_dict(cfg.to_dict()) == cfg and model_config("ci").pose_blend == 0
     with pytest.raises(ValueError, match="conditional"):
         CAPE(model_config("ci", pose_blend=4, conditional=False), _sampling(cfg))
+
+
+def test_pose_blend_shapes_that_read_the_code_are_each_garments_own():
+    """pose_blend_code: the blend shapes' coefficients are linear in R(θ) − I times [c, z], so two
+    codes of one type get different correctives (the type-only map gives both the same), they
+    still vanish at the rest pose, the decoder passes its z, and a missing z or a model without
+    blend shapes is refused."""
+    cfg = model_config("ci", pose_blend=8, pose_blend_code=True)
+    torch.manual_seed(0)
+    G = CAPE(cfg, _sampling(cfg)).eval()
+    assert G.blend_in.in_features == POSE_DIM * (N_CLOTHING + cfg.nz)
+    z, rot = torch.randn(B, cfg.nz), torch.randn(B, POSE_DIM)
+    clo = torch.eye(N_CLOTHING)[[1, 1, 1]]
+    rest = torch.eye(3).reshape(9).repeat(POSE_DIM // 9).expand(B, -1)
+    with torch.no_grad():
+        G.blend_out.weight.normal_()
+        a = G.pose_blend(rot, clo, z)
+        assert not torch.allclose(a[0], a[1])                                 # one type, two codes, two maps
+        assert G.pose_blend(rest, clo, z).abs().max() == 0
+        torch.testing.assert_close(G.pose_blend(rot, clo, 2 * z) - G.pose_blend(rot, clo, z),
+                                   G.pose_blend(rot, 0 * clo, z))            # linear in the code
+        full, w = G.decode(z, rot, clo), G.blend_out.weight.clone()
+        G.blend_out.weight.zero_()
+        without = G.decode(z, rot, clo)
+        G.blend_out.weight.copy_(w)
+        torch.testing.assert_close(full - without, a * G.disp_scale)         # the decoder adds them for its z
+    assert ModelConfig.from_dict(cfg.to_dict()) == cfg and model_config("ci").pose_blend_code is False
+    with pytest.raises(ValueError, match="pass z"):
+        G.pose_blend(rot, clo)
+    with pytest.raises(ValueError, match="pose_blend > 0"):
+        CAPE(model_config("ci", pose_blend_code=True), _sampling(cfg))

@@ -31,19 +31,22 @@ def test_ramps_start_in_the_a_pose_and_hold_their_end():
         pr.ramp_poses(pr.RAMPS["squat"], frames=5, hold=3)
 
 
-def _fake(monkeypatch, targets, copy: bool):
+def _fake(monkeypatch, targets, copy: bool, skin_m: float = 0.0, per_outfit: bool = False):
     """Stand-ins for encode/dress: the decoded fields are the drape's own (copy) or the start
-    frame's under both poses (a model that ignores the pose)."""
+    frame's under both poses (a model that ignores the pose); ``skin_m`` more along x at the end
+    pose on every vertex the drape leaves bare (a model that grows cloth on skin)."""
     body, t = targets
     calls = iter(pr._ramp_names(t))
     monkeypatch.setattr(pr, "encode", lambda model, disp, pose, kinds: (torch.zeros(len(disp), 4), None))
 
     def dress(body_, betas, pose, kinds, z, model):
-        D = t[next(calls)]["disp"]                                   # (S, 2, N, 3)
-        out = D if copy else np.repeat(D[:, :1], 2, 1)
+        r = t[next(calls)]
+        out = (r["disp"] if copy else np.repeat(r["disp"][:, :1], 2, 1)).copy()      # (S, 2, N, 3)
+        out[:, 1, :, 0] += skin_m * (~r["covered"][:, 0] & ~r["covered"][:, 1])
         return SimpleNamespace(disp=torch.as_tensor(out.reshape(-1, *out.shape[2:])))
     monkeypatch.setattr(pr, "dress", dress)
-    return pr.pose_response(SimpleNamespace(config=SimpleNamespace(body="openbody-2k")), t, body=body)
+    return pr.pose_response(SimpleNamespace(config=SimpleNamespace(body="openbody-2k")), t, body=body,
+                            per_outfit=per_outfit)
 
 
 def test_a_model_that_copies_the_drape_scores_one(monkeypatch, targets):
@@ -57,11 +60,45 @@ def test_a_model_that_copies_the_drape_scores_one(monkeypatch, targets):
     # the quasi-static drape does not move the knees in an elbow curl: nothing to follow, no row
     assert not [r for r in rows if r["ramp"] == "elbow curl" and r["region"] == "knees"]
     assert all(r["data_mm"] >= pr.MIN_DATA_MM for r in rows)
+    assert all(r["bare_mm"] == pytest.approx(r["bare_data_mm"], abs=1e-9) for r in rows)   # the copy moves skin as the drape
+
+
+def test_cloth_grown_on_bare_skin_is_measured_there_and_only_there(monkeypatch, targets):
+    """A model that moves the drape's bare skin by 3 mm at the end pose scores bare_mm 3 mm more
+    than the drape, and the same ratio and correlation on the cloth as a model that does not."""
+    clean = _fake(monkeypatch, targets, copy=True)
+    grown = _fake(monkeypatch, targets, copy=True, skin_m=0.003)
+    assert len(clean) == len(grown)
+    for a, b in zip(clean, grown):
+        assert (a["ramp"], a["clothing"], a["region"]) == (b["ramp"], b["clothing"], b["region"])
+        assert b["ratio"] == pytest.approx(a["ratio"]) and b["correlation"] == pytest.approx(a["correlation"])
+        assert b["bare_mm"] > a["bare_data_mm"] + 2.0     # 3 mm on the bare skin the drape leaves still (≈0)
+    assert all(r["bare_data_mm"] < 0.5 for r in clean if r["clothing"] != "all")  # the drape barely moves bare skin
+
+
+def test_rows_per_outfit_are_each_outfits_own(monkeypatch, targets):
+    """per_outfit: every outfit gets its own rows (outfit = its index), which are what the
+    measure gives for that outfit alone; the grouped rows are unchanged and carry outfit None."""
+    body, t = targets
+    rows = _fake(monkeypatch, targets, copy=False, skin_m=0.002, per_outfit=True)
+    grouped = _fake(monkeypatch, targets, copy=False, skin_m=0.002)
+    assert repr([r for r in rows if r["outfit"] is None]) == repr(grouped)    # repr: NaN equals NaN
+    for s, kind in enumerate(t["types"]):
+        own = [r for r in rows if r["outfit"] == s]
+        assert own and all(r["clothing"] == kind for r in own)
+        alone = {"types": [kind], "hem": t["hem"][s:s + 1], "betas": t["betas"][s:s + 1],
+                 **{n: {"pose": t[n]["pose"], "disp": t[n]["disp"][s:s + 1], "covered": t[n]["covered"][s:s + 1]}
+                    for n in pr._ramp_names(t)}}
+        solo = [r for r in _fake(monkeypatch, (body, alone), copy=False, skin_m=0.002) if r["clothing"] == "all"]
+        assert len(solo) == len(own)
+        for a, b in zip(own, solo):
+            assert a["region"] == b["region"] and a["vertices"] == b["vertices"]
+            assert a["data_mm"] == pytest.approx(b["data_mm"]) and a["bare_mm"] == pytest.approx(b["bare_mm"])
 
 
 def test_a_model_that_ignores_the_pose_scores_zero(monkeypatch, targets):
     rows = _fake(monkeypatch, targets, copy=False)
-    assert all(r["model_mm"] == 0 and r["ratio"] == 0 for r in rows)
+    assert all(r["model_mm"] == 0 and r["ratio"] == 0 and r["bare_mm"] == 0 for r in rows)
     up = [r for r in rows if r["ramp"] == "arms up" and r["region"] == "covered" and r["clothing"] == "all"][0]
     assert up["data_mm"] > 1.0           # the drape moves the clothing: there is something to follow
 
@@ -72,7 +109,7 @@ def test_the_shipped_generator_is_measured(targets):
     rows = pr.pose_response(model, t, body=body)
     regions = {r["region"] for r in rows}
     assert {"covered", "hem", "elbows"} <= regions
-    assert all(np.isfinite([r["data_mm"], r["model_mm"], r["ratio"], r["correlation"]]).all() for r in rows)
+    assert all(np.isfinite([r["data_mm"], r["model_mm"], r["ratio"], r["correlation"], r["bare_mm"]]).all() for r in rows)
     assert all(-1 - 1e-9 <= r["correlation"] <= 1 + 1e-9 and r["vertices"] > 0 for r in rows)
 
 

@@ -211,3 +211,17 @@ def test_closeup_has_a_known_metric_scale_and_whole_mesh():
     # one face array given as a nested list is still one array for all meshes
     listed = render_closeups([v, v], f.tolist(), [(0, 0, 0)] * 2, radius=0.1, titles=["a", "b"], size=80)
     assert listed.pil.size == pic.pil.size
+
+
+def test_vtk_titles_draw_the_bars_of_a_magnitude():
+    """VTK's text renderer drops the ASCII bar: a title "|ΔD|" must still show its bars (drawn as
+    U+2223), or a panel of lengths reads as one of vectors."""
+    import trimesh
+    from cape_lite.viz import _vtk_text, render_meshes
+    assert _vtk_text("|ΔD| (mm)") == "\u2223ΔD\u2223 (mm)" and _vtk_text(3) == "3"
+    m = trimesh.creation.icosphere(1)
+
+    def title_ink(title):
+        img = np.asarray(render_meshes([m.vertices], m.faces, titles=[title], window_size=(240, 160)).pil.convert("L"))
+        return int((img[:24] < 128).sum())         # dark pixels in the title strip
+    assert title_ink("|||") > title_ink(" ") + 20

@@ -323,6 +323,26 @@ def test_a_format_1_checkpoint_resumes_bit_identically(data, tmp_path, reference
     assert _losses(history) == _losses(ref_history)
 
 
+def test_a_checkpoint_from_before_a_model_switch_resumes_with_the_switch_at_its_default(data, tmp_path, reference):
+    """A model-config field added after a checkpoint was written (here ``pose_blend_code``, dropped
+    from the stored config) builds the same network at its default: the run resumes and loads
+    against today's config; with the switch on it is another network and is refused."""
+    ref, ref_history, _ = reference
+    part = Trainer(config.model_config("ci"), _tc(max_steps=3), data, FRAMES, tmp_path, val_idx=VAL, progress=False)
+    part.fit()
+    ck = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    ck["model_config"] = {k: v for k, v in ck["model_config"].items() if k != "pose_blend_code"}
+    torch.save(ck, tmp_path / "checkpoint.pt")
+    checkpoint.load_checkpoint(tmp_path / "checkpoint.pt", model_config=config.model_config("ci"))
+    with pytest.raises(CheckpointError, match="another network.*pose_blend_code"):
+        checkpoint.load_checkpoint(tmp_path / "checkpoint.pt",
+                                   model_config=config.model_config("ci", pose_blend=4, pose_blend_code=True))
+    rest = Trainer(config.model_config("ci"), _tc(), data, FRAMES, tmp_path, val_idx=VAL, progress=False)
+    history = rest.fit(resume=True)
+    _assert_same_weights(rest, ref)
+    assert _losses(history) == _losses(ref_history)
+
+
 @pytest.mark.slow
 def test_step_checkpoints_and_compile(data, tmp_path, reference):
     ref, ref_history, _ = reference

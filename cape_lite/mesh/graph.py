@@ -181,6 +181,9 @@ class ChebConv(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         _check_features(x, self.num_vertices, "ChebConv")
         B, N, F = x.shape
+        if F != self.in_channels:
+            raise ValueError(f"ChebConv was built for in_channels = {self.in_channels} features per vertex but got "
+                             f"F = {F} (shape {tuple(x.shape)})")
         W = self.weight
         out = x @ W[0]  # T_0(L̃) X = X: applied in the input's own (B, N, F) layout
         if self.K > 1:

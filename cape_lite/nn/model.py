@@ -189,10 +189,12 @@ class CAPE(nn.Module):
         if c.pose_blend:
             if not c.conditional:
                 raise ValueError("pose_blend needs a conditional model (conditional=True)")
-            self.blend_in = nn.Linear(POSE_DIM * N_CLOTHING, c.pose_blend, bias=False)
+            self.blend_in = nn.Linear(POSE_DIM * (N_CLOTHING + (c.nz if c.pose_blend_code else 0)), c.pose_blend, bias=False)
             self.blend_out = nn.Linear(c.pose_blend, self.num_vertices * 3, bias=False)
             nn.init.zeros_(self.blend_out.weight)  # starts as the paper's decoder
         else:
+            if c.pose_blend_code:
+                raise ValueError("pose_blend_code needs pose blend shapes (pose_blend > 0)")
             self.blend_in = self.blend_out = None
         self.register_buffer("_sizes", torch.tensor(sampling.sizes), persistent=False)
         # the networks see standardised displacements (as CoMA's data loader): raw D is a few mm,
@@ -281,14 +283,20 @@ class CAPE(nn.Module):
             x = torch.cat([x, _tile(h, x.shape[1])], -1)
         y = self.out(x) + self.out_bias
         if self.blend_out is not None:
-            y = y + self.pose_blend(rot, clo)
+            y = y + self.pose_blend(rot, clo, z)
         return y * self.disp_scale + self.disp_mean
 
-    def pose_blend(self, rot, clo):
+    def pose_blend(self, rot, clo, z=None):
         """(B, N, 3) the blend shapes' displacement (standardised units) for the poses ``rot``: zero
-        at the rest pose (R = I), linear in R(θ) − I, one map per clothing type (``clo``)."""
+        at the rest pose (R = I), linear in R(θ) − I, one map per clothing type (``clo``); with
+        ``pose_blend_code`` also linear in R(θ) − I times each of the code's ``z`` (B, nz)."""
         eye = torch.eye(3, dtype=rot.dtype, device=rot.device).reshape(9).repeat(POSE_DIM // 9)
-        f = ((rot - eye)[:, None, :] * clo[:, :, None]).reshape(len(rot), -1)
+        g = clo
+        if self.config.pose_blend_code:
+            if z is None:
+                raise ValueError("this model's blend shapes read the code (pose_blend_code=True): pass z (B, nz)")
+            g = torch.cat([clo, z.to(clo.dtype)], -1)
+        f = ((rot - eye)[:, None, :] * g[:, :, None]).reshape(len(rot), -1)
         return self.blend_out(self.blend_in(f)).reshape(len(rot), self.num_vertices, 3)
 
     def forward(self, disp, rot=None, clo=None, sample: bool | None = None):

@@ -15,7 +15,12 @@ knees, armpits):
 * ``correlation_low``: the same against the drape's change without its fold texture (the low band
   of the graph spectrum, :mod:`cape_lite.data.detail`), and ``low_ceiling`` the correlation of
   that low band with the whole change — what a model that got the garment-scale change exactly
-  right and the folds not at all would score as ``correlation``.
+  right and the folds not at all would score as ``correlation``;
+* ``bare_mm`` / ``bare_data_mm``: mean |ΔD| of the model and of the drape on the skin the drape
+  leaves bare at both ends (the clothed region: head, hands and feet are not scored). The drape
+  does not move bare skin, so a model that does puts cloth where there is none — the fault a
+  measure over covered vertices alone cannot see (shorts that read as trousers once the arms go
+  up).
 
 The drape is quasi-static (a frame draped through its ramp is within a fraction of a millimetre of
 the same frame draped alone); each ramp still holds the A-pose before it and its end pose after it,
@@ -35,6 +40,7 @@ from ..data.detail import spectral_basis
 from ..data.drape import Draper
 from ..data.garments import make_garment, sample_factors
 from ..data.synthcape import transfer_weights
+from ..nn.model import clothed_region_mask
 from .generate import dress, encode
 
 __all__ = ["RAMPS", "REGIONS", "MIN_DATA_MM", "ramp_poses", "ramp_targets", "pose_response", "fig6_beside_drape"]
@@ -142,10 +148,13 @@ def _region_masks(body, hem) -> dict:
     return masks
 
 
-def pose_response(model, targets: dict | None = None, body=None, **target_kw) -> list:
-    """Rows {'ramp', 'clothing', 'region', 'vertices', 'data_mm', 'model_mm', 'ratio',
-    'correlation', 'correlation_low', 'low_ceiling'} per ramp × clothing type × region that the drape moves (by ``MIN_DATA_MM`` or
-    more), and per ramp over every type (``clothing='all'``). ``targets`` from :func:`ramp_targets` (made here with ``target_kw`` when
+def pose_response(model, targets: dict | None = None, body=None, per_outfit: bool = False, **target_kw) -> list:
+    """Rows {'ramp', 'clothing', 'outfit', 'region', 'vertices', 'data_mm', 'model_mm', 'ratio',
+    'correlation', 'correlation_low', 'low_ceiling', 'bare_mm', 'bare_data_mm'} per ramp ×
+    clothing type × region that the drape moves (by ``MIN_DATA_MM`` or more), and per ramp over
+    every type (``clothing='all'``); ``outfit`` is None in these. With ``per_outfit`` also the rows
+    of each outfit alone (``outfit``: its index in the targets, ``clothing``: its type) — the unit
+    to bootstrap over. ``targets`` from :func:`ramp_targets` (made here with ``target_kw`` when
     None, on the model's body). The model encodes each outfit's start frame (μ) and decodes it
     under the ramp's start and end poses."""
     body = body if body is not None else load_body_cached(model.config.body)
@@ -154,7 +163,12 @@ def pose_response(model, targets: dict | None = None, body=None, **target_kw) ->
     kinds = targets["types"]
     S = len(kinds)
     regions = _region_masks(body, targets["hem"])
+    scored = clothed_region_mask(body)
     basis = spectral_basis(body.faces.cpu().numpy(), body.num_vertices)
+    groups = [(c, None, [s for s in range(S) if c in ("all", kinds[s])]) for c in list(dict.fromkeys(kinds)) + ["all"]]
+    if per_outfit:
+        groups += [(kinds[s], s, [s]) for s in range(S)]
+    mean_mm = lambda d: 1000 * float(np.linalg.norm(d, axis=1).mean()) if len(d) else float("nan")  # noqa: E731
     rows = []
     for name in _ramp_names(targets):
         t = targets[name]
@@ -165,24 +179,25 @@ def pose_response(model, targets: dict | None = None, body=None, **target_kw) ->
                     model=model).disp.double().numpy().reshape(S, 2, -1, 3)
         d_data, d_model = D[:, 1] - D[:, 0], dec[:, 1] - dec[:, 0]
         both = t["covered"][:, 0] & t["covered"][:, 1]              # (S, N)
+        bare = ~t["covered"][:, 0] & ~t["covered"][:, 1] & scored[None]
         # the drape's change without its fold texture (the graph spectrum's low band)
         low = basis.split(d_data * both[..., None])[0]
-        for clothing in list(dict.fromkeys(kinds)) + ["all"]:
-            rows_s = [s for s in range(S) if clothing in ("all", kinds[s])]
+        for clothing, outfit, rows_s in groups:
+            on_skin = {"bare_mm": mean_mm(d_model[rows_s][bare[rows_s]]), "bare_data_mm": mean_mm(d_data[rows_s][bare[rows_s]])}
             for region, m in regions.items():
                 sel = both[rows_s] if m is None else both[rows_s] & (m[rows_s] if m.ndim == 2 else m[None])
                 a, b, lo = d_model[rows_s][sel], d_data[rows_s][sel], low[rows_s][sel]
                 if len(a) == 0:
                     continue
-                data_mm, model_mm = 1000 * np.linalg.norm(b, axis=1).mean(), 1000 * np.linalg.norm(a, axis=1).mean()
+                data_mm, model_mm = mean_mm(b), mean_mm(a)
                 if data_mm < MIN_DATA_MM:
                     continue
                 denom = np.linalg.norm(a) * np.linalg.norm(b)
-                rows.append({"ramp": name, "clothing": clothing, "region": region, "vertices": int(sel.sum()),
-                             "data_mm": float(data_mm), "model_mm": float(model_mm),
+                rows.append({"ramp": name, "clothing": clothing, "outfit": outfit, "region": region,
+                             "vertices": int(sel.sum()), "data_mm": data_mm, "model_mm": model_mm,
                              "ratio": float(model_mm / data_mm),
                              "correlation": float((a * b).sum() / denom) if denom > 0 else float("nan"),
-                             "correlation_low": _cos(a, lo), "low_ceiling": _cos(lo, b)})
+                             "correlation_low": _cos(a, lo), "low_ceiling": _cos(lo, b), **on_skin})
     return rows
 
 

@@ -126,6 +126,15 @@ def check_body(ck: dict, body, path):
 
 
 
+def _model_dict(d: dict) -> dict:
+    """A stored model config with the fields added since it was written at their defaults: a
+    switch added later, left at its default, builds the network the checkpoint holds."""
+    try:
+        return ModelConfig.from_dict(d).to_dict()
+    except (TypeError, ValueError):
+        return dict(d)
+
+
 def _train_dict(d: dict) -> dict:
     """A stored train config with the fields added since it was written at their defaults."""
     try:
@@ -173,7 +182,7 @@ def check_resumable(ck: dict, path, model_config: ModelConfig, train_config: Tra
         raise CheckpointError(f"cannot resume from {path}: it was written by a run of {written} process(es) and this "
                               f"one has {world_size}; relaunch with {written} (torchrun --nproc-per-node {written}, "
                               "or one process when 1) or start a new run in another folder")
-    diffs = _diff_dicts(relevant_model_dict(ck["model_config"]), relevant_model_dict(model_config.to_dict()))
+    diffs = _diff_dicts(relevant_model_dict(_model_dict(ck["model_config"])), relevant_model_dict(model_config.to_dict()))
     if diffs:
         raise CheckpointError(f"cannot resume from {path}: the model config differs: " + "; ".join(diffs))
     keep = lambda d: relevant_train_dict(d, model_config.discriminator)  # noqa: E731
@@ -232,7 +241,7 @@ def load_checkpoint(path, body=None, model_config: ModelConfig | None = None, da
     except (TypeError, ValueError) as e:
         raise CheckpointError(f"{path} holds an unreadable config: {e}") from e
     if model_config is not None:
-        diffs = _diff_dicts(relevant_model_dict(ck["model_config"]), relevant_model_dict(model_config.to_dict()))
+        diffs = _diff_dicts(relevant_model_dict(_model_dict(ck["model_config"])), relevant_model_dict(model_config.to_dict()))
         if diffs:
             raise CheckpointError(f"{path} holds another network than the model config given: " + "; ".join(diffs))
     body = body if body is not None else load_body_cached(mc.body)
