@@ -92,10 +92,14 @@ def main(argv=None) -> int:
            for k in ("test", "unseen_pose", "unseen_outfit")}
     tr = Trainer(mc, tc, data, sp["train"], a.out, val_idx=val["test"], progress=False)
     if a.checkpoint:
-        from cape_lite.train.checkpoint import load_checkpoint
+        from cape_lite.train.checkpoint import RESUMABLE_FIELDS, load_checkpoint
         G0, info = load_checkpoint(a.checkpoint)
-        if G0.config != mc or getattr(info.get("train_config"), "seed", a.seed) != a.seed:
-            raise SystemExit(f"{a.checkpoint} is not a run of {a.variant!r} with seed {a.seed}: its model config or seed differs")
+        same = lambda c: {k: v for k, v in c.to_dict().items() if k not in RESUMABLE_FIELDS}  # noqa: E731
+        if G0.config != mc or same(info["train_config"]) != same(replace(tc, max_steps=None)):
+            raise SystemExit(f"{a.checkpoint} is not a run of {a.variant!r} with seed {a.seed}: its model or train "
+                             "config differs")
+        if info["step"] != a.steps:
+            raise SystemExit(f"{a.checkpoint} stopped at step {info['step']}, not at --steps {a.steps}")
         tr.model.load_state_dict(G0.state_dict())
         log = Path(a.checkpoint).with_name("log.csv")
         seconds = float(np.genfromtxt(log, delimiter=",", names=True)["seconds"].sum()) if log.exists() else float("nan")
@@ -107,6 +111,9 @@ def main(argv=None) -> int:
     tpath = Path(a.targets) if a.targets else None
     if tpath is not None and tpath.exists():
         targets = pickle.loads(tpath.read_bytes())
+        # the seen outfits stand on their subjects' bodies, the fresh ones on the average body
+        if (np.abs(targets["betas"]).sum() > 0) != (a.outfits == "seen"):
+            raise SystemExit(f"{tpath} holds {'seen' if a.outfits == 'fresh' else 'fresh'} outfits, not --outfits {a.outfits}")
     else:
         spec = SynthSpec.from_profile("course")
         seen = [o for o in synthcape_outfits(spec) if o["subject"] < 2] if a.outfits == "seen" else None

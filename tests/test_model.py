@@ -397,13 +397,18 @@ def test_pose_blend_shapes_that_read_the_code_are_each_garments_own():
     torch.manual_seed(0)
     G = CAPE(cfg, _sampling(cfg)).eval()
     assert G.blend_in.in_features == POSE_DIM * (N_CLOTHING + cfg.nz)
-    z, rot = torch.randn(B, cfg.nz), torch.randn(B, POSE_DIM)
+    z, rot = torch.randn(B, cfg.nz), torch.randn(1, POSE_DIM).expand(B, -1)    # one pose for every row
     clo = torch.eye(N_CLOTHING)[[1, 1, 1]]
     rest = torch.eye(3).reshape(9).repeat(POSE_DIM // 9).expand(B, -1)
     with torch.no_grad():
         G.blend_out.weight.normal_()
         a = G.pose_blend(rot, clo, z)
-        assert not torch.allclose(a[0], a[1])                                 # one type, two codes, two maps
+        assert not torch.allclose(a[0], a[1])                                 # one type, one pose, two codes, two maps
+        assert not torch.allclose(a, G.pose_blend(rot, clo, 0 * z))           # the code itself moves them
+        type_only = CAPE(model_config("ci", pose_blend=8), _sampling(cfg)).eval()
+        type_only.blend_out.weight.normal_()
+        b = type_only.pose_blend(rot, clo)
+        torch.testing.assert_close(b[0], b[1])                                # without the code: one map per type
         assert G.pose_blend(rest, clo, z).abs().max() == 0
         torch.testing.assert_close(G.pose_blend(rot, clo, 2 * z) - G.pose_blend(rot, clo, z),
                                    G.pose_blend(rot, 0 * clo, z))            # linear in the code

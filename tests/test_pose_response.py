@@ -76,10 +76,24 @@ def test_cloth_grown_on_bare_skin_is_measured_there_and_only_there(monkeypatch, 
     assert all(r["bare_data_mm"] < 0.5 for r in clean if r["clothing"] != "all")  # the drape barely moves bare skin
 
 
-def test_rows_per_outfit_are_each_outfits_own(monkeypatch, targets):
+@pytest.fixture(scope="module")
+def two_of_a_type():
+    """Two outfits of one type (so that a type's group and an outfit differ) and one of another."""
+    body = load_body_cached("openbody-2k")
+    t = pr.ramp_targets(body, types=("shortshort", "longshort"), outfits_per_type=2, ramps={"arms up": RAMPS["arms up"]},
+                        frames=7, hold=2)
+    keep = [0, 1, 2]
+    out = {"types": [t["types"][i] for i in keep], "hem": t["hem"][keep], "betas": t["betas"][keep],
+           "arms up": {k: (v if k == "pose" else v[keep]) for k, v in t["arms up"].items()}}
+    return body, out
+
+
+def test_rows_per_outfit_are_each_outfits_own(monkeypatch, two_of_a_type):
     """per_outfit: every outfit gets its own rows (outfit = its index), which are what the
-    measure gives for that outfit alone; the grouped rows are unchanged and carry outfit None."""
-    body, t = targets
+    measure gives for that outfit alone — every field, with two outfits of one type so that an
+    outfit's rows cannot be its type's; the grouped rows are unchanged and carry outfit None."""
+    body, t = targets = two_of_a_type
+    assert t["types"][0] == t["types"][1] != t["types"][2]
     rows = _fake(monkeypatch, targets, copy=False, skin_m=0.002, per_outfit=True)
     grouped = _fake(monkeypatch, targets, copy=False, skin_m=0.002)
     assert repr([r for r in rows if r["outfit"] is None]) == repr(grouped)    # repr: NaN equals NaN
@@ -93,7 +107,30 @@ def test_rows_per_outfit_are_each_outfits_own(monkeypatch, targets):
         assert len(solo) == len(own)
         for a, b in zip(own, solo):
             assert a["region"] == b["region"] and a["vertices"] == b["vertices"]
-            assert a["data_mm"] == pytest.approx(b["data_mm"]) and a["bare_mm"] == pytest.approx(b["bare_mm"])
+            for k in ("data_mm", "model_mm", "ratio", "correlation", "correlation_low", "low_ceiling", "bare_mm",
+                      "bare_data_mm"):
+                assert a[k] == pytest.approx(b[k], nan_ok=True), (s, a["region"], k)
+    group = {r["region"]: r for r in rows if r["outfit"] is None and r["clothing"] == t["types"][0]}
+    first = {r["region"]: r for r in rows if r["outfit"] == 0}
+    assert any(group[k]["vertices"] != first[k]["vertices"] for k in first)   # the type's group is two outfits
+
+
+def test_head_hands_and_feet_are_not_bare_skin(monkeypatch, targets):
+    """Bare skin is the clothed region only: whatever the model does to head, hands and feet (no
+    loss scores them, dress zeroes them) leaves bare_mm as it is."""
+    from cape_lite.nn.model import clothed_region_mask
+    body, t = targets
+    unscored = ~clothed_region_mask(body)
+    clean = _fake(monkeypatch, targets, copy=True)
+    calls = iter(pr._ramp_names(t))
+
+    def dress(body_, betas, pose, kinds, z, model):
+        out = t[next(calls)]["disp"].copy()
+        out[:, 1, unscored, 0] += 0.01                           # 10 mm on head, hands and feet at the end pose
+        return SimpleNamespace(disp=torch.as_tensor(out.reshape(-1, *out.shape[2:])))
+    monkeypatch.setattr(pr, "dress", dress)
+    moved = pr.pose_response(SimpleNamespace(config=SimpleNamespace(body="openbody-2k")), t, body=body)
+    assert [r["bare_mm"] for r in moved] == pytest.approx([r["bare_mm"] for r in clean])
 
 
 def test_a_model_that_ignores_the_pose_scores_zero(monkeypatch, targets):
