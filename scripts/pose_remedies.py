@@ -92,10 +92,11 @@ def main(argv=None) -> int:
            for k in ("test", "unseen_pose", "unseen_outfit")}
     tr = Trainer(mc, tc, data, sp["train"], a.out, val_idx=val["test"], progress=False)
     if a.checkpoint:
-        from cape_lite.train.checkpoint import RESUMABLE_FIELDS, load_checkpoint
+        from cape_lite.train.checkpoint import load_checkpoint, relevant_train_dict
         G0, info = load_checkpoint(a.checkpoint)
-        same = lambda c: {k: v for k, v in c.to_dict().items() if k not in RESUMABLE_FIELDS}  # noqa: E731
-        if G0.config != mc or same(info["train_config"]) != same(replace(tc, max_steps=None)):
+        # the resume check's notion of "the same run" (steps and checkpointing may differ)
+        same = lambda c: relevant_train_dict(c.to_dict(), mc.discriminator)  # noqa: E731
+        if G0.config != mc or same(info["train_config"]) != same(tc):
             raise SystemExit(f"{a.checkpoint} is not a run of {a.variant!r} with seed {a.seed}: its model or train "
                              "config differs")
         if info["step"] != a.steps:
