@@ -126,7 +126,8 @@ class TrainConfig:
     ``optimizer``: 'adam' or 'sgd' (SGD with ``momentum``, as the official release), for the
     generator with ``lr`` and for the discriminator with ``disc_lr``; both decay by ``lr_decay``
     after every epoch (ExponentialLR). ``weight_decay``: L2 on all parameters of both networks
-    (the release's 2e-3 acts on its fully-connected layers). ``max_steps``: stop after this many
+    (the release's 2e-3 acts on its fully-connected layers); ``blend_weight_decay`` more of it on the
+    generator's pose blend shapes alone. ``max_steps``: stop after this many
     optimiser steps in all, even mid-epoch (tests, ci); a resumed run continues where it stopped.
 
     ``checkpoint_every`` (epochs), ``checkpoint_every_steps`` and ``checkpoint_every_minutes``
@@ -158,6 +159,11 @@ class TrainConfig:
     # can then only carry what the garment keeps across frames, and the pose must explain the rest
     cross_frame: float = 0.0
     cross_frame_group: str = "outfit"  # 'outfit' (outfit_id; seq_id when the data has none) or 'sequence'
+    # L2 on the pose blend shapes' weights alone (added to ``weight_decay`` there): a ridge penalty.
+    # A map bilinear in the pose and the code fits the training poses with weights that overshoot
+    # outside them; a ridge regression of that form follows the arms-up ramp far better penalised
+    # than not (notebook A5)
+    blend_weight_decay: float = 0.0
 
     def __post_init__(self):
         if not isinstance(self.epochs, int) or self.epochs < 1:
@@ -170,6 +176,9 @@ class TrainConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v > 0 and math.isfinite(v)):
                 raise ValueError(f"{name} must be a positive finite number, got {v!r}")
+        if not (isinstance(self.blend_weight_decay, (int, float)) and self.blend_weight_decay >= 0
+                and math.isfinite(self.blend_weight_decay)):
+            raise ValueError(f"blend_weight_decay must be a finite number ≥ 0, got {self.blend_weight_decay!r}")
         if self.weight_decay < 0 or not 0 <= self.momentum < 1:
             raise ValueError(f"weight_decay must be ≥ 0 and momentum in [0, 1), got {self.weight_decay}, {self.momentum}")
         if self.max_steps is not None and (not isinstance(self.max_steps, int) or self.max_steps < 1):

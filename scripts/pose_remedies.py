@@ -5,10 +5,13 @@ behind the course profile's ``cross_frame`` (notebooks 04–05):
 
     OMP_NUM_THREADS=1 python scripts/pose_remedies.py VARIANT --steps 400 --out DIR
 
-and at full length on the training set's own outfits (notebook A5's code-reading blend shapes; the
-``course`` rows there are Table 2's CAPE seeds, measured with ``--checkpoint``):
+and at full length on the training set's own outfits (notebook A5's code-reading blend shapes, at
+rank 64 and 256 and with a ridge penalty on them; the ``course`` rows there are Table 2's CAPE
+seeds, measured with ``--checkpoint``):
 
     OMP_NUM_THREADS=1 python scripts/pose_remedies.py course-blend-code --steps 2016 --seed 0 --outfits seen --out DIR
+    OMP_NUM_THREADS=1 python scripts/pose_remedies.py course-blend-code-l2-1e-3 --steps 2016 --seed 0 --outfits seen \
+        --targets /tmp/seen-targets.pkl --out DIR
     OMP_NUM_THREADS=1 python scripts/pose_remedies.py course --steps 2016 --seed 0 --outfits seen \
         --checkpoint TABLE2_DIR/cape/seed-0/checkpoint.pt --out DIR
 
@@ -45,6 +48,13 @@ VARIANTS = {
     # read the code z: each garment its own correctives (bare skin, fold texture)
     "course": ({}, {}, {}),
     "course-blend-code": ({"pose_blend_code": True}, {}, {}),
+    # the same at rank 256: a ridge with this structure (scripts/garment_response.py) scores arms-up
+    # +0.73 at rank 64 and +0.78 at full rank, so rank 64 may bind
+    "course-blend-code-256": ({"pose_blend_code": True, "pose_blend": 256}, {}, {}),
+    # the same map penalised like a ridge regression (TrainConfig.blend_weight_decay, Adam's L2 on the
+    # blend shapes alone): 1e-3 is about the restoring force of the trained map shrunk by 30 %
+    "course-blend-code-l2-1e-3": ({"pose_blend_code": True}, {"blend_weight_decay": 1e-3}, {}),
+    "course-blend-code-l2-1e-2": ({"pose_blend_code": True}, {"blend_weight_decay": 1e-2}, {}),
 }
 
 
@@ -128,6 +138,7 @@ def main(argv=None) -> int:
     row = {"variant": a.variant, "study": "pose_response", "steps": a.steps, "seed": a.seed, "s": round(seconds, 1),
            "outfits": a.outfits, "pose_blend": mc.pose_blend, "pose_blend_code": mc.pose_blend_code,
            "cross_frame": tc.cross_frame, "cross_frame_group": tc.cross_frame_group, "kl_weight": tc.loss_weights.kl,
+           "blend_weight_decay": tc.blend_weight_decay,
            "discriminator": mc.discriminator, "disc_updates": tc.disc_updates, "condition_encoder": mc.condition_encoder,
            **{f"val_{k}_mm": round(tr.validate(v), 4) for k, v in val.items()},
            "kl_nats": round(kl, 2), **summarise(rows)}

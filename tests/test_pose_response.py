@@ -107,7 +107,8 @@ def test_rows_per_outfit_are_each_outfits_own(monkeypatch, two_of_a_type):
         assert len(solo) == len(own)
         for a, b in zip(own, solo):
             assert a["region"] == b["region"] and a["vertices"] == b["vertices"]
-            for k in ("data_mm", "model_mm", "ratio", "correlation", "correlation_low", "low_ceiling", "bare_mm",
+            for k in ("data_mm", "model_mm", "ratio", "correlation", "correlation_low", "low_ceiling", "low_band_correlation",
+                      "high_band_correlation", "bare_mm",
                       "bare_data_mm"):
                 assert a[k] == pytest.approx(b[k], nan_ok=True), (s, a["region"], k)
     group = {r["region"]: r for r in rows if r["outfit"] is None and r["clothing"] == t["types"][0]}
@@ -184,3 +185,112 @@ def test_fig6_beside_the_drape_draws_both_on_one_scale(targets, tmp_path):
         pr.fig6_beside_drape(model, body, t, outfit=5)
     with pytest.raises(ValueError, match="clim_mm"):
         pr.fig6_beside_drape(model, body, t, clim_mm=0)
+
+
+def test_fields_score_any_predictor_and_split_the_bands(targets):
+    """fields=: a predictor's own displacements at both ends, scored without a model — the drape's
+    own scores 1 on every measure, in both bands; a field of the wrong shape or a missing ramp is
+    refused by name."""
+    body, t = targets
+    own = {n: t[n]["disp"].copy() for n in pr._ramp_names(t)}
+    rows = pr.pose_response(None, t, body=body, fields=own)
+    assert rows and all(r["correlation"] == pytest.approx(1.0, abs=1e-9) for r in rows)
+    for r in rows:
+        assert r["low_band_correlation"] == pytest.approx(1.0, abs=1e-9), r
+        assert r["high_band_correlation"] == pytest.approx(1.0, abs=1e-9), r
+    # the start field under both poses: no change at all; half the change: ratio ½, same direction
+    half = {n: np.stack([t[n]["disp"][:, 0], (t[n]["disp"][:, 0] + t[n]["disp"][:, 1]) / 2], 1) for n in own}
+    for r in pr.pose_response(None, t, body=body, fields=half):
+        assert r["ratio"] == pytest.approx(0.5) and r["correlation"] == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="shape"):
+        pr.pose_response(None, t, body=body, fields={n: v[:, :1] for n, v in own.items()})
+    with pytest.raises(ValueError, match="no ramp 'arms up'"):
+        pr.pose_response(None, t, body=body, fields={n: v for n, v in own.items() if n != "arms up"})
+    with pytest.raises(ValueError, match="needs a model"):
+        pr.pose_response(None, t, fields=own)
+
+
+def _linear_world(rng, outfit_types, frames_per_outfit=200, N=40):
+    """Training frames whose displacements are exactly linear in R(θ) − I, one map per outfit."""
+    from cape_lite.body.poses import pose_condition
+    from cape_lite.data.clothing import clothing_label
+    maps = rng.normal(0, 1e-3, (len(outfit_types), 126, N * 3))
+    pose = rng.normal(0, 0.3, (len(outfit_types) * frames_per_outfit, 72))
+    rot = pose_condition(torch.as_tensor(pose)).numpy()
+    oid = np.repeat(np.arange(len(outfit_types)), frames_per_outfit)
+    feat = rot - np.tile(np.eye(3).reshape(9), 14)
+    disp = np.einsum("mi,mij->mj", feat, maps[oid]).reshape(len(oid), N, 3)
+    data = SimpleNamespace(disp=disp, rot=rot, clo_label=clothing_label([outfit_types[o] for o in oid]), outfit_id=oid)
+    return data, maps
+
+
+def test_linear_response_per_garment_and_per_type():
+    """On data linear in the pose, one map per garment: by='outfit' predicts each garment's ramp
+    exactly; by='type' fits one map to a type's two garments, so it predicts neither exactly but the
+    lone garment of the other type exactly. Unknown grouping, missing outfit ids and a garment
+    without training frames are refused."""
+    from cape_lite.body.poses import pose_condition
+    rng = np.random.default_rng(0)
+    types = ["shortshort", "shortshort", "longlong"]
+    data, maps = _linear_world(rng, types)
+    N = data.disp.shape[1]
+    pose = np.stack([NAMED_POSES["a-pose"].reshape(72), pr.RAMPS["arms up"]])
+    t = {"types": types, "hem": np.zeros((3, N), bool), "betas": np.zeros((3, 10)),
+         "arms up": {"pose": pose, "disp": np.zeros((3, 2, N, 3)), "covered": np.ones((3, 2, N), bool)}}
+    feat = pose_condition(torch.as_tensor(pose)).numpy() - np.tile(np.eye(3).reshape(9), 14)
+    truth = np.einsum("pi,sij->spj", feat, maps).reshape(3, 2, N, 3)
+    train = np.arange(len(data.disp))
+    per_outfit = pr.linear_response(t, data, train, by="outfit", outfit_ids=[0, 1, 2], alpha=1e-8)["arms up"]
+    np.testing.assert_allclose(per_outfit, truth, atol=1e-6)
+    per_type = pr.linear_response(t, data, train, by="type", alpha=1e-8)["arms up"]
+    np.testing.assert_allclose(per_type[2], truth[2], atol=1e-6)
+    assert np.abs(per_type[0] - truth[0]).max() > 1e-3 and np.abs(per_type[1] - truth[1]).max() > 1e-3
+    np.testing.assert_allclose(per_type[0], per_type[1])           # one map for the type's two garments
+    with pytest.raises(ValueError, match="by must be"):
+        pr.linear_response(t, data, train, by="garment")
+    with pytest.raises(ValueError, match="outfit_ids"):
+        pr.linear_response(t, data, train, by="outfit")
+    with pytest.raises(ValueError, match="no training frames"):
+        pr.linear_response(t, data, train, by="outfit", outfit_ids=[0, 1, 7])
+    with pytest.raises(ValueError, match="outfit_id"):
+        pr.linear_response(t, SimpleNamespace(**{**vars(data), "outfit_id": None}), train, by="outfit", outfit_ids=[0, 1, 2])
+
+
+def test_linear_response_bilinear_in_the_code(monkeypatch):
+    """by='code': displacements exactly bilinear in R(θ) − I and [c, z], with z what the (stand-in)
+    encoder reads from each frame: the closed-form map predicts each garment's ramp from the code
+    of its start frame, so two garments of one type get their own responses; without a model it is
+    refused."""
+    from cape_lite.body.poses import pose_condition
+    from cape_lite.data.clothing import clothing_label
+    rng = np.random.default_rng(1)
+    types = ["shortshort", "shortshort", "longlong"]
+    N, per = 20, 300
+    codes = rng.normal(0, 1, (3, 2))                                     # each garment's code, nz = 2
+    oid = np.repeat(np.arange(3), per)
+    pose = rng.normal(0, 0.3, (len(oid), 72))
+    rot = pose_condition(torch.as_tensor(pose)).numpy()
+    g = np.concatenate([clothing_label([types[o] for o in oid]).astype(np.float64), codes[oid]], 1)
+    A = rng.normal(0, 1e-3, (pr._bilinear_features(rot[:1], g[:1]).shape[1], (N - 1) * 3))
+    body_part = (pr._bilinear_features(rot, g) @ A).reshape(len(oid), N - 1, 3)
+    tag = np.concatenate([codes[oid], np.zeros((len(oid), 1))], 1)[:, None]   # the last vertex carries the code
+    data = SimpleNamespace(disp=np.concatenate([body_part, tag], 1), rot=rot, pose=pose,
+                           clo_label=clothing_label([types[o] for o in oid]), outfit_id=oid)
+    monkeypatch.setattr(pr, "encode", lambda model, disp, pose, kinds: (torch.as_tensor(np.asarray(disp)[:, -1, :2]), None))
+    ends = np.stack([NAMED_POSES["a-pose"].reshape(72), pr.RAMPS["arms up"]])
+    start = np.zeros((3, 2, N, 3))
+    start[:, :, -1, :2] = codes[:, None]
+    t = {"types": types, "hem": np.zeros((3, N), bool), "betas": np.zeros((3, 10)),
+         "arms up": {"pose": ends, "disp": start, "covered": np.ones((3, 2, N), bool)}}
+    pred = pr.linear_response(t, data, np.arange(len(oid)), by="code", model=object(), alpha=1e-9)["arms up"]
+    rot_e = pose_condition(torch.as_tensor(ends)).numpy()
+    for s in range(3):
+        ge = np.repeat(np.concatenate([clothing_label([types[s]])[0], codes[s]])[None], 2, 0)
+        truth = (pr._bilinear_features(rot_e, ge) @ A).reshape(2, N - 1, 3)
+        np.testing.assert_allclose(pred[s, :, :-1], truth, atol=1e-6)
+    change = pred[:, 1] - pred[:, 0]
+    assert np.abs(change[0] - change[1]).max() > 1e-3                   # one type, two garments, two responses
+    with pytest.raises(ValueError, match="needs the model"):
+        pr.linear_response(t, data, np.arange(len(oid)), by="code")
+    with pytest.raises(ValueError, match="alpha"):
+        pr.linear_response(t, data, np.arange(len(oid)), by="type", alpha=0)

@@ -485,3 +485,27 @@ def test_cross_frame_training_decodes_the_partners_code_under_the_frames_own_pos
         mu, _ = G.encode(ds, rs, c)
         torch.testing.assert_close(out, G.decode(mu, r, c))
         assert not torch.allclose(out, GeneratorStep(G)(d, r, c, eps)[0])
+
+
+def test_blend_weight_decay_penalises_the_blend_shapes_alone(data, tmp_path):
+    """blend_weight_decay: the blend shapes get an optimiser group of their own with the extra L2
+    (the rest keeps weight_decay); without it there is one group, as older runs' optimiser states
+    have; a strong penalty leaves smaller blend weights after the same steps; a model without
+    blend shapes and a negative value are refused."""
+    mc = config.model_config("ci", discriminator=False, pose_blend=4, pose_blend_code=True)
+    plain = Trainer(mc, _tc(epochs=2), data, FRAMES, tmp_path / "plain", progress=False)
+    assert len(plain.optimizer.param_groups) == 1
+    tr = Trainer(mc, _tc(epochs=2, weight_decay=1e-4, blend_weight_decay=10.0), data, FRAMES, tmp_path / "l2", progress=False)
+    blend_ids = {id(p) for n, p in tr.model.named_parameters() if n.startswith(("blend_in.", "blend_out."))}
+    groups = tr.optimizer.param_groups
+    assert len(groups) == 2 and {id(p) for p in groups[1]["params"]} == blend_ids
+    assert groups[0]["weight_decay"] == pytest.approx(1e-4) and groups[1]["weight_decay"] == pytest.approx(10.0 + 1e-4)
+    assert sum(len(g["params"]) for g in groups) == len(list(tr.model.parameters()))
+    plain.fit(), tr.fit()
+    norm = lambda t: float(t.model.blend_in.weight.detach().norm())  # noqa: E731 (blend_out starts at zero in both)
+    assert norm(tr) < 0.9 * norm(plain), (norm(tr), norm(plain))
+    with pytest.raises(ValueError, match="blend shapes"):
+        Trainer(config.model_config("ci", discriminator=False), _tc(blend_weight_decay=1e-3), data, FRAMES,
+                tmp_path / "none", progress=False)
+    with pytest.raises(ValueError, match="blend_weight_decay"):
+        _tc(blend_weight_decay=-1.0)

@@ -232,6 +232,12 @@ class PoseLinearBaseline:
         self.pca.fit((y - self._predict(rot, clo)).reshape(M, N, 3))
         return self
 
+    def pose_prediction(self, rot, clo) -> np.ndarray:
+        """(M, N, 3): the type's regression alone under the poses ``rot`` (M, 126) — the part of a
+        decode that a change of pose moves."""
+        p = self._predict(rot, clo)
+        return p.reshape(len(p), -1, 3)
+
     def encode(self, disp, rot, clo) -> np.ndarray:
         d = _as_disp(disp, self.pca.num_vertices)
         return self.pca.encode(d - self._predict(rot, clo).reshape(d.shape))

@@ -16,11 +16,20 @@ knees, armpits):
   of the graph spectrum, :mod:`cape_lite.data.detail`), and ``low_ceiling`` the correlation of
   that low band with the whole change — what a model that got the garment-scale change exactly
   right and the folds not at all would score as ``correlation``;
+* ``low_band_correlation`` / ``high_band_correlation``: the model's change against the drape's
+  within each band of the graph spectrum — the garment-scale change and the fold texture's change
+  (both changes split the same way, over the region's vertices). Together with ``low_ceiling``
+  they say where a correlation is lost;
 * ``bare_mm`` / ``bare_data_mm``: mean |ΔD| of the model and of the drape on the skin the drape
   leaves bare at both ends (the clothed region: head, hands and feet are not scored). The drape
   does not move bare skin, so a model that does puts cloth where there is none — the fault a
   measure over covered vertices alone cannot see (shorts that read as trousers once the arms go
-  up).
+  up). They are per group of outfits (a clothing type, all, one outfit), so every region's row of
+  a group repeats them; NaN for a group the drape leaves no bare skin on.
+
+:func:`linear_response` gives the same measure a reference to stand beside a model: a ridge
+regression from the pose features to the displacements fitted on training frames, one per
+clothing type (the pose part of Table 2's pose-linear row) or one per garment.
 
 The drape is quasi-static (a frame draped through its ramp is within a fraction of a millimetre of
 the same frame draped alone); each ramp still holds the A-pose before it and its end pose after it,
@@ -43,7 +52,8 @@ from ..data.synthcape import transfer_weights
 from ..nn.model import clothed_region_mask
 from .generate import dress, encode
 
-__all__ = ["RAMPS", "REGIONS", "MIN_DATA_MM", "ramp_poses", "ramp_targets", "pose_response", "fig6_beside_drape"]
+__all__ = ["RAMPS", "REGIONS", "MIN_DATA_MM", "ramp_poses", "ramp_targets", "pose_response", "linear_response",
+           "fig6_beside_drape"]
 
 #: a region whose drape moves by less than this (mean |ΔD|, mm) along a ramp has nothing to follow
 MIN_DATA_MM = 0.05
@@ -148,16 +158,23 @@ def _region_masks(body, hem) -> dict:
     return masks
 
 
-def pose_response(model, targets: dict | None = None, body=None, per_outfit: bool = False, **target_kw) -> list:
+def pose_response(model, targets: dict | None = None, body=None, per_outfit: bool = False, fields: dict | None = None,
+                  **target_kw) -> list:
     """Rows {'ramp', 'clothing', 'outfit', 'region', 'vertices', 'data_mm', 'model_mm', 'ratio',
-    'correlation', 'correlation_low', 'low_ceiling', 'bare_mm', 'bare_data_mm'} per ramp ×
-    clothing type × region that the drape moves (by ``MIN_DATA_MM`` or more), and per ramp over
-    every type (``clothing='all'``); ``outfit`` is None in these. With ``per_outfit`` also the rows
-    of each outfit alone (``outfit``: its index in the targets, ``clothing``: its type) — the unit
-    to bootstrap over. ``targets`` from :func:`ramp_targets` (made here with ``target_kw`` when
-    None, on the model's body). The model encodes each outfit's start frame (μ) and decodes it
-    under the ramp's start and end poses."""
-    body = body if body is not None else load_body_cached(model.config.body)
+    'correlation', 'correlation_low', 'low_ceiling', 'low_band_correlation', 'high_band_correlation',
+    'bare_mm', 'bare_data_mm'} per ramp × clothing type × region that the drape moves (by
+    ``MIN_DATA_MM`` or more), and per ramp over every type (``clothing='all'``); ``outfit`` is None in
+    these. With ``per_outfit`` also the rows of each outfit alone (``outfit``: its index in the
+    targets, ``clothing``: its type) — the unit to bootstrap over; ``MIN_DATA_MM`` then applies to
+    each outfit's own change. ``targets`` from :func:`ramp_targets` (made here with ``target_kw``
+    when None, on the model's body). The model encodes each outfit's start frame (μ) and decodes it
+    under the ramp's start and end poses. ``fields``: instead of a model's decodes, any predictor's
+    displacements at both ends, {ramp: (S, 2, N, 3)} (e.g. :func:`linear_response`); ``model`` is
+    then not used and ``body`` is needed."""
+    if fields is None or body is None:
+        if model is None:
+            raise ValueError("pose_response needs a model, or fields= and body=")
+        body = body if body is not None else load_body_cached(model.config.body)
     if targets is None:
         targets = ramp_targets(body, **target_kw)
     kinds = targets["types"]
@@ -173,15 +190,24 @@ def pose_response(model, targets: dict | None = None, body=None, per_outfit: boo
     for name in _ramp_names(targets):
         t = targets[name]
         D = t["disp"]                                              # (S, 2, N, 3)
-        mu, _ = encode(model, D[:, 0], np.repeat(t["pose"][:1], S, 0), kinds)
-        pose = np.repeat(t["pose"][None], S, 0).reshape(2 * S, 72)
-        dec = dress(body, torch.zeros(10), pose, [k for k in kinds for _ in range(2)], z=mu.repeat_interleave(2, 0),
-                    model=model).disp.double().numpy().reshape(S, 2, -1, 3)
+        if fields is None:
+            mu, _ = encode(model, D[:, 0], np.repeat(t["pose"][:1], S, 0), kinds)
+            pose = np.repeat(t["pose"][None], S, 0).reshape(2 * S, 72)
+            dec = dress(body, torch.zeros(10), pose, [k for k in kinds for _ in range(2)], z=mu.repeat_interleave(2, 0),
+                        model=model).disp.double().numpy().reshape(S, 2, -1, 3)
+        else:
+            if name not in fields:
+                raise ValueError(f"fields has no ramp {name!r}: it holds {sorted(fields)}")
+            dec = np.asarray(fields[name], np.float64)
+            if dec.shape != D.shape:
+                raise ValueError(f"fields[{name!r}] must have the targets' shape {D.shape} (outfit, start/end, N, 3), "
+                                 f"got {dec.shape}")
         d_data, d_model = D[:, 1] - D[:, 0], dec[:, 1] - dec[:, 0]
         both = t["covered"][:, 0] & t["covered"][:, 1]              # (S, N)
         bare = ~t["covered"][:, 0] & ~t["covered"][:, 1] & scored[None]
         # the drape's change without its fold texture (the graph spectrum's low band)
-        low = basis.split(d_data * both[..., None])[0]
+        low, high = basis.split(d_data * both[..., None])
+        m_low, m_high = basis.split(d_model * both[..., None])
         for clothing, outfit, rows_s in groups:
             on_skin = {"bare_mm": mean_mm(d_model[rows_s][bare[rows_s]]), "bare_data_mm": mean_mm(d_data[rows_s][bare[rows_s]])}
             for region, m in regions.items():
@@ -197,8 +223,86 @@ def pose_response(model, targets: dict | None = None, body=None, per_outfit: boo
                              "vertices": int(sel.sum()), "data_mm": data_mm, "model_mm": model_mm,
                              "ratio": float(model_mm / data_mm),
                              "correlation": float((a * b).sum() / denom) if denom > 0 else float("nan"),
-                             "correlation_low": _cos(a, lo), "low_ceiling": _cos(lo, b), **on_skin})
+                             "correlation_low": _cos(a, lo), "low_ceiling": _cos(lo, b),
+                             "low_band_correlation": _cos(m_low[rows_s][sel], lo),
+                             "high_band_correlation": _cos(m_high[rows_s][sel], high[rows_s][sel]), **on_skin})
     return rows
+
+
+def _bilinear_features(rot, g) -> np.ndarray:
+    """[R(θ) − I, (R(θ) − I) ⊗ g, g] per frame: a map linear in these is bilinear in pose and code."""
+    f = np.asarray(rot, np.float64) - np.tile(np.eye(3).reshape(9), 14)
+    return np.concatenate([f, (f[:, :, None] * g[:, None, :]).reshape(len(f), -1), g], 1)
+
+
+def linear_response(targets: dict, data, train_idx, by: str = "type", outfit_ids=None, alpha: float = 10.0,
+                    model=None) -> dict:
+    """A reference for :func:`pose_response` (its ``fields=``): what a linear map from the pose
+    features R(θ) − I to the displacements makes of the ramps, fitted by ridge regression (penalty
+    ``alpha``) on the training frames ``train_idx`` of ``data`` (a
+    :class:`cape_lite.data.datasets.ClothingData`).
+
+    * ``by='type'``: one map per clothing type, fitted on all its garments
+      (:class:`cape_lite.nn.baselines.PoseLinearBaseline`'s pose part);
+    * ``by='outfit'``: one map per garment, fitted on that garment's own frames (``outfit_ids``: each
+      target outfit's ``outfit_id`` in ``data``, as :func:`cape_lite.data.synthcape.outfits` gives them);
+    * ``by='code'``: one map bilinear in R(θ) − I and [c, μ], μ the code ``model`` encodes each
+      frame to — the form of the blend shapes that read the code (``ModelConfig.pose_blend_code``),
+      fitted in closed form; at a ramp, μ of its start frame, as :func:`pose_response` decodes.
+
+    Returns {ramp: (S, 2, N, 3)}: the predictions at each ramp's start and end pose."""
+    from ..body.poses import pose_condition
+    from ..data.clothing import clothing_label, clothing_one_hot
+    from ..nn.baselines import PoseLinearBaseline
+    if by not in ("type", "outfit", "code"):
+        raise ValueError(f"by must be 'type', 'outfit' or 'code', got {by!r}")
+    if not (isinstance(alpha, (int, float)) and alpha > 0 and np.isfinite(alpha)):
+        raise ValueError(f"alpha (the ridge penalty) must be a positive finite number, got {alpha!r}")
+    kinds = targets["types"]
+    idx = np.asarray(train_idx, dtype=np.int64)
+    ramps = _ramp_names(targets)
+    rot_of = lambda name: pose_condition(torch.as_tensor(targets[name]["pose"], dtype=torch.float64)).numpy()  # noqa: E731
+    if by == "code":
+        from sklearn.linear_model import Ridge
+        if model is None:
+            raise ValueError("by='code' needs the model whose codes the map reads (model=)")
+        names = [CLOTHING_TYPES[k] for k in np.asarray(data.clo_label)[idx].argmax(1)]
+        mu = np.concatenate([encode(model, data.disp[idx[i:i + 256]], data.pose[idx[i:i + 256]], names[i:i + 256])[0]
+                             .double().numpy() for i in range(0, len(idx), 256)])
+        g = np.concatenate([np.asarray(data.clo_label, np.float64)[idx], mu], 1)
+        y = np.asarray(data.disp[idx], np.float64).reshape(len(idx), -1)
+        fit = Ridge(alpha=alpha).fit(_bilinear_features(data.rot[idx], g), y)
+        out = {}
+        for name in ramps:
+            D = targets[name]["disp"]
+            z0 = encode(model, D[:, 0], np.repeat(targets[name]["pose"][:1], len(kinds), 0), kinds)[0].double().numpy()
+            g0 = np.concatenate([clothing_label(kinds).astype(np.float64), z0], 1)          # (S, 4 + nz)
+            rot = rot_of(name)
+            out[name] = np.stack([fit.predict(_bilinear_features(rot, np.repeat(g0[s:s + 1], 2, 0))).reshape(2, *D.shape[2:])
+                                  for s in range(len(kinds))])
+        return out
+    if by == "type":
+        groups = [idx[np.asarray(data.clo_label)[idx].argmax(1) == CLOTHING_TYPES.index(k)] for k in kinds]
+    else:
+        if getattr(data, "outfit_id", None) is None:
+            raise ValueError("by='outfit' needs data with outfit_id (which garment each frame wears)")
+        if outfit_ids is None or len(outfit_ids) != len(kinds):
+            raise ValueError(f"by='outfit' needs outfit_ids, one per target outfit ({len(kinds)}), got {outfit_ids!r}")
+        groups = [idx[np.asarray(data.outfit_id)[idx] == o] for o in outfit_ids]
+    fits = {}
+    for s, g in enumerate(groups):
+        key = kinds[s] if by == "type" else int(outfit_ids[s])
+        if len(g) < 2:
+            raise ValueError(f"no training frames to fit outfit {s}'s linear response on ({by} {key!r}): got {len(g)}")
+        if key not in fits:
+            fits[key] = PoseLinearBaseline(nz=1, alpha=alpha).fit(data.disp[g], data.rot[g], data.clo_label[g])
+    out = {}
+    for name in ramps:
+        rot = rot_of(name)                                                     # (2, 126)
+        N = targets[name]["disp"].shape[2]
+        out[name] = np.stack([fits[kinds[s] if by == "type" else int(outfit_ids[s])].pose_prediction(rot, clothing_one_hot(kinds[s], 2))
+                              .reshape(2, N, 3) for s in range(len(kinds))])
+    return out
 
 
 def fig6_beside_drape(model, body, targets: dict, outfit: int = 0, ramp: str = "arms up", clim_mm: float = 20.0,

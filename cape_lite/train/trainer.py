@@ -154,7 +154,15 @@ class Trainer:
         G.set_normalization(data.disp[self.train_idx])  # the training frames' statistics only
         G = G.to(self.device)
         D = D.to(self.device) if D is not None else None
-        opt = self._make_optimizer(G.parameters(), tc.lr)
+        params = G.parameters()
+        if tc.blend_weight_decay > 0:  # a group of its own only then: older runs' optimiser states keep one group
+            if not model_config.pose_blend:
+                raise ValueError("blend_weight_decay needs a model with pose blend shapes (ModelConfig.pose_blend > 0)")
+            is_blend = lambda n: n.startswith(("blend_in.", "blend_out."))  # noqa: E731
+            params = [{"params": [p for n, p in G.named_parameters() if not is_blend(n)]},
+                      {"params": [p for n, p in G.named_parameters() if is_blend(n)],
+                       "weight_decay": tc.weight_decay + tc.blend_weight_decay}]
+        opt = self._make_optimizer(params, tc.lr)
         d_opt = self._make_optimizer(D.parameters(), tc.disc_lr) if D is not None else None
         decay = lambda o: torch.optim.lr_scheduler.ExponentialLR(o, gamma=tc.lr_decay) if o is not None else None  # noqa: E731
         #: the run's state — what the checkpoint saves; the ε of the re-parameterisation come from
