@@ -43,8 +43,9 @@ def main(argv=None) -> int:
     spec = SynthSpec.from_profile(a.profile)
     sim = load_body_cached(spec.sim_body)
     sets = {}
+    seen = [o for o in outfits(spec) if o["subject"] < 2]
     if a.outfits in ("seen", "both"):
-        sets["seen"] = pr.ramp_targets(body, sim_body=sim, outfits=[o for o in outfits(spec) if o["subject"] < 2])
+        sets["seen"] = pr.ramp_targets(body, sim_body=sim, outfits=seen)
     if a.outfits in ("fresh", "both"):
         sets["fresh"] = pr.ramp_targets(body, sim_body=sim)
     refs = {}
@@ -57,7 +58,7 @@ def main(argv=None) -> int:
             refs[label] = {"linear per type": pr.linear_response(targets, data, train, by="type")}
             if label == "seen":
                 refs[label]["linear per garment"] = pr.linear_response(
-                    targets, data, train, by="outfit", outfit_ids=[o["outfit_id"] for o in outfits(spec) if o["subject"] < 2])
+                    targets, data, train, by="outfit", outfit_ids=[o["outfit_id"] for o in seen])
     print("| model | outfits | ramp | clothing | drape (mm) | model (mm) | ratio | correlation | corr. low band | low-band ceiling "
           "| within low / high band | bare skin, model (mm) |")
     print("|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")

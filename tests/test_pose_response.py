@@ -276,7 +276,10 @@ def test_linear_response_bilinear_in_the_code(monkeypatch):
     tag = np.concatenate([codes[oid], np.zeros((len(oid), 1))], 1)[:, None]   # the last vertex carries the code
     data = SimpleNamespace(disp=np.concatenate([body_part, tag], 1), rot=rot, pose=pose,
                            clo_label=clothing_label([types[o] for o in oid]), outfit_id=oid)
-    monkeypatch.setattr(pr, "encode", lambda model, disp, pose, kinds: (torch.as_tensor(np.asarray(disp)[:, -1, :2]), None))
+    from cape_lite.sample import generate
+    stand_in = lambda model, disp, pose, kinds: (torch.as_tensor(np.asarray(disp)[:, -1, :2]), None)  # noqa: E731
+    monkeypatch.setattr(pr, "encode", stand_in)                 # the ramps' start frames
+    monkeypatch.setattr(generate, "encode", stand_in)           # the training frames (generate.posterior_codes)
     ends = np.stack([NAMED_POSES["a-pose"].reshape(72), pr.RAMPS["arms up"]])
     start = np.zeros((3, 2, N, 3))
     start[:, :, -1, :2] = codes[:, None]

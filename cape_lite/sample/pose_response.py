@@ -50,7 +50,8 @@ from ..data.drape import Draper
 from ..data.garments import make_garment, sample_factors
 from ..data.synthcape import transfer_weights
 from ..nn.model import clothed_region_mask
-from .generate import dress, encode
+from ..nn.baselines import PoseLinearBaseline, _pose_features
+from .generate import dress, encode, posterior_codes
 
 __all__ = ["RAMPS", "REGIONS", "MIN_DATA_MM", "ramp_poses", "ramp_targets", "pose_response", "linear_response",
            "fig6_beside_drape"]
@@ -231,7 +232,7 @@ def pose_response(model, targets: dict | None = None, body=None, per_outfit: boo
 
 def _bilinear_features(rot, g) -> np.ndarray:
     """[R(θ) − I, (R(θ) − I) ⊗ g, g] per frame: a map linear in these is bilinear in pose and code."""
-    f = np.asarray(rot, np.float64) - np.tile(np.eye(3).reshape(9), 14)
+    f = _pose_features(rot)
     return np.concatenate([f, (f[:, :, None] * g[:, None, :]).reshape(len(f), -1), g], 1)
 
 
@@ -253,7 +254,6 @@ def linear_response(targets: dict, data, train_idx, by: str = "type", outfit_ids
     Returns {ramp: (S, 2, N, 3)}: the predictions at each ramp's start and end pose."""
     from ..body.poses import pose_condition
     from ..data.clothing import clothing_label, clothing_one_hot
-    from ..nn.baselines import PoseLinearBaseline
     if by not in ("type", "outfit", "code"):
         raise ValueError(f"by must be 'type', 'outfit' or 'code', got {by!r}")
     if not (isinstance(alpha, (int, float)) and alpha > 0 and np.isfinite(alpha)):
@@ -266,10 +266,7 @@ def linear_response(targets: dict, data, train_idx, by: str = "type", outfit_ids
         from sklearn.linear_model import Ridge
         if model is None:
             raise ValueError("by='code' needs the model whose codes the map reads (model=)")
-        names = [CLOTHING_TYPES[k] for k in np.asarray(data.clo_label)[idx].argmax(1)]
-        mu = np.concatenate([encode(model, data.disp[idx[i:i + 256]], data.pose[idx[i:i + 256]], names[i:i + 256])[0]
-                             .double().numpy() for i in range(0, len(idx), 256)])
-        g = np.concatenate([np.asarray(data.clo_label, np.float64)[idx], mu], 1)
+        g = np.concatenate([np.asarray(data.clo_label, np.float64)[idx], posterior_codes(model, data, idx)], 1)
         y = np.asarray(data.disp[idx], np.float64).reshape(len(idx), -1)
         fit = Ridge(alpha=alpha).fit(_bilinear_features(data.rot[idx], g), y)
         out = {}
