@@ -266,25 +266,39 @@ def _ttq_train() -> dict | None:
     from cape_lite.train.trainer import Trainer, init_distributed
     rank, world, _ = init_distributed()
     _, info = load_pretrained()
-    target = info["history"][-1]["val_recon_mm"]
+    # the shipped generator's quality: after the blend shapes' closed-form fit when it had one (the
+    # trained network's last epoch otherwise); a refitted run reaches it only after that fit
+    shipped_refit = (info.get("pose_refit") or {}).get("val_recon_mm")
+    refitting = bool(train_config("course").pose_refit_rank) and shipped_refit is not None
+    target = shipped_refit if refitting else info["history"][-1]["val_recon_mm"]
     _, data = make_synthcape(SynthSpec.from_profile("course"), progress=False)
     parts = split(data)
     t0, reached = time.perf_counter(), {}
 
     def stop_at_target(trainer, row):
-        if row["val_recon_mm"] <= target + 1e-6 and not reached:
+        if not refitting and row["val_recon_mm"] <= target + 1e-6 and not reached:
             reached.update(minutes=(time.perf_counter() - t0) / 60, epoch=row["epoch"])
     with tempfile.TemporaryDirectory() as d:
-        hist = Trainer(model_config("course"), train_config("course"), data, parts["train"], d, val_idx=parts["test"],
-                       progress=False, callbacks=[stop_at_target]).fit()
-    total = (time.perf_counter() - t0) / 60
+        tr = Trainer(model_config("course"), train_config("course"), data, parts["train"], d, val_idx=parts["test"],
+                     progress=False, callbacks=[stop_at_target])
+        hist = tr.fit()
+    total = (time.perf_counter() - t0) / 60   # the blend shapes' closed-form fit after the last step included
+    refit = dict(tr.refit_report or {})
+    if tr.refitted is not None and "val_recon_mm" not in refit:   # rank 0 of several: measured here, alone
+        from cape_lite.nn.model import clothed_region_mask
+        from cape_lite.train.evaluate import model_reconstructor, per_vertex_errors
+        refit["val_recon_mm"] = float(per_vertex_errors(model_reconstructor(tr.generator), data, parts["test"],
+                                                        clothed_region_mask(tr.body)).mean())
+    if refitting and refit.get("val_recon_mm") is not None and refit["val_recon_mm"] <= target + 1e-6:
+        reached.update(minutes=total, epoch=f"{len(hist)}, then the closed-form fit")
     if world > 1:
         import torch.distributed as dist
         dist.destroy_process_group()
     if rank:
         return None
     return {"target": target, "reached": reached or None, "total_min": total, "last_mm": hist[-1]["val_recon_mm"],
-            "world": world, "epochs_mm": [round(r["val_recon_mm"], 3) for r in hist]}
+            "world": world, "epochs_mm": [round(r["val_recon_mm"], 3) for r in hist],
+            "refit_s": refit.get("seconds"), "refit_mm": refit.get("val_recon_mm")}
 
 
 def time_to_quality(processes: int = 1):
@@ -304,8 +318,11 @@ def time_to_quality(processes: int = 1):
             print(f"time to quality with {processes} processes printed no result:\n{out.stdout[-2000:]}")
             return
     how = "1 process" if r["world"] == 1 else f"{r['world']} processes × 1 thread (torchrun, gloo)"
-    line = (f"{how}: held-out error per epoch {', '.join(f'{v:.2f}' for v in r['epochs_mm'])} mm; whole schedule "
-            f"{r['total_min']:.1f} min (target ≤ 20 min on 2 cores)")
+    line = (f"{how}: held-out error per epoch {', '.join(f'{v:.2f}' for v in r['epochs_mm'])} mm"
+            + (f", then the blend shapes' closed-form fit ({r['refit_s']:.0f} s"
+               + (f", after it {r['refit_mm']:.2f} mm)" if r.get("refit_mm") is not None else ")")
+               if r.get("refit_s") is not None else "")
+            + f"; whole schedule {r['total_min']:.1f} min (target ≤ 20 min on 2 cores)")
     if r["reached"]:
         print(f"time to the shipped quality ({r['target']:.2f} mm held-out), {how}: {r['reached']['minutes']:.1f} min "
               f"(epoch {r['reached']['epoch']})\n  {line}")

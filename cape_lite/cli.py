@@ -149,6 +149,12 @@ def _report_training(trainer, export) -> int:
     last = history[-1] if history else {}
     print(f"trained {last.get('epoch')} epochs ({last.get('step')} steps) in {sum(r.get('seconds', 0) for r in history) / 60:.1f} min; "
           f"held-out sequences: {last.get('val_recon_mm', float('nan')):.2f} mm mean per-vertex error")
+    rep = trainer.refit_report
+    if rep:
+        print(f"pose blend shapes fitted in closed form after training (rank {rep['rank']}, ridge α {rep['alpha']:g} by "
+              f"cross-validation over the training sequences): their residual {rep['residual_mm']:.2f} mm → "
+              f"{rep['cv_mm'][rep['alpha']]:.2f} mm held out"
+              + (f"; held-out sequences {rep['val_recon_mm']:.2f} mm" if "val_recon_mm" in rep else ""))
     print(f"checkpoint: {trainer.checkpoint_path}\nlog: {trainer.log_path}")
     if export:
         from .train.checkpoint import export_generator

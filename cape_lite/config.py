@@ -121,7 +121,7 @@ class ModelConfig:
 @dataclass(frozen=True)
 class TrainConfig:
     """How a network is trained (stored in checkpoints; resuming under another one is refused,
-    except for ``epochs``, ``max_steps``, the checkpoint intervals and ``compile``).
+    except for ``epochs``, ``max_steps``, the checkpoint intervals, ``compile`` and ``pose_refit_rank``).
 
     ``optimizer``: 'adam' or 'sgd' (SGD with ``momentum``, as the official release), for the
     generator with ``lr`` and for the discriminator with ``disc_lr``; both decay by ``lr_decay``
@@ -164,6 +164,11 @@ class TrainConfig:
     # outside them; a ridge regression of that form follows the arms-up ramp far better penalised
     # than not (notebook A5)
     blend_weight_decay: float = 0.0
+    # after the last step, the pose blend shapes fitted in closed form at this rank (0: off): a
+    # ridge regression bilinear in the pose and the code on the residual the trained network leaves
+    # (train/pose_refit.py; a departure from the paper, notebook 05). It acts after training, so a
+    # run resumes whatever it is, and load_checkpoint returns the refitted generator
+    pose_refit_rank: int = 0
 
     def __post_init__(self):
         if not isinstance(self.epochs, int) or self.epochs < 1:
@@ -198,6 +203,8 @@ class TrainConfig:
             raise ValueError(f"grad_clip must be None or a positive finite number, got {self.grad_clip!r}")
         if not isinstance(self.disc_updates, int) or self.disc_updates < 1:
             raise ValueError(f"disc_updates must be a positive integer, got {self.disc_updates!r}")
+        if not (isinstance(self.pose_refit_rank, int) and not isinstance(self.pose_refit_rank, bool) and self.pose_refit_rank >= 0):
+            raise ValueError(f"pose_refit_rank must be an integer ≥ 0 (0: no refit), got {self.pose_refit_rank!r}")
         if not (isinstance(self.cross_frame, (int, float)) and 0.0 <= self.cross_frame <= 1.0):
             raise ValueError(f"cross_frame must be a probability in [0, 1], got {self.cross_frame!r}")
         if self.cross_frame_group not in ("outfit", "sequence"):
@@ -361,7 +368,9 @@ PROFILES = {
         # Pose blend shapes and cross-frame training (both departures from the paper, notebooks
         # 04–05): with the paper's decoder and objective the clothing moved by 4–7 % of the drape's
         # change along the pose ramps, also with γ_kl ×10 (KL 3.8 nats); with both, 400 steps
-        # reach 47 % and a correlation of 0.33 (scripts/pose_remedies.py, course-measurements.jsonl)
+        # reach 47 % and a correlation of 0.33 (scripts/pose_remedies.py, course-measurements.jsonl);
+        # trained, the blend shapes respond to the pose per clothing type (arms up +0.65), fitted in
+        # closed form afterwards (pose_refit_rank) per garment through the code (notebooks 05, 06)
         model=ModelConfig(body="openbody-2k", filters=(16, 16, 32, 32, 64, 64, 96, 96), reduction=8,
                           disc_filters=(16, 32, 32, 32), disc_K=3, disc_shared_condition=True, pose_blend=64),
         # Adam converges in far fewer epochs than the release's SGD: minutes on a laptop CPU. lr 3e-3:
@@ -369,7 +378,8 @@ PROFILES = {
         # faster decay: the course run in ≤ 20 min on 2 cores
         # Eq. 6 as the paper writes it (edge_form='paper'; 'squared' measured against it in notebook 05)
         train=TrainConfig(epochs=6, batch_size=16, optimizer="adam", lr=3e-3, lr_decay=0.8, disc_lr=1e-3,
-                          disc_updates=3, loss_weights=LossWeights(label_smoothing=0.1), cross_frame=1.0)),
+                          disc_updates=3, loss_weights=LossWeights(label_smoothing=0.1), cross_frame=1.0,
+                          pose_refit_rank=256)),
     "paper": Profile(
         "paper", lesson_body="openbody-7k", render_size=(1200, 800), n_check_samples=64, bench_repeats=20,
         # CAPE's 8 + 3 subjects, over 80K frames

@@ -14,6 +14,8 @@ seeds, measured with ``--checkpoint``):
         --targets /tmp/seen-targets.pkl --out DIR
     OMP_NUM_THREADS=1 python scripts/pose_remedies.py course --steps 2016 --seed 0 --outfits seen \
         --checkpoint TABLE2_DIR/cape/seed-0/checkpoint.pt --out DIR
+    OMP_NUM_THREADS=1 python scripts/pose_remedies.py course-refit --steps 2016 --seed 0 --outfits seen \
+        --checkpoint TABLE2_DIR/cape/seed-0/checkpoint.pt --targets /tmp/seen-targets.pkl --out DIR   # what ships
 
 Appends a row per variant to ``--jsonl`` (default the shipped ``course-measurements.jsonl``).
 """
@@ -55,6 +57,9 @@ VARIANTS = {
     # blend shapes alone): 1e-3 is about the restoring force of the trained map shrunk by 30 %
     "course-blend-code-l2-1e-3": ({"pose_blend_code": True}, {"blend_weight_decay": 1e-3}, {}),
     "course-blend-code-l2-1e-2": ({"pose_blend_code": True}, {"blend_weight_decay": 1e-2}, {}),
+    # the course network with its blend shapes fitted in closed form after training (pose_refit_rank,
+    # train/pose_refit.py): what ships. Every variant above was measured without that stage
+    "course-refit": ({}, {"pose_refit_rank": 256}, {}),
 }
 
 
@@ -93,7 +98,8 @@ def main(argv=None) -> int:
     from cape_lite.train.trainer import Trainer
     mo, to, lo = VARIANTS[a.variant]
     tc0 = train_config("course")
-    tc = replace(tc0, seed=a.seed, max_steps=a.steps, loss_weights=replace(tc0.loss_weights, **lo), **to)
+    tc = replace(tc0, seed=a.seed, max_steps=a.steps, loss_weights=replace(tc0.loss_weights, **lo),
+                 **{"pose_refit_rank": 0, **to})
     mc = model_config("course", **mo)
     _, data = make_synthcape(SynthSpec.from_profile("course"), progress=False)
     sp = split(data)
@@ -103,7 +109,7 @@ def main(argv=None) -> int:
     tr = Trainer(mc, tc, data, sp["train"], a.out, val_idx=val["test"], progress=False)
     if a.checkpoint:
         from cape_lite.train.checkpoint import load_checkpoint, relevant_train_dict
-        G0, info = load_checkpoint(a.checkpoint)
+        G0, info = load_checkpoint(a.checkpoint, pose_refit=False)   # the network as trained
         # the resume check's notion of "the same run" (steps and checkpointing may differ)
         same = lambda c: relevant_train_dict(c.to_dict(), mc.discriminator)  # noqa: E731
         if G0.config != mc or same(info["train_config"]) != same(tc):
@@ -112,6 +118,11 @@ def main(argv=None) -> int:
         if info["step"] != a.steps:
             raise SystemExit(f"{a.checkpoint} stopped at step {info['step']}, not at --steps {a.steps}")
         tr.model.load_state_dict(G0.state_dict())
+        if tc.pose_refit_rank:  # the checkpoint's own refit when it holds one at this rank, else made here
+            from cape_lite.train.pose_refit import refit_pose_blend
+            G1, info1 = load_checkpoint(a.checkpoint)
+            tr.refitted = G1 if info1["pose_refit"] is not None and G1.config.pose_blend == tc.pose_refit_rank else \
+                refit_pose_blend(tr.model, data, sp["train"], rank=tc.pose_refit_rank, seed=a.seed)[0]
         log = Path(a.checkpoint).with_name("log.csv")
         seconds = float(np.genfromtxt(log, delimiter=",", names=True)["seconds"].sum()) if log.exists() else float("nan")
     else:
@@ -131,16 +142,16 @@ def main(argv=None) -> int:
         targets = pr.ramp_targets(body, sim_body=load_body_cached(spec.sim_body), outfits=seen)
         if tpath is not None:
             tpath.write_bytes(pickle.dumps(targets))
-    G = tr.model.eval()
+    G = tr.generator.eval()
     with torch.no_grad():
         rows = pr.pose_response(G, targets, body=body)
         kl = _kl_nats(G, tr, val["test"])
     row = {"variant": a.variant, "study": "pose_response", "steps": a.steps, "seed": a.seed, "s": round(seconds, 1),
            "outfits": a.outfits, "pose_blend": mc.pose_blend, "pose_blend_code": mc.pose_blend_code,
            "cross_frame": tc.cross_frame, "cross_frame_group": tc.cross_frame_group, "kl_weight": tc.loss_weights.kl,
-           "blend_weight_decay": tc.blend_weight_decay,
+           "blend_weight_decay": tc.blend_weight_decay, "pose_refit_rank": tc.pose_refit_rank,
            "discriminator": mc.discriminator, "disc_updates": tc.disc_updates, "condition_encoder": mc.condition_encoder,
-           **{f"val_{k}_mm": round(tr.validate(v), 4) for k, v in val.items()},
+           **{f"val_{k}_mm": round(tr.validate(v, model=G), 4) for k, v in val.items()},
            "kl_nats": round(kl, 2), **summarise(rows)}
     print(json.dumps(row))
     out = Path(a.jsonl) if a.jsonl else data_path("checkpoints", "course-measurements.jsonl")

@@ -156,6 +156,18 @@ def test_static_png_for_saved_notebooks(ex):
     assert png.size == (240, 200) and "text/plain" in bundle
 
 
+def test_a_snapshot_shows_the_state_as_set_not_the_first_picture(ex):
+    """A second snapshot after a change of pose (frame) and garment draws the new frame: the
+    off-screen plotter is rendered before its pixels are read, not read back from the last picture."""
+    ex.set(frame=0, clothing="shortlong")
+    first = np.asarray(ex.snapshot().pil).astype(int)
+    ex.set(frame=ex.n_frames - 1, clothing="longlong")
+    moved = np.asarray(ex.snapshot().pil).astype(int)
+    assert np.abs(moved - first).max(axis=-1).mean() > 0.01   # a share of the pixels changed
+    ex.set(frame=0, clothing="shortlong")
+    np.testing.assert_array_equal(np.asarray(ex.snapshot().pil), first)   # and back again
+
+
 def test_one_explorer_reused_across_cell_reruns(ex):
     a = explorer(ex.model, ex.body, n_axes=2, n_frames=3, window_size=(120, 100), show_disp=False)
     b = explorer(ex.model, ex.body)

@@ -91,19 +91,26 @@ def test_shipped_generator_loads_and_matches_its_table():
     from cape_lite.sample.generate import PRETRAINED_PATH, load_pretrained
     from cape_lite.config import train_config
     cape, info = load_pretrained()
-    assert cape.config == model_config("course") and not cape.training
-    assert info["train_config"] == train_config("course") and not info["has_discriminator"]
+    # the course network as trained, with its blend shapes fitted in closed form after training
+    from dataclasses import replace
+    tc = train_config("course")
+    assert info["model_config"] == model_config("course") and not cape.training
+    assert cape.config == replace(model_config("course"), pose_blend=tc.pose_refit_rank, pose_blend_code=True)
+    assert info["train_config"] == tc and not info["has_discriminator"] and info["pose_refit"]["rank"] == tc.pose_refit_rank
     assert info["latent_density"] is not None and info["latent_density"].dim == cape.config.nz
     assert info["history"][-1]["disc_acc"] > 0.5          # its discriminator was above chance when it ended
     rows = {(r["name"], r["split"], r["seed"]): r for r in load_table2(PRETRAINED_PATH.parent / "table2-course.csv")}
     needed = {"CAPE", "PCA", "CoMA-1", "CAPE w/o discriminator", *REFERENCE_ROWS}
     assert needed <= {n for n, _, _ in rows}
-    assert abs(float(rows[("CAPE", "test", 0)]["mean"]) - info["history"][-1]["val_recon_mm"]) < 0.01  # the same run
+    # the same run: Table 2's CAPE seed 0 is the shipped generator's error on the held-out sequences, after
+    # the closed-form fit (its report) and below the trained network's (its last epoch)
+    assert abs(float(rows[("CAPE", "test", 0)]["mean"]) - info["pose_refit"]["val_recon_mm"]) < 0.01
+    assert info["pose_refit"]["val_recon_mm"] < info["history"][-1]["val_recon_mm"]
     summary = {(r["name"], r["split"]): r for r in load_table2(PRETRAINED_PATH.parent / "table2-course-summary.csv")}
     assert all(r["ci_lo"] <= r["mean"] <= r["ci_hi"] for r in summary.values())
     frames = np.load(PRETRAINED_PATH.parent / "table2-course-frames.npz")
     assert len(frames["test|seq_id"]) == summary["CAPE", "test"]["n_frames"]
-    assert PRETRAINED_PATH.stat().st_size < 10e6
+    assert PRETRAINED_PATH.stat().st_size < 20e6   # the trained weights and the rank-256 blend shapes fitted after
     # dress() samples from it when no model is given
     d = dress(load_body("openbody-2k"), torch.zeros(10), named_pose("a-pose")[0], "longshort", n=2,
               generator=torch.Generator().manual_seed(0))

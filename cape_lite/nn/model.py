@@ -26,7 +26,7 @@ from ..mesh.mesh_sampling import MeshSampling, mesh_sampling
 from ..body.smpl import PART_NAMES, load_body_cached
 
 __all__ = ["ModelConfig", "model_config", "CAPE", "PatchDiscriminator", "ConditionNets",
-           "clothed_region_mask", "POSE_DIM", "N_CLOTHING"]
+           "clothed_region_mask", "POSE_DIM", "N_CLOTHING", "pose_blend_features"]
 
 POSE_DIM = 126     # 14 clothing joints × 3 × 3
 N_CLOTHING = 4     # shortlong, shortshort, longshort, longlong
@@ -115,6 +115,13 @@ class _Plain(nn.Module):
 
     def forward(self, x):
         return self.act(self.conv(x))
+
+
+def pose_blend_features(rot, g):
+    """(B, G·126) what the blend shapes are linear in: (R(θ) − I) times each entry of ``g`` (B, G),
+    the clothing one-hot (and the code), laid out ``g``-major — zero at the rest pose."""
+    eye = torch.eye(3, dtype=rot.dtype, device=rot.device).reshape(9).repeat(POSE_DIM // 9)
+    return ((rot - eye)[:, None, :] * g[:, :, None]).reshape(len(rot), -1)
 
 
 class CAPE(nn.Module):
@@ -290,14 +297,12 @@ class CAPE(nn.Module):
         """(B, N, 3) the blend shapes' displacement (standardised units) for the poses ``rot``: zero
         at the rest pose (R = I), linear in R(θ) − I, one map per clothing type (``clo``); with
         ``pose_blend_code`` also linear in R(θ) − I times each of the code's ``z`` (B, nz)."""
-        eye = torch.eye(3, dtype=rot.dtype, device=rot.device).reshape(9).repeat(POSE_DIM // 9)
         g = clo
         if self.config.pose_blend_code:
             if z is None:
                 raise ValueError("this model's blend shapes read the code (pose_blend_code=True): pass z (B, nz)")
             g = torch.cat([clo, z.to(clo.dtype)], -1)
-        f = ((rot - eye)[:, None, :] * g[:, :, None]).reshape(len(rot), -1)
-        return self.blend_out(self.blend_in(f)).reshape(len(rot), self.num_vertices, 3)
+        return self.blend_out(self.blend_in(pose_blend_features(rot, g))).reshape(len(rot), self.num_vertices, 3)
 
     def forward(self, disp, rot=None, clo=None, sample: bool | None = None):
         """Auto-encode: returns (reconstruction (B, N, 3), μ, log σ²). z is drawn by the

@@ -241,6 +241,9 @@ class Snapshot:
             self.disp.point_data["D (mm)"][:] = frame.disp_mm
             self.disp.Modified()
         self.text.SetText(2, caption)
+        # render before reading the pixels: after its first picture the off-screen plotter's screenshot
+        # gives back the last rendered image, not the meshes as just updated
+        self.plotter.render()
         return Picture(Image.fromarray(self.plotter.screenshot(return_img=True)))
 
     def close(self):

@@ -27,6 +27,7 @@ from ..data.splits import split
 from ..mesh.mesh_sampling import MeshSampling
 from ..nn.model import CAPE
 from ..nn.latent import LatentDensity
+from .pose_refit import with_refit
 from .state import new_epoch_acc
 
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "READABLE_VERSIONS", "CHECKPOINT_NAME", "RESUMABLE_FIELDS",
@@ -42,7 +43,7 @@ CHECKPOINT_NAME = "checkpoint.pt"
 # fields that may change between a run and its resumption: they change how long it trains, how
 # often it saves or how the step is executed, not what any step computes
 RESUMABLE_FIELDS = ("epochs", "max_steps", "checkpoint_every", "checkpoint_every_steps", "checkpoint_every_minutes",
-                    "compile")
+                    "compile", "pose_refit_rank")
 
 
 class CheckpointError(ValueError):
@@ -222,11 +223,15 @@ def _sampling_of(ck: dict, body, path) -> MeshSampling | None:
         raise CheckpointError(f"{path}: its stored mesh sampling does not fit body {body.name!r}: {e}") from e
 
 
-def load_checkpoint(path, body=None, model_config: ModelConfig | None = None, data=None, map_location="cpu"):
+def load_checkpoint(path, body=None, model_config: ModelConfig | None = None, data=None, map_location="cpu",
+                    pose_refit: bool = True):
     """The trained generator of a checkpoint, in eval mode on ``map_location``, and an info dict:
     ``model_config`` (ModelConfig), ``train_config`` (TrainConfig), ``epoch``, ``step``,
     ``history``, ``dataset_sha256``, ``dataset_plan_sha256``, ``body_name``, ``body_hash``, ``cape_lite_version`` and
-    ``same_dataset`` (whether ``data`` is the training dataset; None without ``data``). Taught in
+    ``same_dataset`` (whether ``data`` is the training dataset; None without ``data``) and
+    ``pose_refit`` (the report of the blend shapes fitted after training, None without: the generator
+    returned is then the refitted one, ``model_config`` still the trained network's; with
+    ``pose_refit=False``, the trained network itself). Taught in
     ``notebooks/05_training_and_evaluation.ipynb``.
 
     Loaded with ``torch.load(weights_only=True)`` only. Raises CheckpointError for a truncated or
@@ -262,13 +267,22 @@ def load_checkpoint(path, body=None, model_config: ModelConfig | None = None, da
         model.load_state_dict(ck["model"])
     except RuntimeError as e:
         raise CheckpointError(f"{path}: the weights do not fit the network of its config: {e}") from e
+    refit = None
+    if ck.get("pose_refit") is not None:  # the blend shapes fitted after training (train/pose_refit.py)
+        try:
+            refitted = with_refit(model, ck["pose_refit"])
+            model = refitted if pose_refit else model
+            refit = dict(ck["pose_refit"]["report"])
+            refit["cv_mm"] = {float(a): float(v) for a, v in refit.get("cv_mm", [])}
+        except (ValueError, KeyError, TypeError) as e:
+            raise CheckpointError(f"{path}: its pose refit is unreadable: {e}") from e
     model = model.to(map_location).eval()
     info = {"model_config": mc, "train_config": tc, "epoch": int(ck["epoch"]), "step": int(ck["step"]),
             "history": [dict(r) for r in ck["history"]], "dataset_sha256": ck.get("dataset_sha256"),
             "dataset_plan_sha256": ck.get("dataset_plan_sha256"), "body_name": ck["body"]["name"], "body_hash": ck["body"]["content_hash"],
             "cape_lite_version": ck.get("cape_lite_version"), "same_dataset": same,
             "has_discriminator": ck.get("discriminator") is not None,
-            "latent_density": None}
+            "latent_density": None, "pose_refit": refit}
     if ck.get("latent_density") is not None:
         try:
             info["latent_density"] = LatentDensity.from_state(ck["latent_density"])
@@ -285,7 +299,7 @@ def export_generator(checkpoint, out_path) -> Path:
     ck = read_checkpoint(checkpoint)
     keep = ("format", "format_version", "cape_lite_version", "model_config", "train_config", "dataset_sha256",
             "dataset_plan_sha256", "train_idx_sha256", "body", "epoch", "step", "steps_per_epoch", "world_size", "history", "model",
-            "sampling", "latent_density")
+            "sampling", "latent_density", "pose_refit")
     slim = {k: ck[k] for k in keep if k in ck}
     slim.update(discriminator=None, exported=True)
     return atomic_write(Path(out_path), lambda f: torch.save(slim, f))

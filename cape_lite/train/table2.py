@@ -377,14 +377,14 @@ def _train_model(folder: Path, cfg, train_overrides, profile, data, train_idx, r
         try:
             tr.fit(resume=True)
             if tr.step == tr.total_steps:
-                return tr.model.eval(), tcfg, tr.step
+                return tr.generator.eval(), tcfg, tr.step
             reason = f"it was trained for {tr.step} steps, more than this run's {tr.total_steps}"
         except CheckpointError as e:
             reason = str(e)
         warnings.warn(f"{tr.checkpoint_path}: not resumable ({reason}); training afresh")
         tr = trainer()
     tr.fit(resume=False)
-    return tr.model.eval(), tcfg, tr.step
+    return tr.generator.eval(), tcfg, tr.step
 
 
 def run_table2(profile=None, out_dir=None, nz: int = 18, data=None, retrain: bool = False, progress: bool = True,
@@ -467,6 +467,8 @@ def run_table2(profile=None, out_dir=None, nz: int = 18, data=None, retrain: boo
             net, tcfg, steps = _train_model(folder, cfg, {**over, "seed": sd}, pname, data, train_idx, retrain, device,
                                             progress, val_idx=splits["test"])
             key = {**eval_key, "run": _run_key(cfg, tcfg, data, train_idx), "steps": steps}
+            if tcfg.pose_refit_rank:  # not in the run's identity (it acts after training), but in what is measured
+                key["pose_refit_rank"] = int(tcfg.pose_refit_rank)
             if not retrain and _load_metrics(folder, key) is not None:
                 continue
             rec = model_reconstructor(net)

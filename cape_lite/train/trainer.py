@@ -59,6 +59,7 @@ from ..data.datasets import check_data_body, frame_indices
 from .distributed import DistributedError, Ranks, init_distributed, world  # noqa: F401 (re-exported)
 from ..mesh.geometry import mesh_edges
 from ..nn.model import CAPE, PatchDiscriminator, clothed_region_mask
+from .pose_refit import refit_pose_blend, refit_state, with_refit
 from .state import TrainState, new_epoch_acc
 from .steps import DiscriminatorStep, GeneratorStep, StepContext, discriminator_update, generator_update
 
@@ -120,6 +121,7 @@ class Trainer:
         if not isinstance(train_config, TrainConfig):
             raise TypeError(f"train_config must be a train.TrainConfig, got {type(train_config).__name__}")
         self.model_config, self.train_config = model_config, train_config
+        self.refitted = self.refit_report = None  # the closed-form blend shapes, after fit (pose_refit_rank)
         self.data, self.out_dir = data, Path(out_dir)
         rank, world_size = world()
         if device is None and world_size > 1 and torch.cuda.is_available():
@@ -155,6 +157,8 @@ class Trainer:
         G = G.to(self.device)
         D = D.to(self.device) if D is not None else None
         params = G.parameters()
+        if tc.pose_refit_rank and not model_config.conditional:  # refuse now, not after the last step
+            raise ValueError("pose_refit_rank needs a conditional model (its blend shapes read the pose condition)")
         if tc.blend_weight_decay > 0:  # a group of its own only then: older runs' optimiser states keep one group
             if not model_config.pose_blend:
                 raise ValueError("blend_weight_decay needs a model with pose blend shapes (ModelConfig.pose_blend > 0)")
@@ -353,15 +357,16 @@ class Trainer:
         return {**values, **out}, due
 
     @torch.no_grad()
-    def validate(self, idx=None) -> float:
+    def validate(self, idx=None, model=None) -> float:
         """Mean per-vertex Euclidean reconstruction error (mm) over the clothed region of the frames
-        ``idx`` (default ``val_idx``), with z = μ (eval mode: consumes no random numbers). Under
-        several processes each takes a share of the frames and the sums are added."""
+        ``idx`` (default ``val_idx``), with z = μ (eval mode: consumes no random numbers), of the
+        trained generator or of ``model`` (e.g. :attr:`generator`). Under several processes each
+        takes a share of the frames and the sums are added."""
         idx = self.val_idx if idx is None else self._indices(idx, "idx")
         if idx is None or len(idx) == 0:
             raise ValueError("validate needs frames: pass val_idx to the Trainer or idx here")
         idx = self.ranks.shard(idx)[0]
-        G = self.model
+        G = self.model if model is None else model
         was_training = G.training
         G.eval()
         total, count = 0.0, 0
@@ -523,7 +528,42 @@ class Trainer:
             bar.close()
             if writer is not None:
                 writer.close()
+        self.refitted, self.refit_report = None, None
+        if self.train_config.pose_refit_rank and self.step == self.total_steps and self.rank == 0:
+            self._pose_refit()
         return self.history
+
+    @property
+    def generator(self) -> CAPE:
+        """The generator this run yields: after :meth:`fit` with ``pose_refit_rank``, the one whose
+        blend shapes were fitted in closed form (train/pose_refit.py; ``refit_report`` says how),
+        else :attr:`model` — what :func:`~cape_lite.train.checkpoint.load_checkpoint` returns."""
+        return self.refitted if self.refitted is not None else self.model
+
+    def _pose_refit(self):
+        """Fit the blend shapes to the finished run and store them in its checkpoint (atomically,
+        beside the trained weights); a checkpoint that already holds this refit of these weights
+        (the same rank and step: a finished run resumed) is reused."""
+        ck = read_checkpoint(self.checkpoint_path)
+        rank, old = int(self.train_config.pose_refit_rank), ck.get("pose_refit")
+        G = self.model
+        # the stored run config says the stage was run (a resumable field: the run's identity is unchanged)
+        stated = dict(ck["train_config"]).get("pose_refit_rank") == rank
+        ck["train_config"] = {**ck["train_config"], "pose_refit_rank": rank}
+        if old is not None and int(old.get("rank", -1)) == rank and int(old.get("step", -1)) == self.step:
+            self.refitted = with_refit(G, old).eval()
+            self.refit_report = dict(old["report"], cv_mm={float(a): float(v) for a, v in old["report"]["cv_mm"]})
+            if not stated:
+                atomic_write(self.checkpoint_path, lambda f: torch.save(ck, f))
+            return
+        t0 = time.perf_counter()
+        self.refitted, self.refit_report = refit_pose_blend(G, self.data, self.train_idx, rank=rank,
+                                                            seed=int(self.train_config.seed))
+        self.refit_report["seconds"] = time.perf_counter() - t0
+        if self.val_idx is not None and len(self.val_idx) and self.world_size == 1:
+            self.refit_report["val_recon_mm"] = self.validate(model=self.refitted)
+        ck["pose_refit"] = refit_state(self.refitted, self.refit_report, self.step)
+        atomic_write(self.checkpoint_path, lambda f: torch.save(ck, f))
 
     def _end_epoch(self, epoch: int, writer, due: bool):
         tc = self.train_config
