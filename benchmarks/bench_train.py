@@ -287,7 +287,7 @@ def _ttq_train() -> dict | None:
     if tr.refitted is not None and "val_recon_mm" not in refit:   # rank 0 of several: measured here, alone
         from cape_lite.nn.model import clothed_region_mask
         from cape_lite.train.evaluate import model_reconstructor, per_vertex_errors
-        refit["val_recon_mm"] = float(per_vertex_errors(model_reconstructor(tr.generator), data, parts["test"],
+        refit["val_recon_mm"] = float(per_vertex_errors(model_reconstructor(tr.final_model), data, parts["test"],
                                                         clothed_region_mask(tr.body)).mean())
     if refitting and refit.get("val_recon_mm") is not None and refit["val_recon_mm"] <= target + 1e-6:
         reached.update(minutes=total, epoch=f"{len(hist)}, then the closed-form fit")

@@ -152,9 +152,10 @@ def _report_training(trainer, export) -> int:
     rep = trainer.refit_report
     if rep:
         print(f"pose blend shapes fitted in closed form after training (rank {rep['rank']}, ridge α {rep['alpha']:g} by "
-              f"cross-validation over the training sequences): their residual {rep['residual_mm']:.2f} mm → "
-              f"{rep['cv_mm'][rep['alpha']]:.2f} mm held out"
-              + (f"; held-out sequences {rep['val_recon_mm']:.2f} mm" if "val_recon_mm" in rep else ""))
+              f"cross-validation over the training sequences): the residual over all vertices {rep['residual_mm']:.2f} mm → "
+              f"{rep['cv_mm'][rep['alpha']]:.2f} mm on held-out sequences"
+              + (f"; the generator's error on the validation frames (clothed region) {rep['val_recon_mm']:.2f} mm"
+                 if "val_recon_mm" in rep else ""))
     print(f"checkpoint: {trainer.checkpoint_path}\nlog: {trainer.log_path}")
     if export:
         from .train.checkpoint import export_generator

@@ -142,7 +142,7 @@ def main(argv=None) -> int:
         targets = pr.ramp_targets(body, sim_body=load_body_cached(spec.sim_body), outfits=seen)
         if tpath is not None:
             tpath.write_bytes(pickle.dumps(targets))
-    G = tr.generator.eval()
+    G = tr.final_model.eval()
     with torch.no_grad():
         rows = pr.pose_response(G, targets, body=body)
         kl = _kl_nats(G, tr, val["test"])

@@ -69,6 +69,15 @@ def test_at_full_rank_the_refit_lowers_the_training_residual(net, data, train_id
         before = float(((net.normalize(disp) - net.normalize(net.decode(z, rot, clo))) ** 2).sum())
         after = float(((net.normalize(disp) - net.normalize(new.decode(z, rot, clo))) ** 2).sum())
     assert after < before, (after, before)
+    # and it is that regression: the change it makes is X W, W = (XᵀX + αI)⁻¹ Xᵀ (the residual), from scratch
+    with torch.no_grad():
+        g = torch.cat([clo, z], -1).double()
+        X = M.pose_blend_features(rot.double(), g)
+        Y = (net.normalize(disp) - net.normalize(net.decode(z, rot, clo))).reshape(len(X), -1).double()
+        W = torch.linalg.solve(X.T @ X + 1.0 * torch.eye(X.shape[1], dtype=X.dtype), X.T @ Y)
+        ours = (X @ W).reshape(len(X), -1, 3)
+        lib = (net.normalize(new.decode(z, rot, clo)) - net.normalize(net.decode(z, rot, clo))).double()
+    assert float((ours - lib).norm() / ours.norm()) < 1e-3
 
 
 def test_bad_input_is_refused(net, data, train_idx):
@@ -103,9 +112,9 @@ def test_the_trainer_refits_once_stores_it_and_load_checkpoint_returns_it(data, 
     tr = Trainer(mc, tc, data, train_idx, tmp_path, val_idx=val, progress=False)
     tr.fit()
     # the report holds the refitted generator's held-out error, the trainer measures either network
-    assert tr.refit_report["val_recon_mm"] == pytest.approx(tr.validate(model=tr.generator))
+    assert tr.refit_report["val_recon_mm"] == pytest.approx(tr.validate(model=tr.final_model))
     assert tr.validate() != tr.refit_report["val_recon_mm"]
-    assert tr.generator is tr.refitted and tr.generator.config.pose_blend_code and tr.refit_report["rank"] == 16
+    assert tr.final_model is tr.refitted and tr.final_model.config.pose_blend_code and tr.refit_report["rank"] == 16
     g, info = checkpoint.load_checkpoint(tmp_path / "checkpoint.pt")
     assert g.config.pose_blend == 16 and g.config.pose_blend_code
     assert info["model_config"] == mc and info["pose_refit"]["alpha"] == tr.refit_report["alpha"]
@@ -114,7 +123,7 @@ def test_the_trainer_refits_once_stores_it_and_load_checkpoint_returns_it(data, 
     assert not trained.config.pose_blend_code and trained.config.pose_blend == 3
     disp, rot, clo = _tensors(data, train_idx[:4])
     with torch.no_grad():
-        assert torch.allclose(g(disp, rot, clo)[0], tr.generator(disp, rot, clo)[0], atol=1e-6)
+        assert torch.allclose(g(disp, rot, clo)[0], tr.final_model(disp, rot, clo)[0], atol=1e-6)
     # a finished run resumed reuses the stored refit instead of fitting it again
     monkeypatch.setattr("cape_lite.train.trainer.refit_pose_blend", lambda *a, **k: pytest.fail("refitted again"))
     again = Trainer(mc, tc, data, train_idx, tmp_path, progress=False)
@@ -123,7 +132,7 @@ def test_the_trainer_refits_once_stores_it_and_load_checkpoint_returns_it(data, 
     # a run without the refit resumes the same checkpoint (the refit acts after training)
     plain = Trainer(mc, config.train_config(tc, pose_refit_rank=0), data, train_idx, tmp_path, progress=False)
     plain.fit(resume=True)
-    assert plain.generator is plain.model and not plain.model.config.pose_blend_code
+    assert plain.final_model is plain.model and not plain.model.config.pose_blend_code
     # the exported generator keeps it; a corrupt refit is refused by name
     exported = checkpoint.export_generator(tmp_path / "checkpoint.pt", tmp_path / "g.pt")
     assert checkpoint.load_checkpoint(exported)[0].config.pose_blend == 16
@@ -132,3 +141,25 @@ def test_the_trainer_refits_once_stores_it_and_load_checkpoint_returns_it(data, 
     torch.save(ck, tmp_path / "bad.pt")
     with pytest.raises(CheckpointError, match="pose refit"):
         checkpoint.load_checkpoint(tmp_path / "bad.pt")
+    ck = torch.load(exported, weights_only=True)
+    ck["pose_refit"]["step"] = int(ck["step"]) - 1        # fitted to other weights than the file holds
+    torch.save(ck, tmp_path / "stale.pt")
+    with pytest.raises(CheckpointError, match="fitted to the weights of step"):
+        checkpoint.load_checkpoint(tmp_path / "stale.pt")
+    # the refit's copy of the network leaves the caller's global RNG as it was
+    state = torch.random.get_rng_state()
+    pose_refit.with_refit(trained, ck["pose_refit"] | {"step": ck["step"]})
+    assert torch.equal(state, torch.random.get_rng_state())
+
+
+def test_table2_fits_blend_shapes_for_the_conditional_rows_only():
+    """The unconditional rows (CoMA) have no pose condition: their runs train without the refit, so
+    Table 2 and the judge's baselines can use the course profile's training config."""
+    from cape_lite.nn.baselines import table2_variants
+    rank = config.train_config("course").pose_refit_rank
+    assert rank > 0
+    for name, (cfg, over) in table2_variants("course").items():
+        if cfg is None:
+            continue
+        tc = config.train_config("course", **over)
+        assert tc.pose_refit_rank == (rank if cfg.conditional else 0), name

@@ -324,7 +324,8 @@ def table2_variants(profile=None, nz: int = 18, train_overrides: dict | None = N
     overrides)} in :data:`TABLE2_MODELS`' order; the config is None for PCA (a
     :class:`PCABaseline` of ``nz`` components) and the pose-linear row (:class:`PoseLinearBaseline`). Every network has latent size ``nz``; CoMA-1/4 use
     :func:`coma_config` of the profile's network; 'CAPE w/o edge loss' sets the edge weight of
-    the profile's loss weights to 0. ``train_overrides`` (e.g. ``{'max_steps': 10}``) are merged
+    the profile's loss weights to 0; the unconditional rows (CoMA) set ``pose_refit_rank`` to 0 (no
+    pose condition to fit blend shapes to). ``train_overrides`` (e.g. ``{'max_steps': 10}``) are merged
     into every row's overrides; ``body`` replaces the configs' body (the data's body)."""
     train_overrides = dict(train_overrides or {})
     base = model_config(profile, nz=nz, **({"body": body} if body else {}))
@@ -342,5 +343,7 @@ def table2_variants(profile=None, nz: int = 18, train_overrides: dict | None = N
             cfg = replace(base, **mover, name=slug(name)) if (mover or lover) else base
         if lover:
             over["loss_weights"] = replace(_base_loss_weights(profile, train_overrides), **lover)
+        if not cfg.conditional:  # no pose condition, no blend shapes to fit after training
+            over["pose_refit_rank"] = 0
         out[name] = (cfg, over)
     return out

@@ -269,6 +269,9 @@ def load_checkpoint(path, body=None, model_config: ModelConfig | None = None, da
         raise CheckpointError(f"{path}: the weights do not fit the network of its config: {e}") from e
     refit = None
     if ck.get("pose_refit") is not None:  # the blend shapes fitted after training (train/pose_refit.py)
+        if int(ck["pose_refit"].get("step", -1)) != int(ck["step"]):
+            raise CheckpointError(f"{path}: its pose refit was fitted to the weights of step {ck['pose_refit'].get('step')}, "
+                                  f"but it holds those of step {ck['step']}")
         try:
             refitted = with_refit(model, ck["pose_refit"])
             model = refitted if pose_refit else model

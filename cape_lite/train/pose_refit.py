@@ -16,7 +16,9 @@ shapes (notebook A5) — while least squares does, in seconds. So the course fit
    rank-r map closest to it on the training frames' features: reduced-rank regression) as the
    blend shapes of a code-reading generator (``pose_blend_code=True``).
 
-The encoder, the decoder and the condition networks are kept as they were trained.
+The encoder, the decoder and the condition networks are kept as they were trained. Under several
+processes (data-parallel training) rank 0 alone fits and stores it; the other ranks' trainers keep
+the trained network, and ``load_checkpoint`` gives every reader the refitted one.
 """
 from __future__ import annotations
 
@@ -148,13 +150,14 @@ def refit_pose_blend(model: CAPE, data, train_idx, *, alphas=DEFAULT_ALPHAS, ran
     return new.eval(), report
 
 
-def refit_state(refitted: CAPE, report: dict, step: int) -> dict:
+def refit_state(refitted: CAPE, report: dict, step: int, recipe: dict | None = None) -> dict:
     """What a checkpoint stores of a refit (beside the trained weights it was made from): the blend
-    shapes, their rank, the step of the weights they were fitted to, and the report (cv_mm as
-    [α, mm] pairs: a checkpoint's dicts hold string keys)."""
+    shapes, their rank, the step of the weights they were fitted to, the report (cv_mm as [α, mm]
+    pairs: a checkpoint's dicts hold string keys) and the ``recipe`` (alphas, folds, seed) a reuse must
+    share."""
     rep = {k: v for k, v in report.items() if k != "cv_mm"}
     rep["cv_mm"] = [[float(a), float(v)] for a, v in report["cv_mm"].items()]
-    return {"rank": int(refitted.config.pose_blend), "step": int(step), "report": rep,
+    return {"rank": int(refitted.config.pose_blend), "step": int(step), "report": rep, "recipe": dict(recipe or {}),
             "blend_in": refitted.blend_in.weight.detach().cpu().clone(),
             "blend_out": refitted.blend_out.weight.detach().cpu().clone()}
 
@@ -171,7 +174,9 @@ def with_refit(model: CAPE, state: dict) -> CAPE:
             or tuple(w_out.shape) != (3 * model.num_vertices, rank):
         raise ValueError(f"the stored pose refit's blend shapes do not fit this generator: expected ({rank}, {K}) and "
                          f"({3 * model.num_vertices}, {rank}), got {getattr(w_in, 'shape', None)} and {getattr(w_out, 'shape', None)}")
-    new = CAPE(replace(model.config, pose_blend=rank, pose_blend_code=True), model.sampling).to(model.out_bias.device)
+    with torch.random.fork_rng(devices=[]):  # the copy's initial weights are replaced: leave the caller's RNG alone
+        new = CAPE(replace(model.config, pose_blend=rank, pose_blend_code=True), model.sampling)
+    new = new.to(model.out_bias.device)
     state_dict = {k: v for k, v in model.state_dict().items() if not k.startswith(("blend_in.", "blend_out."))}
     state_dict.update({"blend_in.weight": w_in, "blend_out.weight": w_out})
     new.load_state_dict(state_dict)

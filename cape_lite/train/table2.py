@@ -377,14 +377,14 @@ def _train_model(folder: Path, cfg, train_overrides, profile, data, train_idx, r
         try:
             tr.fit(resume=True)
             if tr.step == tr.total_steps:
-                return tr.generator.eval(), tcfg, tr.step
+                return tr.final_model.eval(), tcfg, tr.step
             reason = f"it was trained for {tr.step} steps, more than this run's {tr.total_steps}"
         except CheckpointError as e:
             reason = str(e)
         warnings.warn(f"{tr.checkpoint_path}: not resumable ({reason}); training afresh")
         tr = trainer()
     tr.fit(resume=False)
-    return tr.generator.eval(), tcfg, tr.step
+    return tr.final_model.eval(), tcfg, tr.step
 
 
 def run_table2(profile=None, out_dir=None, nz: int = 18, data=None, retrain: bool = False, progress: bool = True,

@@ -59,7 +59,7 @@ from ..data.datasets import check_data_body, frame_indices
 from .distributed import DistributedError, Ranks, init_distributed, world  # noqa: F401 (re-exported)
 from ..mesh.geometry import mesh_edges
 from ..nn.model import CAPE, PatchDiscriminator, clothed_region_mask
-from .pose_refit import refit_pose_blend, refit_state, with_refit
+from .pose_refit import DEFAULT_ALPHAS, refit_pose_blend, refit_state, with_refit
 from .state import TrainState, new_epoch_acc
 from .steps import DiscriminatorStep, GeneratorStep, StepContext, discriminator_update, generator_update
 
@@ -360,7 +360,7 @@ class Trainer:
     def validate(self, idx=None, model=None) -> float:
         """Mean per-vertex Euclidean reconstruction error (mm) over the clothed region of the frames
         ``idx`` (default ``val_idx``), with z = μ (eval mode: consumes no random numbers), of the
-        trained generator or of ``model`` (e.g. :attr:`generator`). Under several processes each
+        trained generator or of ``model`` (e.g. :attr:`final_model`). Under several processes each
         takes a share of the frames and the sums are added."""
         idx = self.val_idx if idx is None else self._indices(idx, "idx")
         if idx is None or len(idx) == 0:
@@ -534,8 +534,8 @@ class Trainer:
         return self.history
 
     @property
-    def generator(self) -> CAPE:
-        """The generator this run yields: after :meth:`fit` with ``pose_refit_rank``, the one whose
+    def final_model(self) -> CAPE:
+        """The generator network this run yields: after :meth:`fit` with ``pose_refit_rank``, the one whose
         blend shapes were fitted in closed form (train/pose_refit.py; ``refit_report`` says how),
         else :attr:`model` — what :func:`~cape_lite.train.checkpoint.load_checkpoint` returns."""
         return self.refitted if self.refitted is not None else self.model
@@ -550,7 +550,11 @@ class Trainer:
         # the stored run config says the stage was run (a resumable field: the run's identity is unchanged)
         stated = dict(ck["train_config"]).get("pose_refit_rank") == rank
         ck["train_config"] = {**ck["train_config"], "pose_refit_rank": rank}
-        if old is not None and int(old.get("rank", -1)) == rank and int(old.get("step", -1)) == self.step:
+        recipe = {"alphas": [float(a) for a in DEFAULT_ALPHAS], "folds": 4, "seed": int(self.train_config.seed)}
+        # a stored refit of these weights at this rank is reused (one stored before the recipe was
+        # recorded was made with this one)
+        if old is not None and int(old.get("rank", -1)) == rank and int(old.get("step", -1)) == self.step \
+                and old.get("recipe", recipe) == recipe:
             self.refitted = with_refit(G, old).eval()
             self.refit_report = dict(old["report"], cv_mm={float(a): float(v) for a, v in old["report"]["cv_mm"]})
             if not stated:
@@ -558,11 +562,12 @@ class Trainer:
             return
         t0 = time.perf_counter()
         self.refitted, self.refit_report = refit_pose_blend(G, self.data, self.train_idx, rank=rank,
-                                                            seed=int(self.train_config.seed))
+                                                            alphas=recipe["alphas"], folds=recipe["folds"],
+                                                            seed=recipe["seed"])
         self.refit_report["seconds"] = time.perf_counter() - t0
         if self.val_idx is not None and len(self.val_idx) and self.world_size == 1:
             self.refit_report["val_recon_mm"] = self.validate(model=self.refitted)
-        ck["pose_refit"] = refit_state(self.refitted, self.refit_report, self.step)
+        ck["pose_refit"] = refit_state(self.refitted, self.refit_report, self.step, recipe)
         atomic_write(self.checkpoint_path, lambda f: torch.save(ck, f))
 
     def _end_epoch(self, epoch: int, writer, due: bool):
