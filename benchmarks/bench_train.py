@@ -283,12 +283,7 @@ def _ttq_train() -> dict | None:
                      progress=False, callbacks=[stop_at_target])
         hist = tr.fit()
     total = (time.perf_counter() - t0) / 60   # the blend shapes' closed-form fit after the last step included
-    refit = dict(tr.refit_report or {})
-    if tr.refitted is not None and "val_recon_mm" not in refit:   # rank 0 of several: measured here, alone
-        from cape_lite.nn.model import clothed_region_mask
-        from cape_lite.train.evaluate import model_reconstructor, per_vertex_errors
-        refit["val_recon_mm"] = float(per_vertex_errors(model_reconstructor(tr.final_model), data, parts["test"],
-                                                        clothed_region_mask(tr.body)).mean())
+    refit = dict(tr.refit_report or {})   # its held-out error measured by the trainer, inside the timed run
     if refitting and refit.get("val_recon_mm") is not None and refit["val_recon_mm"] <= target + 1e-6:
         reached.update(minutes=total, epoch=f"{len(hist)}, then the closed-form fit")
     if world > 1:

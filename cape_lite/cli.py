@@ -109,7 +109,8 @@ def _cmd_train(a) -> int:
     overrides = {k: v for k, v in (("epochs", a.epochs), ("seed", a.seed), ("batch_size", a.batch_size),
                                    ("max_steps", a.max_steps), ("checkpoint_every_steps", a.checkpoint_every_steps),
                                    ("checkpoint_every_minutes", a.checkpoint_every_minutes),
-                                   ("checkpoint_every", a.checkpoint_every)) if v is not None}
+                                   ("checkpoint_every", a.checkpoint_every),
+                                   ("pose_refit_rank", a.pose_refit_rank)) if v is not None}
     if a.amp:
         overrides["amp"] = True
     if a.compile:
@@ -268,6 +269,8 @@ def main(argv=None) -> int:
                    "every N steps, mid-epoch too")
     t.add_argument("--checkpoint-every-minutes", type=float, default=None, help="also write it every M minutes")
     t.add_argument("--checkpoint-every", type=int, default=None, help="write it every N epochs (default: 1)")
+    t.add_argument("--pose-refit-rank", type=int, default=None, help="after training, fit the pose blend shapes in "
+                   "closed form at this rank (0: keep the trained ones; default: the profile's, course 256)")
     t.add_argument("--amp", action="store_true", help="bf16 autocast on CUDA (ignored on CPU)")
     t.add_argument("--compile", nargs="?", const="inductor", default=None, metavar="BACKEND",
                    help="torch.compile the training step (default backend: inductor)")

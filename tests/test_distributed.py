@@ -269,3 +269,27 @@ def test_sigkill_mid_epoch_then_resume_is_bit_identical(data, tmp_path):
         assert torch.equal(a, b)
     for a, b in zip(resumed.discriminator.parameters(), ref.discriminator.parameters()):
         assert torch.equal(a, b)
+
+
+def test_two_processes_share_the_pose_refit_and_match_one(data, tmp_path):
+    """The blend shapes' closed-form fit after data-parallel training: each rank encodes half the
+    frames and cross-validates half the folds; the stored fit equals one process's of the same
+    trained weights (to float64 summation order), with its held-out error measured."""
+    from cape_lite.train.checkpoint import load_checkpoint
+    from cape_lite.train.pose_refit import refit_pose_blend
+    out = tmp_path / "refit2"
+    outs = _wait(_ranks(out, extra=("--pose-refit-rank", "16")), timeout=300)
+    assert all(rc == 0 for rc, _, _ in outs), [e[-2000:] for _, _, e in outs]
+    assert "pose blend shapes fitted in closed form" in outs[0][1]
+    g2, info = load_checkpoint(out / "checkpoint.pt")
+    trained = load_checkpoint(out / "checkpoint.pt", pose_refit=False)[0]
+    assert info["pose_refit"]["rank"] == 16 and np.isfinite(info["pose_refit"]["val_recon_mm"])
+    _, tc = _configs()
+    g1, rep = refit_pose_blend(trained, data, splits.split(data, seed=tc.seed)["train"], rank=16, seed=tc.seed)
+    assert rep["alpha"] == info["pose_refit"]["alpha"] and rep["frames"] == info["pose_refit"]["frames"]
+    for a, v in rep["cv_mm"].items():
+        assert info["pose_refit"]["cv_mm"][a] == pytest.approx(v, rel=1e-9)
+    with torch.no_grad():
+        m1 = g1.blend_out.weight.double() @ g1.blend_in.weight.double()
+        m2 = g2.blend_out.weight.double() @ g2.blend_in.weight.double()
+    assert float((m1 - m2).norm() / m1.norm()) < 1e-5

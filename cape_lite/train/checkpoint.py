@@ -27,7 +27,7 @@ from ..data.splits import split
 from ..mesh.mesh_sampling import MeshSampling
 from ..nn.model import CAPE
 from ..nn.latent import LatentDensity
-from .pose_refit import with_refit
+from .pose_refit import report_from_state, with_refit
 from .state import new_epoch_acc
 
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "READABLE_VERSIONS", "CHECKPOINT_NAME", "RESUMABLE_FIELDS",
@@ -275,8 +275,7 @@ def load_checkpoint(path, body=None, model_config: ModelConfig | None = None, da
         try:
             refitted = with_refit(model, ck["pose_refit"])
             model = refitted if pose_refit else model
-            refit = dict(ck["pose_refit"]["report"])
-            refit["cv_mm"] = {float(a): float(v) for a, v in refit.get("cv_mm", [])}
+            refit = report_from_state(ck["pose_refit"])
         except (ValueError, KeyError, TypeError) as e:
             raise CheckpointError(f"{path}: its pose refit is unreadable: {e}") from e
     model = model.to(map_location).eval()

@@ -59,7 +59,7 @@ from ..data.datasets import check_data_body, frame_indices
 from .distributed import DistributedError, Ranks, init_distributed, world  # noqa: F401 (re-exported)
 from ..mesh.geometry import mesh_edges
 from ..nn.model import CAPE, PatchDiscriminator, clothed_region_mask
-from .pose_refit import DEFAULT_ALPHAS, refit_pose_blend, refit_state, with_refit
+from .pose_refit import DEFAULT_ALPHAS, refit_pose_blend, refit_state, report_from_state, with_refit
 from .state import TrainState, new_epoch_acc
 from .steps import DiscriminatorStep, GeneratorStep, StepContext, discriminator_update, generator_update
 
@@ -356,7 +356,6 @@ class Trainer:
             D.requires_grad_(True)
         return {**values, **out}, due
 
-    @torch.no_grad()
     def validate(self, idx=None, model=None) -> float:
         """Mean per-vertex Euclidean reconstruction error (mm) over the clothed region of the frames
         ``idx`` (default ``val_idx``), with z = μ (eval mode: consumes no random numbers), of the
@@ -365,25 +364,8 @@ class Trainer:
         idx = self.val_idx if idx is None else self._indices(idx, "idx")
         if idx is None or len(idx) == 0:
             raise ValueError("validate needs frames: pass val_idx to the Trainer or idx here")
-        idx = self.ranks.shard(idx)[0]
-        G = self.model if model is None else model
-        was_training = G.training
-        G.eval()
-        total, count = 0.0, 0
-        bs = self.train_config.batch_size
-        for i in range(0, len(idx), bs):
-            disp, rot, clo = self._batch_tensors(idx[i:i + bs])
-            recon = G(disp, rot, clo)[0]
-            err = (recon - disp)[:, self.mask].norm(dim=-1)
-            total += float(err.sum()) * 1000.0
-            count += err.numel()
-        G.train(was_training)
-        if self.world_size > 1:
-            total, count = self.ranks.all_reduce(torch.tensor([total, float(count)], dtype=torch.float64),
-                                                 "the validation's sums").tolist()
-        return total / count
+        return self._held_out_pass(idx, model, discriminator=False)[0]
 
-    @torch.no_grad()
     def discriminator_accuracy(self, idx=None) -> float:
         """The discriminator's accuracy at telling real patches from generated ones on the frames
         ``idx`` (default ``val_idx``): each frame's patches real, its reconstruction's (z = μ)
@@ -394,24 +376,41 @@ class Trainer:
             raise ValueError("this model has no discriminator (discriminator=False)")
         if idx is None or len(idx) == 0:
             raise ValueError("discriminator_accuracy needs frames: pass val_idx to the Trainer or idx here")
+        return self._held_out_pass(idx, None, discriminator=True)[1]
+
+    @torch.no_grad()
+    def _held_out_pass(self, idx, model, discriminator: bool) -> tuple:
+        """(:meth:`validate`'s error, :meth:`discriminator_accuracy`'s accuracy or None) from one
+        reconstruction of each frame: an epoch's row needs both, and the reconstruction is most of
+        the cost of each."""
         idx = self.ranks.shard(idx)[0]
-        G, D = self.model, self.discriminator
-        was_g, was_d = G.training, D.training
+        G = self.model if model is None else model
+        D = self.discriminator if discriminator else None
+        was_g, was_d = G.training, D.training if D is not None else None
         G.eval()
-        D.eval()
-        right, count = 0.0, 0.0
-        for i in range(0, len(idx), self.train_config.batch_size):
-            disp, rot, clo = self._batch_tensors(idx[i:i + self.train_config.batch_size])
-            recon = G(disp, rot, clo)[0]
-            real_l, fake_l = D(G.normalize(disp), rot, clo), D(G.normalize(recon), rot, clo)
-            right += float((real_l > 0).sum() + (fake_l <= 0).sum())
-            count += real_l.numel() + fake_l.numel()
-        G.train(was_g)
-        D.train(was_d)
+        if D is not None:
+            D.eval()
+        sums = torch.zeros(4, dtype=torch.float64)   # error (mm), vertices, right, patches
+        bs = self.train_config.batch_size
+        try:
+            for i in range(0, len(idx), bs):
+                disp, rot, clo = self._batch_tensors(idx[i:i + bs])
+                recon = G(disp, rot, clo)[0]
+                err = (recon - disp)[:, self.mask].norm(dim=-1)
+                sums[0] += float(err.sum()) * 1000.0
+                sums[1] += err.numel()
+                if D is not None:
+                    real_l, fake_l = D(G.normalize(disp), rot, clo), D(G.normalize(recon), rot, clo)
+                    sums[2] += float((real_l > 0).sum() + (fake_l <= 0).sum())
+                    sums[3] += real_l.numel() + fake_l.numel()
+        finally:
+            G.train(was_g)
+            if D is not None:
+                D.train(was_d)
         if self.world_size > 1:
-            right, count = self.ranks.all_reduce(torch.tensor([right, count], dtype=torch.float64),
-                                                 "the discriminator's accuracy").tolist()
-        return right / count
+            sums = self.ranks.all_reduce(sums, "the validation's sums")
+        err_mm, count, right, patches = sums.tolist()
+        return err_mm / count, (right / patches if D is not None else None)
 
     def save_checkpoint(self) -> Path:
         """Write ``out_dir/checkpoint.pt`` atomically (the previous one survives an interruption);
@@ -441,9 +440,9 @@ class Trainer:
         row = {"epoch": epoch + 1, "step": self.step, "complete": int(complete)}
         row.update({k: v / max(acc["n"], 1) for k, v in acc["terms"].items()})
         if self.val_idx is not None and len(self.val_idx):
-            row["val_recon_mm"] = self.validate()
-            if self.discriminator is not None:
-                row["disc_acc"] = self.discriminator_accuracy()
+            row["val_recon_mm"], acc_d = self._held_out_pass(self.val_idx, None, self.discriminator is not None)
+            if acc_d is not None:
+                row["disc_acc"] = acc_d
         row["lr"] = self.optimizer.param_groups[0]["lr"]
         if self.disc_optimizer is not None:
             row["disc_lr"] = self.disc_optimizer.param_groups[0]["lr"]
@@ -529,7 +528,7 @@ class Trainer:
             if writer is not None:
                 writer.close()
         self.refitted, self.refit_report = None, None
-        if self.train_config.pose_refit_rank and self.step == self.total_steps and self.rank == 0:
+        if self.train_config.pose_refit_rank and self.step == self.total_steps:
             self._pose_refit()
         return self.history
 
@@ -543,32 +542,41 @@ class Trainer:
     def _pose_refit(self):
         """Fit the blend shapes to the finished run and store them in its checkpoint (atomically,
         beside the trained weights); a checkpoint that already holds this refit of these weights
-        (the same rank and step: a finished run resumed) is reused."""
-        ck = read_checkpoint(self.checkpoint_path)
-        rank, old = int(self.train_config.pose_refit_rank), ck.get("pose_refit")
-        G = self.model
+        (the same rank and step: a finished run resumed) is reused. Under several processes every
+        rank takes part (each encodes a share of the frames and cross-validates a share of the
+        folds: pose_refit.py) and gets the refitted generator; rank 0 decides the reuse and writes."""
+        rank = int(self.train_config.pose_refit_rank)
+        recipe = {"alphas": [float(a) for a in DEFAULT_ALPHAS], "folds": 4, "seed": int(self.train_config.seed)}
+        G, ck, reuse = self.model, None, 0.0
+        if self.rank == 0:
+            ck = read_checkpoint(self.checkpoint_path)
+            old = ck.get("pose_refit")
+            # a stored refit of these weights at this rank is reused (one stored before the recipe was
+            # recorded was made with this one)
+            reuse = float(old is not None and int(old.get("rank", -1)) == rank
+                          and int(old.get("step", -1)) == self.step and old.get("recipe", recipe) == recipe)
+        if self.world_size > 1:   # rank 0's answer; the collective also waits for its checkpoint write
+            reuse = float(self.ranks.all_reduce(torch.tensor([reuse], dtype=torch.float64), "the pose refit's reuse vote")[0])
+        if reuse:
+            old = (ck if ck is not None else read_checkpoint(self.checkpoint_path))["pose_refit"]
+            self.refitted, self.refit_report = with_refit(G, old).eval(), report_from_state(old)
+        else:
+            t0 = time.perf_counter()
+            self.refitted, self.refit_report = refit_pose_blend(G, self.data, self.train_idx, rank=rank,
+                                                                alphas=recipe["alphas"], folds=recipe["folds"],
+                                                                seed=recipe["seed"], ranks=self.ranks)
+            self.refit_report["seconds"] = time.perf_counter() - t0
+            if self.val_idx is not None and len(self.val_idx):
+                self.refit_report["val_recon_mm"] = self.validate(model=self.refitted)
+        if self.rank != 0:
+            return
         # the stored run config says the stage was run (a resumable field: the run's identity is unchanged)
         stated = dict(ck["train_config"]).get("pose_refit_rank") == rank
         ck["train_config"] = {**ck["train_config"], "pose_refit_rank": rank}
-        recipe = {"alphas": [float(a) for a in DEFAULT_ALPHAS], "folds": 4, "seed": int(self.train_config.seed)}
-        # a stored refit of these weights at this rank is reused (one stored before the recipe was
-        # recorded was made with this one)
-        if old is not None and int(old.get("rank", -1)) == rank and int(old.get("step", -1)) == self.step \
-                and old.get("recipe", recipe) == recipe:
-            self.refitted = with_refit(G, old).eval()
-            self.refit_report = dict(old["report"], cv_mm={float(a): float(v) for a, v in old["report"]["cv_mm"]})
-            if not stated:
-                atomic_write(self.checkpoint_path, lambda f: torch.save(ck, f))
-            return
-        t0 = time.perf_counter()
-        self.refitted, self.refit_report = refit_pose_blend(G, self.data, self.train_idx, rank=rank,
-                                                            alphas=recipe["alphas"], folds=recipe["folds"],
-                                                            seed=recipe["seed"])
-        self.refit_report["seconds"] = time.perf_counter() - t0
-        if self.val_idx is not None and len(self.val_idx) and self.world_size == 1:
-            self.refit_report["val_recon_mm"] = self.validate(model=self.refitted)
-        ck["pose_refit"] = refit_state(self.refitted, self.refit_report, self.step, recipe)
-        atomic_write(self.checkpoint_path, lambda f: torch.save(ck, f))
+        if not reuse:
+            ck["pose_refit"] = refit_state(self.refitted, self.refit_report, self.step, recipe)
+        if not (reuse and stated):
+            atomic_write(self.checkpoint_path, lambda f: torch.save(ck, f))
 
     def _end_epoch(self, epoch: int, writer, due: bool):
         tc = self.train_config
