@@ -11,7 +11,7 @@ PROFILE     ?= course
 TEST_PROFILE ?= ci
 export VTK_DEFAULT_OPENGL_WINDOW ?= vtkOSOpenGLRenderWindow
 
-.PHONY: sysdeps setup course demo test notebooks bench build-body sample clean
+.PHONY: sysdeps setup course demo test test-unit test-notebooks notebooks bench build-body sample clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -39,12 +39,21 @@ course: setup
 demo: setup
 	$(BIN)/python -m cape_lite demo --out demo_out
 
-# the README's test command: the unit tests, then every notebook under nbval with the ci profile
-# (22–56 minutes measured in fresh clones on 2 cores, by what else was running; what CI runs). `make test TEST_PROFILE=course` checks the
-# notebooks at course sizes instead (tens of minutes).
+# the README's test command: the unit tests, then every notebook under nbval with the ci profile,
+# each half spread over as many single-threaded workers as there are CPUs (pytest -n auto: see
+# conftest.py; CAPE_LITE_WORKERS=N overrides, -n 0 runs serially); what CI runs.
+# `make test TEST_PROFILE=course` checks the notebooks at course sizes instead (tens of minutes).
+# Budget: ≤ 10 min of tests on 2 idle cores, ≤ 15 min beside one busy core (benchmarks/bench_tests.py);
+# a new test that does not fit is marked slow.
+PYTEST_PARALLEL ?= -n auto --dist loadgroup
 test: setup
-	CAPE_LITE_PROFILE=$(TEST_PROFILE) $(BIN)/python -m pytest tests -q
-	CAPE_LITE_PROFILE=$(TEST_PROFILE) $(BIN)/python -m pytest --nbval-lax --nbval-current-env notebooks -q -p no:cacheprovider
+	@$(MAKE) --no-print-directory test-unit test-notebooks
+
+# the two halves (after `make setup`)
+test-unit:
+	CAPE_LITE_PROFILE=$(TEST_PROFILE) $(BIN)/python -m pytest tests -q $(PYTEST_PARALLEL)
+test-notebooks:
+	CAPE_LITE_PROFILE=$(TEST_PROFILE) $(BIN)/python -m pytest --nbval-lax --nbval-current-env notebooks -q -p no:cacheprovider $(PYTEST_PARALLEL)
 
 # execute every notebook under the course profile and save its outputs (what is committed), with
 # each one's wall time in notebooks/timings.json (chapter 00 runs last and prints them);

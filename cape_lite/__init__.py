@@ -13,6 +13,13 @@ and, once trained (``notebooks/05_training_and_evaluation.ipynb``), dressed::
     body = cape_lite.load_body("openbody-2k")
     d = cape_lite.dress(body, torch.zeros(10), torch.zeros(72), "shortlong", n=4)
 """
+import os as _os
+
+if _os.environ.get("CAPE_LITE_THREADS"):
+    # a process started by a test worker (a notebook kernel under nbval) keeps its worker's threads
+    from .config import apply_thread_policy as _apply_thread_policy
+    _apply_thread_policy("worker")
+
 from .body.smpl import (
     BodyModel, BodyOutput, load_body, shipped_bodies, JOINT_NAMES, PARENTS, PART_NAMES, CLOTHING_JOINTS)
 from .config import get_profile

@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from dataclasses import replace
+
+from .config import apply_thread_policy
 
 
 def _cmd_build_body(a) -> int:
@@ -291,7 +294,12 @@ def main(argv=None) -> int:
     e.set_defaults(func=_cmd_evaluate)
     from .study.cli import add_parser as add_study_parser  # make | serve | links | export | analyse, each with its --help
     add_study_parser(sub, fmt)
-    x = sub.add_parser("explore", formatter_class=fmt, help="the latent-space explorer as a web page on localhost (trame)")
+    x = sub.add_parser("explore", formatter_class=fmt, help="the latent-space explorer as a web page on localhost (trame)",
+                       description="The latent-space explorer (chapter 06) as a web page on localhost: sliders on "
+                                   "the principal axes of the training codes (PC, in σ), clothing type, motion and "
+                                   "frame, body shape β and temperature; the posed body with garment colours beside "
+                                   "|D| (mm) on the canonical body. The page's state is kept in its address (reload "
+                                   "or bookmark to keep it).")
     x.add_argument("--checkpoint", default=None, help="a cape_lite checkpoint (default: the shipped course generator)")
     x.add_argument("--port", type=int, default=8080, help="port on localhost")
     x.add_argument("--host", default="127.0.0.1", help="address to bind (localhost only by default)")
@@ -305,4 +313,6 @@ def main(argv=None) -> int:
     f.add_argument("--data", default=None, help="a packed dataset .npz on the profile's body (default: the profile's SynthCAPE)")
     f.set_defaults(func=_cmd_fit)
     a = p.parse_args(argv)
+    # the only busy process: all the CPUs it may use; one of several torchrun processes: one each
+    apply_thread_policy("worker" if int(os.environ.get("WORLD_SIZE", "1")) > 1 else "interactive")
     return a.func(a)

@@ -11,7 +11,8 @@ Notebooks and commands read every size from here, never from a second hard-coded
     model_config("course", nz=64)          # a profile's network with overrides
 
 Also here: where the shipped data lives (:func:`data_path`: package data, or
-``$CAPE_LITE_DATA``), the cache folder and the default device. This module imports nothing
+``$CAPE_LITE_DATA``), the cache folder, the default device and the thread policy
+(:func:`apply_thread_policy`: one thread per worker when several run side by side). This module imports nothing
 else of the library (everything imports it).
 """
 from __future__ import annotations
@@ -24,7 +25,8 @@ from pathlib import Path
 import torch
 
 __all__ = ["Profile", "PROFILES", "get_profile", "ModelConfig", "TrainConfig", "LossWeights", "StudyConfig", "FitConfig", "model_config",
-           "train_config", "device", "cache_dir", "data_dir", "data_path", "DataNotFoundError"]
+           "train_config", "device", "cache_dir", "data_dir", "data_path", "DataNotFoundError", "worker_count",
+           "thread_count", "apply_thread_policy"]
 
 
 # --------------------------------------------------------------------------------------
@@ -268,6 +270,15 @@ class SampleConfig:
     factor_frames_per_seq: int = 2  # frames per sequence encoded for "what z means" (factors are per garment)
     explorer_axes: int = 6        # z sliders (principal axes of the posterior)
     explorer_size: tuple = (640, 560)
+    # the generator measures (sample.measures; scripts/generator_measures.py's defaults, which
+    # Table 2's generator columns come from: the same seed and sizes read its cached drape back)
+    measure_seed: int = 3817      # the fresh garments' and the samples' seed
+    measure_garments: int = 48    # fresh garments per clothing type (the regions and the drape's numbers)
+    measure_samples: int = 8      # samples per type (type control, diversity)
+    measure_codes: int = 8        # codes per source (type switch)
+    measure_outfits: int = 2      # fresh outfits per type along each ramp (locality)
+    measure_poses: tuple | None = None  # names of measures.MEASURE_POSES (None: all)
+    measure_ramps: tuple | None = None  # names of pose_response.RAMPS (None: all)
 
 
 @dataclass(frozen=True)
@@ -351,7 +362,9 @@ PROFILES = {
         study=StudyConfig(varied_pairs=4, apose_per_type=1, raters_per_pair=3, practice=1, catch=1, render_size=(120, 180),
                           sim_raters=12, sim_pairs=24, bootstrap=200, judge_train=24, judge_steps=6),
         sample=SampleConfig(fig5_shapes=2, fig5_codes=1, interp_steps=4, anim_frames=6, anim_size=(120, 160),
-                            factor_frames_per_seq=6, explorer_axes=4, explorer_size=(480, 400)),
+                            factor_frames_per_seq=6, explorer_axes=4, explorer_size=(480, 400),
+                            measure_garments=2, measure_samples=2, measure_codes=1, measure_outfits=1,
+                            measure_poses=("a-pose", "arms up", "punch (unseen motion)"), measure_ramps=("arms up",)),
         fit=FitConfig(image_size=128, fit_size=64, focal=250.0, n_examples=4, notebook_examples=2, batch=2,
                       camera_steps=15, smplify_steps=10, cape_steps=4)),
     # CAPE's regime at a CPU's scale: 8 subjects × 4 outfits, each through every training motion
@@ -476,3 +489,87 @@ def cache_dir() -> Path:
     p = Path(os.environ.get("CAPE_LITE_CACHE", Path.home() / ".cache" / "cape_lite"))
     p.mkdir(parents=True, exist_ok=True)
     return p
+
+
+# --------------------------------------------------------------------------------------
+# threads: one policy for the tests, the notebooks' kernels and the command line
+# --------------------------------------------------------------------------------------
+
+#: the variables every BLAS / OpenMP runtime reads at start-up; exported so that a child
+#: process (a notebook kernel, a torchrun worker, a served app) starts with the same count
+THREAD_ENV_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "VECLIB_MAXIMUM_THREADS",
+                   "NUMEXPR_NUM_THREADS")
+THREAD_ROLES = ("worker", "interactive")
+
+
+def _positive_int_env(name: str) -> int | None:
+    raw = os.environ.get(name)
+    if raw is None or raw.strip() == "":
+        return None
+    try:
+        n = int(raw)
+    except ValueError:
+        raise ValueError(f"${name} must be a positive integer, got {raw!r}") from None
+    if n < 1:
+        raise ValueError(f"${name} must be a positive integer, got {raw!r}")
+    return n
+
+
+def worker_count() -> int:
+    """How many single-threaded workers fit this machine: ``$CAPE_LITE_WORKERS`` if set, else the
+    CPUs this process may run on (``len(os.sched_getaffinity(0))``, which honours ``taskset`` and
+    container CPU sets, unlike ``os.cpu_count()``). ``pytest -n auto`` asks this (``conftest.py``)."""
+    n = _positive_int_env("CAPE_LITE_WORKERS")
+    if n is not None:
+        return n
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:          # macOS, Windows: no affinity API
+        return max(1, os.cpu_count() or 1)
+
+
+def thread_count(role: str = "interactive") -> int:
+    """The intra-op threads one process of ``role`` should use.
+
+    - ``"worker"``: one of several processes side by side (a test worker, the notebook kernel it
+      starts, a background training): **1**. torch's OpenMP threads spin-wait at every parallel
+      region, so two threads on two cores with another job holding one of them run 5–20× slower;
+      one thread per process degrades gracefully and the parallelism comes from the workers.
+    - ``"interactive"``: the only busy process (a notebook in JupyterLab, ``python -m cape_lite``):
+      ``$OMP_NUM_THREADS`` if the user set it, else :func:`worker_count`.
+
+    ``$CAPE_LITE_THREADS`` overrides both (the test configuration exports it, so every process a
+    test starts inherits its worker's count)."""
+    if role not in THREAD_ROLES:
+        raise ValueError(f"thread role must be one of {THREAD_ROLES}, got {role!r}")
+    n = _positive_int_env("CAPE_LITE_THREADS")
+    if n is not None:
+        return n
+    if role == "worker":
+        return 1
+    return _positive_int_env("OMP_NUM_THREADS") or worker_count()
+
+
+def apply_thread_policy(role: str = "interactive") -> int:
+    """Set this process's threads by :func:`thread_count`; a worker also exports them to its children.
+
+    Sets torch's intra-op threads and limits the BLAS/OpenMP pools already loaded (numpy, scipy:
+    through ``threadpoolctl``). For ``"worker"`` it also writes :data:`THREAD_ENV_VARS` and
+    ``CAPE_LITE_THREADS`` into ``os.environ``, so that a notebook kernel, a torchrun worker or a
+    served app started from a test is a single-threaded worker too; an interactive process exports
+    nothing (a torchrun it starts still gives each of its processes one thread). Called by the test
+    configuration (``"worker"``), by ``python -m cape_lite`` (``"interactive"``, or ``"worker"`` in
+    each process of a torchrun) and, when ``$CAPE_LITE_THREADS`` is set, by ``import cape_lite`` (a
+    kernel started by a test worker). Returns the count."""
+    n = thread_count(role)
+    if role == "worker":
+        for var in THREAD_ENV_VARS:
+            os.environ[var] = str(n)
+        os.environ["CAPE_LITE_THREADS"] = str(n)
+    torch.set_num_threads(n)
+    try:
+        from threadpoolctl import threadpool_limits
+        threadpool_limits(n)
+    except ImportError:             # scikit-learn brings it; without it the exported variables still hold
+        pass
+    return n

@@ -57,12 +57,56 @@ def run_demo(out="demo_out", body_name="openbody-7k", seed=0, dress: bool = True
     return written
 
 
-def run_dressing(out, seed=0, model=None, temperature: float = DRESS_TEMPERATURE, density=None) -> list[Path]:
+def picture_regions(body, profile=None) -> dict:
+    """The type regions the demo scores its pictures on: :func:`cape_lite.sample.measures.cached_regions`
+    at the profile's measure seed and size (``SampleConfig.measure_seed`` / ``measure_garments``),
+    draped on SynthCAPE's simulation body — read from the cache when the measures ran before."""
+    from .config import get_profile
+    from .body.smpl import load_body_cached
+    from .data.synthcape import SynthSpec
+    from .sample.measures import cached_regions
+    prof = get_profile(profile)
+    sc = prof.sample
+    sim = load_body_cached(SynthSpec.from_profile(prof.name).sim_body)
+    return cached_regions(body, n_per_type=sc.measure_garments, seed=sc.measure_seed, sim_body=sim)
+
+
+def picture_numbers(disps, regions) -> list[dict]:
+    """Type control of the demo's pictures: per (clothing, pose) column of ``disps`` ({(clothing,
+    pose): (samples, N, 3) canonical D}) the share of the type's always-bare vertices painted as
+    cloth (|D| > 2.5 mm, ``clothing_rgb``'s threshold) and of its always-covered ones left as skin
+    (``measures.control_numbers`` on ``regions``). Rows {'clothing', 'pose', 'samples',
+    'painted_pct', 'holes_pct', 'bare_mm'}."""
+    from .sample.measures import control_numbers
+    rows = []
+    for (clothing, pose), d in disps.items():
+        rows.append({"clothing": clothing, "pose": pose, "samples": len(d),
+                     **control_numbers(np.asarray(d, np.float64), regions[clothing])})
+    return rows
+
+
+def print_picture_numbers(rows, file=None) -> None:
+    """The demo's table: painted % / holes % per clothing type (rows) × pose (columns)."""
+    poses = list(dict.fromkeys(r["pose"] for r in rows))
+    at = {(r["clothing"], r["pose"]): r for r in rows}
+    n = rows[0]["samples"] if rows else 0
+    print(f"the dressed pictures, per type × pose column ({n} samples each): painted % (always-bare skin drawn as "
+          "cloth) / holes % (always-covered body drawn as skin)", file=file)
+    print(f"{'':12s}" + "".join(f"{p:>18s}" for p in poses), file=file)
+    for c in dict.fromkeys(r["clothing"] for r in rows):
+        cells = [f"{at[c, p]['painted_pct']:6.1f} / {at[c, p]['holes_pct']:4.1f}" if (c, p) in at else "—" for p in poses]
+        print(f"{c:12s}" + "".join(f"{x:>18s}" for x in cells), file=file)
+
+
+def run_dressing(out, seed=0, model=None, temperature: float = DRESS_TEMPERATURE, density=None, regions=None,
+                 measure: bool = True) -> list[Path]:
     """Dress the model's body (the shipped generator's is ``openbody-2k``) with DRESS_SAMPLES codes
     for every clothing type, in each of DRESS_POSES: one picture per clothing type (rows of the same
     z across poses: the same outfit moving), one OBJ per mesh. The codes come from the type's latent
     mixture (``density``; by default the one the shipped checkpoint carries, the paper's Sec. 6.2
-    sampling), or from N(0, temperature² I) when there is none."""
+    sampling), or from N(0, temperature² I) when there is none. With ``measure`` (default), prints
+    the pictures' painted % / holes % per type × pose (:func:`picture_numbers` on ``regions``,
+    default :func:`picture_regions`) and writes them to ``out/measures.csv``."""
     out = Path(out)
     if model is None:
         model, info = load_pretrained()
@@ -73,12 +117,15 @@ def run_dressing(out, seed=0, model=None, temperature: float = DRESS_TEMPERATURE
     g = torch.Generator().manual_seed(seed)
     poses = torch.cat([named_pose(p) for p in DRESS_POSES])
     written = []
+    disps = {}
     for clothing in CLOTHING_TYPES:
         z = density.sample(DRESS_SAMPLES, clothing, seed=rng) if density is not None else \
             temperature * torch.randn(DRESS_SAMPLES, model.config.nz, generator=g)
         meshes, rgb, titles = [], [], []
         for k in range(DRESS_SAMPLES):
             d = dress(body, torch.zeros(10), poses, clothing, z=z[k], model=model)
+            for p, disp in zip(DRESS_POSES, d.disp):
+                disps.setdefault((clothing, p), []).append(disp.double().numpy())
             for p, v, disp in zip(DRESS_POSES, d.vertices, d.disp):
                 written.append(write_obj(out / f"{clothing}_z{k}_{p}.obj", v.numpy(), faces))
                 meshes.append(v.numpy())
@@ -88,4 +135,15 @@ def run_dressing(out, seed=0, model=None, temperature: float = DRESS_TEMPERATURE
         render_meshes(meshes, faces, titles=titles, rgb=rgb, view="three-quarter",
                       window_size=(270 * len(meshes), 460), path=png)
         written.append(png)
+    if measure:
+        rows = picture_numbers({k: np.stack(v) for k, v in disps.items()},
+                               regions if regions is not None else picture_regions(body))
+        print_picture_numbers(rows)
+        import csv
+        import io
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
+        w.writeheader()
+        w.writerows(rows)
+        written.append(atomic_write_bytes(out / "measures.csv", buf.getvalue().encode()))
     return written

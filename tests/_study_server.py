@@ -11,9 +11,10 @@ import time
 import requests
 
 
-def start(study, port, timeout=60.0):
+def start(study, port, timeout=60.0, extra=()):
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    p = subprocess.Popen([sys.executable, "-m", "cape_lite", "study", "serve", "--study", str(study), "--port", str(port)],
+    p = subprocess.Popen([sys.executable, "-m", "cape_lite", "study", "serve", "--study", str(study), "--port", str(port),
+                          *map(str, extra)],
                          env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     url = f"http://127.0.0.1:{port}"
     t0 = time.time()
@@ -35,8 +36,8 @@ def kill9(p):
 
 
 @contextlib.contextmanager
-def server(study, port):
-    p, url = start(study, port)
+def server(study, port, extra=()):
+    p, url = start(study, port, extra=extra)
     try:
         yield url
     finally:

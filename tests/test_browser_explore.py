@@ -221,17 +221,22 @@ def _two_sessions(viewport=(1280, 900)):
             browser.close()
 
 
-def test_browser_explore_cli(tmp_path):
-    """``python -m cape_lite explore``: every control changes the drawn frame (input → new frame
-    on screen, timed in the page), rotate and zoom move both views, a refused state is a message
-    in the page, no console errors, and a second browser session holds its own state."""
-    require_browser()
+def _start_explorer(tmp_path):
+    """``python -m cape_lite explore`` on a free port, its output in a log: (process, url, log path)."""
     port = free_port()
     log = tmp_path / "explore.log"
     with open(log, "w") as f:
         proc = subprocess.Popen([sys.executable, "-m", "cape_lite", "explore", "--port", str(port)], cwd=ROOT,
                                 env=_env(), stdout=f, stderr=subprocess.STDOUT, start_new_session=True)
-    url = f"http://127.0.0.1:{port}/"
+    return proc, f"http://127.0.0.1:{port}/", log
+
+
+def test_browser_explore_cli(tmp_path):
+    """``python -m cape_lite explore``: every control changes the drawn frame (input → new frame
+    on screen, timed in the page), rotate and zoom move both views, a refused state is a message
+    in the page, no console errors, and a second browser session holds its own state."""
+    require_browser()
+    proc, url, log = _start_explorer(tmp_path)
     lat, poll = {}, {}
     try:
         _wait_http(url, proc, 240, log)
@@ -425,12 +430,14 @@ def test_browser_explore_jupyterlab(tmp_path):
             page.mouse.move(hb["x"] + hb["width"] / 2 + 120, hb["y"] + hb["height"] / 2, steps=8)
             t_up, p0 = _now_ms(), time.perf_counter()
             page.mouse.up()
-            b, _, frac_z = _wait_changed(view, a)
+            b, _, frac_z = _wait_changed(view, a, threshold=0.001)
             poll = {"z slider (drag; from the release, as before)": (time.perf_counter() - p0) * 1000}
             lat["z slider (drag, first frame)"] = _latency(page, "drawn", "pointermove", t0, views_frame=inner)
             lat["z slider (readout changed → first frame)"] = _latency(page, "drawn", "readout", t0, views_frame=inner)
             _save(b, "explore-lab-1-z.png")
-            assert frac_z > 0.002, f"the view did not change after moving z (changed fraction {frac_z:.4f})"
+            # the camera frames every frame of every motion and the T-pose (issue 42): in the notebook's
+            # narrow views the body covers less of the picture than it did, so fewer pixels change
+            assert frac_z > 0.001, f"the view did not change after moving z (changed fraction {frac_z:.4f})"
             _wait_settled(app)
             lat["z drag: release → last frame"] = max(max(inner.evaluate("window.capeViews.drawn")) - t_up, 0.0)
             b = _pixels(view)
@@ -457,5 +464,123 @@ def test_browser_explore_jupyterlab(tmp_path):
             _save(_pixels(view), "explore-lab-3-rotated.png")
             assert frac_d > 0.002, "rotating the left view did not turn the right one"
             _report(lat, "JupyterLab (notebook 06)", poll)
+    finally:
+        _stop(proc)
+
+
+# ---------------------------------------------------------------------------- framing, URL state, labels (issue 42, item 5)
+FRAMING_SIZES = [(1280, 720), (1366, 768), (1400, 900), (1920, 1080)]
+
+VIEW_GEOMETRY_JS = """(() => {
+  const rect = (el) => { const r = el.getBoundingClientRect(); return [r.left, r.top, r.width, r.height]; };
+  const canvases = [...document.querySelectorAll('.cape-view-canvas')].map(rect);
+  const captions = [...document.querySelectorAll('.cape-caption')].map(rect);
+  const refs = window.trame.refs, V = window.capeViews;
+  const cams = V.names.map(n => { const c = refs[n].getCamera(); return c && c.position ? c : null; });
+  const foot = document.querySelector('footer');
+  return {canvases, captions, fitted: V.fitted, cams, bar: rect(document.querySelector('.cape-colour-bar')),
+          footer: foot ? rect(foot) : null};
+})()"""
+
+
+def _explorer_frames():
+    """Every frame of every motion at the explorer's default state (as `explore` serves it):
+    (posed, canonical) vertices."""
+    from cape_lite.body.poses import MOTIONS
+    from cape_lite.data.synthcape import load_sample
+    from cape_lite.sample.explore import LatentExplorer
+    from cape_lite.sample.generate import load_pretrained, posterior_axes, posterior_codes
+    model, info = load_pretrained()
+    ex = LatentExplorer(model, posterior=posterior_axes(posterior_codes(model, load_sample())), gmm=False)
+    out = []
+    for m in sorted(MOTIONS):
+        for f in range(ex.n_frames):
+            fr, _ = ex.maker.frame(ex.state.changed(motion=m, frame=f))
+            out.append((m, f, fr.posed, fr.canonical))
+    ex.close()
+    return out
+
+
+def _margins(points, cam, W, H):
+    from cape_lite.sample.explore_view import project
+    xy = project(points, cam, W, H)
+    lo, hi = xy.min(0), xy.max(0)
+    return min(lo[0] / W, 1 - hi[0] / W, lo[1] / H, 1 - hi[1] / H), (lo, hi)
+
+
+@pytest.mark.slow
+def test_browser_explore_frames_the_body_keeps_state_in_the_url_and_explains_labels(tmp_path):
+    """At 1280 × 720, 1366 × 768, 1400 × 900 and 1920 × 1080, every frame of every motion (posed,
+    left view) and the canonical body (|D| view) project inside the views with ≥ 5 % margin,
+    under the camera the page really set; the captions sit outside the pictures (they cannot
+    cover the body); a reload keeps the state (the URL holds it); every label has its one-line
+    explanation."""
+    require_browser()
+    frames = _explorer_frames()
+    proc, url, log = _start_explorer(tmp_path)
+    worst = {}
+    try:
+        _wait_http(url, proc, 240, log)
+        with _two_sessions(FRAMING_SIZES[0]) as (page, _):
+            errors = _console(page)
+            _open_explorer(page, url + "#motion=arm_raise&frame=12")
+            page.wait_for_function("document.querySelector('.cape-status').innerText.includes('arm_raise 13/24')", timeout=60_000)
+            for W, H in FRAMING_SIZES:
+                page.set_viewport_size({"width": W, "height": H})
+                page.wait_for_function(f"(() => {{ const c = document.querySelector('.cape-view-canvas'); "
+                                       f"return window.capeViews.fitted && Math.abs(window.capeViews.fitted.aspect - "
+                                       f"Math.min(...[...document.querySelectorAll('.cape-view-canvas')].map(e => e.clientWidth / e.clientHeight))) < 1e-3; }})()",
+                                       timeout=30_000)
+                _wait_page_settled(page)
+                g = page.evaluate(VIEW_GEOMETRY_JS)
+                cam = g["fitted"]["camera"]
+                for c in g["cams"]:   # the camera the views hold is the fitted one
+                    if c is not None:
+                        assert np.allclose(c["position"], cam["position"], atol=1e-4), (c, cam)
+                if g["footer"] is not None:   # the page's footer does not cover the pictures
+                    assert all(c[1] + c[3] <= g["footer"][1] + 0.5 for c in g["canvases"]), (g["canvases"], g["footer"])
+                m_min = 1.0
+                for k, (_, _, _, cw, ch) in enumerate([(0, *r) for r in g["canvases"]]):
+                    for motion, fr, posed, cano in frames:
+                        m, (lo, hi) = _margins(posed if k == 0 else cano, cam, cw, ch)
+                        m_min = min(m_min, m)
+                        if k == 0:   # the caption above the picture never covers the body
+                            cx, cy, cwid, chh = g["captions"][0]
+                            body_top = g["canvases"][0][1] + lo[1]
+                            assert cy + chh <= body_top, (motion, fr, cy + chh, body_top)
+                    if k == 1:
+                        bx = g["bar"][0]
+                        assert g["canvases"][1][0] + g["canvases"][1][2] <= bx + 0.5, "the colour bar is beside the picture"
+                worst[f"{W}x{H}"] = m_min
+                page.screenshot(path=str(ART / f"explore-framing-{W}x{H}.png"))
+                assert m_min >= 0.05, f"at {W} × {H} the body comes within {100 * m_min:.1f} % of the view's edge"
+            print("\nsmallest margin over every frame of every motion, both views: " +
+                  ", ".join(f"{k} {100 * v:.1f} %" for k, v in worst.items()))
+            # the state in the URL: change it, reload, the same state comes back
+            _select(page, "cape-clothing", "longshort")
+            _wait_page_settled(page)
+            _click_slider(page, "cape-z0", 0.9)
+            _wait_page_settled(page)
+            page.wait_for_function("location.hash.includes('clothing=longshort')", timeout=30_000)
+            before = page.locator(".cape-z-label").first.inner_text()
+            assert "0.00" not in before
+            page.reload(wait_until="networkidle")
+            page.wait_for_function("document.body.dataset.capeViews === 'ready'", timeout=120_000)
+            page.wait_for_function("document.querySelector('.cape-status').innerText.includes('longshort')", timeout=60_000)
+            _wait_page_settled(page)
+            assert page.locator(".cape-z-label").first.inner_text() == before
+            assert "arm_raise 13/24" in page.locator(".cape-status").inner_text()
+            # the labels explained: tooltips and the legend
+            from cape_lite.sample.explore_view import LABEL_HELP
+            assert "principal axis" in page.locator(".cape-z-label").first.get_attribute("title")
+            assert "temperature" in page.locator(".cape-t-label").first.get_attribute("title")
+            assert "|z|" in page.locator(".cape-status").first.get_attribute("title")
+            assert "shortlong = short sleeves" in page.locator(".cape-caption").first.get_attribute("title")
+            assert "mm" in page.locator(".cape-view-disp .cape-caption").first.get_attribute("title")
+            page.locator(".cape-legend summary").click()
+            legend = page.locator(".cape-legend").inner_text()
+            assert all(LABEL_HELP[k].split(":")[0] in legend for k in LABEL_HELP), legend
+            page.screenshot(path=str(ART / "explore-legend.png"))
+            assert errors == [], errors
     finally:
         _stop(proc)

@@ -1,5 +1,6 @@
 """The train and evaluate commands: a tiny run on the shipped sample, resumable, and clear exits."""
 import numpy as np
+import pytest
 
 from cape_lite import cli
 from cape_lite.train import checkpoint
@@ -43,3 +44,12 @@ def test_synth_command_sizes_the_dataset(tmp_path, capsys):
     assert len(np.unique(data.outfit_id)) == 8 and set(data.subject.tolist()) == {0, 1}
     assert cli.main(["synth", "--profile", "ci", "--sequences", "0", "--out", str(tmp_path / "x.npz")]) == 2
     assert "--sequences must be ≥ 1" in capsys.readouterr().err
+
+
+def test_explore_help_describes_the_page_and_its_labels(capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["explore", "--help"])
+    assert e.value.code == 0
+    out = " ".join(capsys.readouterr().out.split())
+    for words in ("latent-space explorer", "principal axes", "temperature", "|D| (mm)", "kept in its address"):
+        assert words in out, words

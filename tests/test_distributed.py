@@ -278,7 +278,9 @@ def test_two_processes_share_the_pose_refit_and_match_one(data, tmp_path):
     from cape_lite.train.checkpoint import load_checkpoint
     from cape_lite.train.pose_refit import refit_pose_blend
     out = tmp_path / "refit2"
-    outs = _wait(_ranks(out, extra=("--pose-refit-rank", "16")), timeout=300)
+    # a 4-D code keeps the fit's features at 207 × (4 + 4): its eigendecompositions, not the
+    # network, were this test's minutes at nz 18, and the agreement checked is the same
+    outs = _wait(_ranks(out, extra=("--pose-refit-rank", "16", "--nz", "4")), timeout=300)
     assert all(rc == 0 for rc, _, _ in outs), [e[-2000:] for _, _, e in outs]
     assert "pose blend shapes fitted in closed form" in outs[0][1]
     g2, info = load_checkpoint(out / "checkpoint.pt")

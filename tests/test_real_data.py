@@ -30,6 +30,7 @@ def test_fabricated_smpl_pickle_has_smpl_format(e2e, tmp_path):
     assert d["f"].max() == 6889 and len(np.unique(d["f"])) == 6890   # every vertex on a face
 
 
+@pytest.mark.slow   # packs, trains and evaluates on the real-data path: ~7 s of one core, so not in the everyday loop
 def test_real_data_path_end_to_end(e2e, tmp_path):
     from cape_lite.body.smpl import PART_NAMES, load_body
     smpl = e2e.fabricate_smpl_pickle(tmp_path / "fab" / "SMPL_FAKE.pkl")

@@ -142,6 +142,45 @@ def test_kill9_mid_session_loses_nothing_and_resumes(tmp_path):
     assert Store(tmp_path / "st" / "study.sqlite").count() == 5
 
 
+def test_kill9_mid_burst_keeps_every_acknowledged_answer(tmp_path):
+    # 8 raters answer as fast as they can; the server is killed (-9) once 100 answers have been
+    # acknowledged, mid-burst: every acknowledged answer is on disk (at most one per rater more:
+    # committed, its reply lost), the database is intact
+    n_raters, per = 8, 40
+    s = small_study(tmp_path / "st", n_pairs=per, raters_per_pair=n_raters, tokens=TOKS[:n_raters], practice=0, catch=0)
+    p, url = start(tmp_path / "st", free_port())
+    acked, lock, enough = [], threading.Lock(), threading.Event()
+
+    def rater(tok):
+        sess = requests.Session()
+        try:
+            for _ in range(per):
+                n = sess.get(f"{url}/api/{tok}/next", timeout=10).json()
+                r = sess.post(f"{url}/api/{tok}/answer", json={"trial_id": n["trial_id"], "choice": "left"}, timeout=10)
+                if r.status_code == 201:
+                    with lock:
+                        acked.append((tok, n["trial_id"]))
+                        if len(acked) >= 100:
+                            enough.set()
+        except (requests.RequestException, ValueError):
+            return   # the server is gone
+    th = [threading.Thread(target=rater, args=(t,)) for t in s.tokens()]
+    try:
+        [t.start() for t in th]
+        assert enough.wait(60), "the burst did not reach 100 answers"
+    finally:
+        kill9(p)
+        [t.join(30) for t in th]
+    c = sqlite3.connect(tmp_path / "st" / "study.sqlite")
+    assert c.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+    c.close()
+    st = Store(tmp_path / "st" / "study.sqlite")
+    stored = {(tok, s.public_ids(tok)["of"][a["trial_id"]][0]) for tok in s.tokens() for a in st.answers(tok)}
+    print(f"\nkill -9 mid-burst: {len(acked)} acknowledged, {len(stored)} stored, "
+          f"{len(set(acked) - stored)} acknowledged but lost")
+    assert set(acked) <= stored and len(stored) - len(acked) <= n_raters and len(acked) < n_raters * per
+
+
 def run_load(url, store, tokens, per_rater, timeout_s=120.0, retries=True):
     """Each token answers ``per_rater`` trials in its own thread (and resends each answer once,
     as a client that missed the reply would); returns the per-request latencies (s) and errors."""
@@ -216,6 +255,7 @@ def _at_chance(hits, n, z=4.0):
     return abs(hits - n / 2) <= z * math.sqrt(n / 4)
 
 
+@pytest.mark.slow   # serves and fetches 160 pairs over HTTP: ~6 s of one core, so not in the everyday loop
 def test_a_rater_side_classifier_on_http_responses_is_at_chance(tmp_path):
     toks = [f"leak-rater-{i:04d}" for i in range(16)]
     s = small_study(tmp_path / "st", n_pairs=12, raters_per_pair=8, trials_per_rater=6, tokens=toks, practice=2, catch=2,
@@ -281,6 +321,7 @@ def test_a_rater_side_classifier_on_http_responses_is_at_chance(tmp_path):
         guesses = [(rule(p["next"]), p["real"]) for p in seen]
         hits = sum(g == r for g, r in guesses if g is not None)
         n = sum(g is not None for g, _ in guesses)
+        print(f"\n{name}: {hits}/{n} pairs" if n else f"\n{name}: every one of {len(seen)} pairs ties")
         assert n == 0 or _at_chance(hits, n), (name, hits, n)
     # 3. JSON fields: a catch trial and a test trial look alike in /next and in the answer's reply
     def shape(d):
@@ -407,7 +448,8 @@ def test_malformed_answers_get_4xx_never_5xx(tmp_path):
     tok = s.tokens()[0]
     c = create_app(tmp_path / "st").test_client()
     tid = c.get(f"/api/{tok}/next").get_json()["trial_id"]
-    for raw, what in _hostile_bodies(tid):
+    hostile = list(_hostile_bodies(tid))
+    for raw, what in hostile:
         r = c.post(f"/api/{tok}/answer", data=raw, content_type="application/json")
         assert 400 <= r.status_code < 500 and r.get_json()["error"], (what, r.status_code, r.data[:200])
     assert s.count() == 0
@@ -423,6 +465,8 @@ def test_malformed_answers_get_4xx_never_5xx(tmp_path):
         created += r.status_code == 201
         if r.status_code >= 400:
             assert "error" in r.get_json()
+    print(f"\nhostile answer bodies: {len(hostile)}, all 4xx; random bodies: 600, statuses {dict(sorted(statuses.items()))}, "
+          f"5xx {sum(v for k, v in statuses.items() if k >= 500)}, rows stored {s.count()}")
     assert created == s.count() == 1 and statuses.get(400, 0) > 100 and statuses.get(200, 0) > 10, statuses
     row = s.answers(tok)[0]
     assert row["shown_at"] is None or re.fullmatch(r"2026-03-01T10:00:00(\.000Z|\+01:00)", row["shown_at"])
@@ -528,3 +572,98 @@ def test_rater_links_carry_the_host_and_study_actions_have_their_own_help(app_st
         assert [x for x in lines if "/r/" in x] == [f"{url}/r/{t}" for t in s.tokens()]
     finally:
         kill9(p)
+
+
+# ---------------------------------------------------------------------------- one client cannot stall it (issue 42, item 2)
+def _flood(url, n):
+    """``n`` connections from this process that each send a partial request header and hold it."""
+    import resource
+    import socket
+    from urllib.parse import urlparse
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft < n + 256:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (min(hard, n + 1024), hard))
+    u = urlparse(url)
+    socks = []
+    for i in range(n):
+        s = socket.create_connection((u.hostname, u.port), timeout=5)
+        s.sendall(f"GET /r/held-{i} HTTP/1.1\r\nHost: {u.hostname}\r\nX-Slow: ".encode())
+        s.setblocking(False)
+        socks.append(s)
+    return socks
+
+
+def _still_open(socks):
+    n = 0
+    for s in socks:
+        try:
+            n += s.recv(1) != b""    # data (should not come) or b"" (closed by the server)
+        except BlockingIOError:
+            n += 1
+        except OSError:
+            pass
+    return n
+
+
+def _rater_latencies(url, tok, n_rounds):
+    """A rater's next-pair and answer requests, each on a fresh connection: (seconds, ok) each."""
+    out = []
+    for _ in range(n_rounds):
+        t0 = time.perf_counter()
+        try:
+            nxt = requests.get(f"{url}/api/{tok}/next", timeout=10)
+            out.append((time.perf_counter() - t0, nxt.status_code == 200))
+            t0 = time.perf_counter()
+            r = requests.post(f"{url}/api/{tok}/answer", json={"trial_id": nxt.json()["trial_id"], "choice": "left"}, timeout=10)
+            out.append((time.perf_counter() - t0, r.status_code in (200, 201)))
+        except requests.RequestException:
+            out.append((time.perf_counter() - t0, False))
+    return out
+
+
+@pytest.mark.slow
+def test_a_thousand_held_partial_headers_do_not_stall_a_rater(tmp_path):
+    # issue 42: one client holds 1000 connections with a partial header; a rater's next-pair and
+    # answer requests must complete in ≤ 2 s at the 95th percentile. The old settings (200
+    # connections) stall the same rater: the flood has power.
+    small_study(tmp_path / "st", n_pairs=12, raters_per_pair=1, tokens=["flood-rater-01"], practice=0, catch=1)
+    with server(tmp_path / "st", free_port()) as url:
+        socks = _flood(url, 1000)
+        try:
+            lat = _rater_latencies(url, "flood-rater-01", 11)
+            held = _still_open(socks)
+        finally:
+            for s in socks:
+                s.close()
+    t = np.array([x for x, _ in lat])
+    p95 = float(np.percentile(t, 95))
+    print(f"\n1000 held partial headers: {len(t)} rater requests, ok {sum(ok for _, ok in lat)}, "
+          f"p50 {np.median(t):.3f} s, p95 {p95:.3f} s, max {t.max():.3f} s; still held {held}")
+    assert held >= 990, "the flood's connections were held during the measurement"
+    assert all(ok for _, ok in lat) and p95 <= 2.0
+    assert Store(tmp_path / "st" / "study.sqlite").count() == 11
+    # power: at waitress's old limit the same flood stalls the rater
+    with server(tmp_path / "st", free_port(), extra=["--connection-limit", "200"]) as url:
+        socks = _flood(url, 400)
+        try:
+            with pytest.raises(requests.exceptions.ReadTimeout):
+                requests.get(f"{url}/api/flood-rater-01/next", timeout=3)
+        finally:
+            for s in socks:
+                s.close()
+
+
+def test_serve_limits_and_bad_serve_arguments(tmp_path, capsys):
+    from cape_lite.study.app import serve_limits
+    from cape_lite.study.cli import main
+    import resource
+    lim = serve_limits()   # raises the soft file limit to the hard one
+    assert lim["connection_limit"] == min(resource.getrlimit(resource.RLIMIT_NOFILE)[0] - 256, 8192)
+    assert lim["asyncore_use_poll"] and lim["channel_timeout"] == 30 and serve_limits(300)["connection_limit"] == 300
+    with pytest.raises(ValueError, match="connection_limit must be in"):
+        serve_limits(10 ** 7)
+    with pytest.raises(ValueError, match="channel_timeout"):
+        serve_limits(channel_timeout=0)
+    small_study(tmp_path / "st", n_pairs=2, raters_per_pair=1)
+    assert main(["serve", "--study", str(tmp_path / "st"), "--threads", "0"]) == 2
+    assert "--threads must be in" in capsys.readouterr().err

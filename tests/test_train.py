@@ -69,7 +69,8 @@ def test_overfits_a_few_meshes(data, tmp_path):
     idx = np.array([0, 21])
     # twice the ci widths: the ci network cannot hold two v3 garments' folds (the loss falls only 4.6×)
     mc = config.model_config("ci", discriminator=False, variational=False, filters=(8, 8, 16, 16))
-    tc = config.train_config("ci", epochs=800, batch_size=2, lr=1e-2, lr_decay=0.997, checkpoint_every=1000)
+    # 400 epochs: the loss has fallen 14× by then (27× at 800; the 10× asked for comes at ~250)
+    tc = config.train_config("ci", epochs=400, batch_size=2, lr=1e-2, lr_decay=0.997, checkpoint_every=1000)
     tr = Trainer(mc, tc, data, idx, tmp_path, progress=False)
     h = tr.fit()
     first, last = h[0], h[-1]

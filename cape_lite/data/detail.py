@@ -22,7 +22,6 @@ from __future__ import annotations
 import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
-from sklearn.utils.extmath import randomized_svd
 
 from ..body.smpl import CLOTHING_JOINTS, PART_NAMES, load_body_cached
 from ..mesh.geometry import vertex_normals
@@ -150,6 +149,7 @@ def pca_heldout_explained(disp, train, heldout, n_components: int = 18, seed: in
     D = np.asarray(disp, np.float64)
     X = D[train].reshape(len(train), -1)
     mu = X.mean(0)
+    from sklearn.utils.extmath import randomized_svd   # here: scikit-learn's import costs every process a second
     _, _, B = randomized_svd(X - mu, n_components, n_oversamples=16, n_iter=4, random_state=seed)
     Y = D[heldout].reshape(len(heldout), -1) - mu
     R = Y - (Y @ B.T) @ B

@@ -35,7 +35,7 @@ from collections import OrderedDict
 import numpy as np
 import torch
 
-from ..body.poses import check_poses, named_pose, pose_condition
+from ..body.poses import MOTIONS, check_poses, named_pose, pose_condition
 from ..body.smpl import BodyModel, load_body_cached
 from ..data.clothing import clothing_one_hot
 from ..nn.model import clothed_region_mask
@@ -46,6 +46,10 @@ from .explore_widgets import ExplorerWidgets, mimebundle
 from .generate import load_pretrained, posterior_axes
 
 __all__ = ["LatentExplorer", "ExplorerError", "ExplorerState", "FrameMaker", "explorer"]
+
+
+SPAN_BETAS = (0.0, 0.5)   # β1 (stature) of the bodies the cameras frame
+SPAN_CLOTH_M = 0.03       # room for the clothing layer around the bare body (m)
 
 
 class FrameMaker:
@@ -127,11 +131,24 @@ class FrameMaker:
             return np.asarray(self.gmm.sample(1)[0], np.float32).reshape(-1)
         return (temperature * np.random.default_rng(seed).standard_normal(len(self.posterior["mean"]))).astype(np.float32)
 
-    def span(self) -> np.ndarray:
-        """Points of the tallest body in its widest poses: what the cameras frame."""
+    def span(self, n_frames: int = 24) -> np.ndarray:
+        """Points the cameras frame: the body at β = ``SPAN_BETAS`` in every frame of every motion
+        (``n_frames`` each) and in the T-pose and arms-up, each point pushed ``SPAN_CLOTH_M`` out
+        along its normal for the clothing. (A body made much taller with the β sliders can come
+        closer to the edges than the 5 % the default body keeps.)"""
+        from .explore_state import _motion
         b, dt = self.body, self.body.dtype
-        return np.concatenate([b(torch.tensor([[s] + [0.0] * (b.num_betas - 1)], dtype=dt), named_pose(p).to(dt))
-                               .vertices[0].detach().cpu().numpy() for s in (0.0, 1.5) for p in ("t-pose", "arms-up")])
+        poses = np.concatenate([_motion(m, int(n_frames)) for m in sorted(MOTIONS)] +
+                               [named_pose(p).numpy().astype(np.float32) for p in ("t-pose", "arms-up")])
+        out = []
+        with torch.no_grad():
+            for s in SPAN_BETAS:
+                beta = torch.zeros(len(poses), b.num_betas, dtype=dt)
+                beta[:, 0] = s
+                v = b(beta, torch.as_tensor(poses).to(dt)).vertices.detach().cpu().numpy().astype(np.float64)
+                for vi in v:
+                    out.append(vi + SPAN_CLOTH_M * vertex_normals(vi, self.faces))
+        return np.concatenate(out)
 
 
 def _check_posterior(posterior, nz: int) -> dict:
@@ -187,7 +204,7 @@ class LatentExplorer:
         if not (isinstance(n_frames, (int, np.integer)) and n_frames >= 1):
             raise ExplorerError(f"n_frames must be an integer ≥ 1, got {n_frames!r}")
         self.state = initial.changed(clothing=clothing, motion=motion, pose=pose, temperature=temperature)
-        self.span = self.maker.span()
+        self.span = self.maker.span(n_frames)
         self.camera = view_cameras(self.span, self.window_size[0] // (2 if show_disp else 1), self.window_size[1])
         self.listeners: list = []
         self.message, self.timings, self.n_updates = "", {}, 0

@@ -20,7 +20,7 @@ from ..data.clothing import CLOTHING_TYPES
 from ..data.synthcape import load_sample
 from .explore import ExplorerError, LatentExplorer
 from .explore_state import ExplorerState
-from .explore_view import answer_session_manager, faces_cells, vtk_views
+from .explore_view import LABEL_HELP, answer_session_manager, faces_cells, vtk_views
 from .explore_widgets import status_html
 from .generate import load_pretrained, posterior_axes, posterior_codes
 
@@ -59,6 +59,47 @@ def answer(ex: LatentExplorer, d: dict, what: str = "frame") -> dict:
 # the page's side of a session: one request in flight, inputs meanwhile collapse into the next
 SESSION_JS = r"""
 window.capeSession = {pending: null, busy: false, t: null, n: 0, latencies: []};
+// the state lives in the page's URL (after '#'): a reload, a bookmark or a shared link shows it again
+window.capeToUrl = function () {
+  const st = window.trame.state, n = st.get('cape_n_axes'), r = (x, k) => Number(x).toFixed(k);
+  const q = new URLSearchParams();
+  q.set('clothing', st.get('clothing')); q.set('motion', st.get('motion')); q.set('frame', Math.round(st.get('frame')));
+  q.set('T', r(st.get('temperature'), 2));
+  q.set('z', [...Array(n).keys()].map(k => r(st.get('z' + k), 2)).join(','));
+  q.set('beta', [0, 1, 2].map(k => r(st.get('beta' + k), 2)).join(','));
+  const d = st.get('cape_draw');
+  if (d !== null && d !== undefined) { q.set('draw', d); q.set('zb', st.get('cape_zbase').map(x => r(x, 5)).join(',')); }
+  history.replaceState(null, '', '#' + q.toString());
+};
+window.capeFromUrl = function () {
+  // apply a state from the URL (the server checks it; a refused one is a message on the page)
+  if (!location.hash || location.hash.length < 2) return false;
+  const st = window.trame.state, q = new URLSearchParams(location.hash.slice(1)), n = st.get('cape_n_axes');
+  const num = (s) => { const x = Number(s); return Number.isFinite(x) ? x : null; };
+  if (q.has('clothing')) st.set('clothing', q.get('clothing'));
+  if (q.has('motion')) st.set('motion', q.get('motion'));
+  if (q.has('frame') && num(q.get('frame')) !== null) st.set('frame', num(q.get('frame')));
+  if (q.has('T') && num(q.get('T')) !== null) st.set('temperature', num(q.get('T')));
+  (q.get('z') || '').split(',').slice(0, n).forEach((v, k) => { if (num(v) !== null && v !== '') st.set('z' + k, num(v)); });
+  (q.get('beta') || '').split(',').slice(0, 3).forEach((v, k) => { if (num(v) !== null && v !== '') st.set('beta' + k, num(v)); });
+  if (q.has('draw') && q.has('zb')) {
+    const zb = q.get('zb').split(',').map(Number);
+    if (zb.length === st.get('cape_zbase').length && zb.every(Number.isFinite)) {
+      st.set('cape_draw', num(q.get('draw'))); st.set('cape_zbase', zb);
+    }
+  }
+  window.capeRequest('frame');
+  return true;
+};
+window.capeBoot = function (k) {
+  // once trame's state exists: restore the URL's state, else write the default one into the URL
+  k = k || 0;
+  if (!(window.trame && window.trame.state && window.trame.state.get('cape_n_axes'))) {
+    if (k < 400) setTimeout(() => window.capeBoot(k + 1), 25);
+    return;
+  }
+  if (!window.capeFromUrl()) window.capeToUrl();
+};
 window.capeRequest = function (what) {
   const S = window.capeSession;
   what = what || 'frame';
@@ -87,7 +128,7 @@ window.capePump = async function () {
         st.set('cape_zbase', r.state.z_base); st.set('cape_draw', r.state.draw);
         r.state.sliders.forEach((v, k) => st.set('z' + k, v));
       }
-      if (r.geo) { st.set('cape_geo', r.geo); st.set('cape_caption', r.caption); }
+      if (r.geo) { st.set('cape_geo', r.geo); st.set('cape_caption', r.caption); window.capeToUrl(); }
       st.set('cape_status', r.status);
       S.n += 1;
       if (r.geo && t0 !== null) {
@@ -132,16 +173,24 @@ def build_app(ex: LatentExplorer, server=None):
     with SinglePageWithDrawerLayout(server) as layout:
         layout.title.set_text("CAPE-lite latent explorer")
         client.Script(SESSION_JS)
+        client.ClientTriggers(ref="cape_boot", mounted="window.capeBoot(0)")
         with layout.drawer as drawer:
             drawer.width = 360
             with v3.VContainer(classes="pa-3"):
                 html.Div(v_html=("`<span class='cape-state' data-updates='${cape_n}' "
                                  "data-settled='${cape_settled ? 1 : 0}'></span>` + cape_status",),
-                         classes="text-body-2 mb-2 pa-2 cape-status", style="background:#f4f4f6; border-radius:4px")
+                         classes="text-body-2 mb-2 pa-2 cape-status", style="background:#f4f4f6; border-radius:4px",
+                         title=LABEL_HELP["z"])
                 html.Div("Outfit code z: position along the principal axes (PC) of the training posterior, in "
                          "posterior stds (σ).", classes="text-caption mb-1")
+                with html.Details(classes="text-caption mb-2 cape-legend"):
+                    html.Summary("what the labels mean")
+                    with html.Ul(style="padding-left:16px"):
+                        for key in ("pc", "z", "temperature", "clothing", "disp"):
+                            html.Li(LABEL_HELP[key], classes=f"cape-legend-{key}")
                 for k, n in enumerate(zs):
-                    html.Div(f"{ex.axis_labels[k]}: {{{{ Number({n}).toFixed(2) }}}} σ", classes="text-body-2 cape-z-label")
+                    html.Div(f"{ex.axis_labels[k]}: {{{{ Number({n}).toFixed(2) }}}} σ", classes="text-body-2 cape-z-label",
+                             title=LABEL_HELP["pc"])
                     v3.VSlider(v_model=(n, 0.0), min=-3, max=3, step=0.05, hide_details=True, density="compact",
                                classes=f"cape-z{k}", update_modelValue=ask)
                 with html.Div(classes="d-flex ga-2 my-2"):
@@ -149,11 +198,13 @@ def build_app(ex: LatentExplorer, server=None):
                     v3.VBtn("random z", click="window.capeRequest('random')", classes="cape-random", size="small")
                 html.Div("temperature T: {{ Number(temperature).toFixed(2) }} — "
                          "{{ cape_draw === null ? 'scales a random draw: press “random z” first' : "
-                         "'scales the current random draw' }}", classes="text-body-2 cape-t-label")
+                         "'scales the current random draw' }}", classes="text-body-2 cape-t-label",
+                         title=LABEL_HELP["temperature"])
                 v3.VSlider(v_model=("temperature", s.temperature), min=0, max=2, step=0.05, hide_details=True,
                            density="compact", classes="cape-temperature", update_modelValue="window.capeRequest('temperature')")
                 v3.VSelect(v_model=("clothing", s.clothing), items=("clothing_types",), label="clothing type",
-                           density="compact", classes="cape-clothing mt-2", hide_details=True, update_modelValue=ask)
+                           density="compact", classes="cape-clothing mt-2", hide_details=True, update_modelValue=ask,
+                           title=LABEL_HELP["clothing"])
                 v3.VSelect(v_model=("motion", s.motion), items=("motions",), label="motion", density="compact",
                            hide_details=True, classes="cape-motion mt-2", update_modelValue=ask)
                 html.Div("frame: {{ Math.round(frame) + 1 }} / {{ n_frames }}", classes="text-body-2 mt-2")
@@ -164,10 +215,11 @@ def build_app(ex: LatentExplorer, server=None):
                     v3.VSlider(v_model=(f"beta{k}", 0.0), min=-2.5, max=2.5, step=0.05, hide_details=True,
                                density="compact", classes=f"cape-beta{k}", update_modelValue=ask)
                 html.Div("Drag in either view to rotate, scroll to zoom, shift-drag to pan; the two views move "
-                         "together. This page's state is its own: other tabs do not see it.",
+                         "together (resizing the window frames the body again). This page's state is its own: other "
+                         "tabs do not see it; the address bar holds it (reload or bookmark to keep it).",
                          classes="text-caption mt-2 text-medium-emphasis")
         with layout.content:
-            with html.Div(style="height: calc(100vh - 64px); width: 100%"):
+            with html.Div(style="height: calc(100vh - 64px - 24px); width: 100%"):
                 vtk_views("cape_geo", "cape_polys", ex.camera, ex.show_disp)
     return server
 

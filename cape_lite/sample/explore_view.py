@@ -20,12 +20,28 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..viz import NEUTRAL_MATERIAL, Picture, camera_framing, to_polydata
+from ..viz import NEUTRAL_MATERIAL, Picture, to_polydata
 
 __all__ = ["Frame", "vertex_normals", "Snapshot", "vtk_views", "faces_cells", "answer_session_manager", "DISP_RANGE_MM",
-           "VIEWER_JS"]
+           "VIEWER_JS", "fit_distance", "project", "FIT_MARGIN", "LABEL_HELP"]
 
 DISP_RANGE_MM = (0.0, 40.0)   # the |D| colour scale
+
+# one-line explanations of the labels, for someone who has not read chapter 06 (tooltips)
+CAPTION_HELP = ("the generated outfit on the posed body: clothing type (shortlong = short sleeves, long trousers; "
+                "shortshort, longshort, longlong likewise: top, then bottom), motion and frame")
+DISP_HELP = ("|D|: how far the clothing layer moves each point of the body, in mm, shown on the body in its "
+             "canonical (T-)pose; 0 = bare skin")
+LABEL_HELP = {
+    "pc": "PC k (x %): the k-th principal axis of the outfit codes z of the training data, explaining x % of their "
+          "variance; the slider is the position along it in σ, that axis's standard deviation",
+    "z": "|z|: the length of the outfit code z fed to the decoder (a draw from N(0, I) has |z| ≈ √nz, nz its "
+         "number of entries)",
+    "temperature": "temperature T: scales a random draw's distance from the mixture's mean (0: the mean, 1: as "
+                   "trained, > 1: more extreme outfits)",
+    "clothing": "clothing type: top then bottom, short or long (shortlong = short sleeves, long trousers)",
+    "disp": DISP_HELP,
+}
 
 
 def vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
@@ -66,12 +82,68 @@ def decode_array(d: dict) -> np.ndarray:
     return np.frombuffer(base64.b64decode(d["bvals"]), dtype=d["dtype"]).reshape(d["shape"])
 
 
+FIT_MARGIN = 0.06   # the share of the view's width and height left free on each side (the target: ≥ 5 %)
+
+
+def _fit_terms(span: np.ndarray, view=(0.0, 0.0, 1.0)):
+    """(centre, direction, up, right, a, b, c) for the front view of ``span`` (M, 3): per point
+    a = |r·up| / tan(15°), b = |r·right| / tan(15°), c = r·d (r from the centre)."""
+    d = np.asarray(view, dtype=float)
+    d /= np.linalg.norm(d)
+    right = np.cross(d, (0.0, 1.0, 0.0))
+    right /= np.linalg.norm(right)
+    up = np.cross(right, d)
+    p = np.asarray(span, dtype=np.float64)
+    c = (p.max(0) + p.min(0)) / 2
+    r = p - c
+    t = np.tan(np.radians(15))
+    return c, d, up, right, np.abs(r @ up) / t, np.abs(r @ right) / t, r @ d
+
+
+def fit_distance(span: np.ndarray, aspect: float, margin: float = FIT_MARGIN) -> float:
+    """The camera's distance from the span's centre (front view, 30° vertical view angle) at
+    which every point of ``span`` projects inside a view of ``aspect`` = W / H with ``margin``
+    of its width and height free on each side (exact under perspective: a point nearer the
+    camera is drawn larger)."""
+    _, _, _, _, a, b, c = _fit_terms(span)
+    m = 1 - 2 * float(margin)
+    return float(max((a / m + c).max(), (b / (m * float(aspect)) + c).max()))
+
+
 def view_cameras(span: np.ndarray, W: int, H: int) -> dict:
-    """One camera for both views (they are linked): it frames ``span`` (points of the tallest
-    bodies and widest poses the explorer may show) in a W × H view."""
-    pos, focal, up = camera_framing(span, W, H, "front", pad=1.04)
+    """One camera for both views (they are linked): it frames ``span`` (every pose and body the
+    explorer may show) in a W × H view with :data:`FIT_MARGIN` free on each side; ``fit`` carries
+    what the page needs to refit it to each view's own size on load and on resize (the few
+    points that decide the distance at some aspect between 0.2 and 5)."""
+    cen, d, up, right, a, b, c = _fit_terms(span)
+    m = 1 - 2 * FIT_MARGIN
+    keep = {int(np.argmax(a / m + c))}
+    for asp in np.geomspace(0.2, 5, 60):
+        keep.add(int(np.argmax(b / (m * asp) + c)))
+    keep = sorted(keep)
+    dist = fit_distance(span, W / H)
     as_list = lambda v: [float(x) for x in v]  # noqa: E731
-    return {"position": as_list(pos), "focalPoint": as_list(focal), "viewUp": as_list(up), "viewAngle": 30}
+    return {"position": as_list(cen + dist * d), "focalPoint": as_list(cen), "viewUp": as_list(up), "viewAngle": 30,
+            "fit": {"centre": as_list(cen), "dir": as_list(d), "a": as_list(a[keep]), "b": as_list(b[keep]),
+                    "c": as_list(c[keep]), "margin": FIT_MARGIN}}
+
+
+def project(points: np.ndarray, camera: dict, W: float, H: float) -> np.ndarray:
+    """Pixel coordinates (M, 2), x right and y down from the view's top-left corner, of
+    ``points`` seen by a vtk.js ``camera`` (position, focalPoint, viewUp, viewAngle: vertical)
+    in a W × H view."""
+    pos, foc = np.asarray(camera["position"], float), np.asarray(camera["focalPoint"], float)
+    f = foc - pos
+    f /= np.linalg.norm(f)
+    up = np.asarray(camera["viewUp"], float)
+    right = np.cross(f, up)
+    right /= np.linalg.norm(right)
+    up = np.cross(right, f)
+    r = np.asarray(points, float) - pos
+    depth = r @ f
+    t = np.tan(np.radians(camera.get("viewAngle", 30) / 2))
+    x, y = (r @ right) / (depth * t * W / H), (r @ up) / (depth * t)
+    return np.stack([(x + 1) / 2 * W, (1 - y) / 2 * H], axis=1)
 
 
 # The browser side: link the two views' cameras (each interaction copies the moved camera to the
@@ -88,15 +160,58 @@ window.capeLink = function (src) {
   }
   requestAnimationFrame(() => window.capeViews.moved.push(Date.now()));
 };
+// the camera that frames every pose of every motion in a view of this aspect (W / H), with the
+// margin free on each side: the Python fit_distance, on the few points view_cameras sends
+window.capeFitted = function (camera, aspect) {
+  const F = camera.fit;
+  if (!F || !(aspect > 0)) return camera;
+  const m = 1 - 2 * F.margin;
+  let dist = 0;
+  for (let i = 0; i < F.a.length; i++) {
+    dist = Math.max(dist, F.a[i] / m + F.c[i], F.b[i] / (m * aspect) + F.c[i]);
+  }
+  return {position: F.centre.map((x, k) => x + dist * F.dir[k]), focalPoint: F.centre, viewUp: camera.viewUp,
+          viewAngle: camera.viewAngle};
+};
+window.capeFit = function () {
+  // refit both views (linked: one camera) to the narrower view; a resize resets rotate and zoom
+  const V = window.capeViews, refs = (window.trame && window.trame.refs) || {};
+  let aspect = Infinity;
+  for (const el of document.querySelectorAll('.cape-view-canvas')) {
+    if (el.clientWidth > 0 && el.clientHeight > 0) aspect = Math.min(aspect, el.clientWidth / el.clientHeight);
+  }
+  if (!isFinite(aspect)) return;
+  const cam = window.capeFitted(V.camera, aspect);
+  for (const n of V.names) { if (refs[n]) { refs[n].getCamera(); refs[n].setCamera(cam); } }
+  V.fitted = {aspect: aspect, camera: cam, at: Date.now()};
+  document.body.dataset.capeFit = String(aspect.toFixed(4));
+};
 window.capeInitViews = function (names, camera, geo) {
   const V = window.capeViews;
   V.names = names; V.camera = camera;
   const tryInit = (k) => {
     const refs = (window.trame && window.trame.refs) || {};
     if (names.every(n => refs[n])) {
-      for (const n of names) { refs[n].getCamera(); refs[n].setCamera(camera); }
+      window.capeFit();
+      // vtk.js resets each view's camera to the data's bounds when it gets its container, and once
+      // more 100 ms later: for the first seconds, put the fitted camera back until the user moves it
+      const guard = (k) => {
+        if (V.moved.length || k > 40) return;
+        const now = (window.trame && window.trame.refs) || {};   // read afresh: a view may have been re-mounted
+        for (const n of names) {
+          const c = now[n] && now[n].getCamera();
+          const want = V.fitted && V.fitted.camera;
+          if (c && c.position && want && c.position.some((x, i) => Math.abs(x - want.position[i]) > 1e-6)) { window.capeFit(); break; }
+        }
+        setTimeout(() => guard(k + 1), 75);
+      };
+      guard(0);
       V.ready = true;
       document.body.dataset.capeViews = 'ready';
+      if (window.ResizeObserver && !V.observer) {
+        V.observer = new ResizeObserver(() => requestAnimationFrame(window.capeFit));
+        document.querySelectorAll('.cape-view-canvas').forEach(el => V.observer.observe(el));
+      }
     } else if (k < 200) { setTimeout(() => tryInit(k + 1), 50); }
   };
   tryInit(0);
@@ -126,46 +241,48 @@ def vtk_views(geo: str, polys: str, camera: dict, show_disp: bool = True, height
     client.Script(VIEWER_JS)
     prop = {k: v for k, v in NEUTRAL_MATERIAL.items() if k in ("ambient", "diffuse", "specular")}
     prop.update(specularPower=NEUTRAL_MATERIAL["specular_power"], interpolation=2)
+    cap = "flex:0 0 22px; padding:3px 10px 0; font:13px sans-serif; color:#222; white-space:nowrap; overflow:hidden"
     with html.Div(style=f"display:flex; width:100%; height:{height}; background:white", classes="cape-views"):
-        with html.Div(style="flex:1; position:relative; min-width:0", classes="cape-view-body"):
-            with vtkw.VtkView(ref=names[0], background=([1, 1, 1],), interactor_events=(_EVENTS,),
-                              **_link(names[0])):
-                colours = {"colorMode": 0, "scalarMode": 1, "scalarVisibility": True}   # direct RGB per point
-                with vtkw.VtkGeometryRepresentation(property=(_js(prop),), mapper=(_js(colours),)):
-                    with vtkw.VtkPolyData("cape_body", points=(f"{geo}.p",), polys=(polys,), connectivity="manual"):
-                        with vtkw.VtkPointData():
-                            vtkw.VtkDataArray(registration="setNormals", name="Normals", type="Float32Array",
-                                              number_of_components=("3",), values=(f"{geo}.n",))
-                            vtkw.VtkDataArray(registration="setScalars", name="colour", type="Uint8Array",
-                                              number_of_components=("3",), values=(f"{geo}.c",))
-            html.Div("{{ cape_caption }}", classes="cape-caption",
-                     style="position:absolute; top:6px; left:10px; font:13px sans-serif; color:#222; pointer-events:none")
-        if show_disp:
-            with html.Div(style="flex:1; position:relative; min-width:0", classes="cape-view-disp"):
-                with vtkw.VtkView(ref=names[1], background=([1, 1, 1],), interactor_events=(_EVENTS,),
-                                  **_link(names[1])):
-                    with vtkw.VtkGeometryRepresentation(color_map_preset="Viridis (matplotlib)",
-                                                        color_data_range=(_js(list(DISP_RANGE_MM)),),
-                                                        property=(_js({"ambient": 0.2, "diffuse": 0.85, "interpolation": 2}),),
-                                                        mapper=(_js({"colorByArrayName": "D", "scalarMode": 1,
-                                                                     "interpolateScalarsBeforeMapping": True,
-                                                                     "scalarVisibility": True}),)):
-                        with vtkw.VtkPolyData("cape_disp", points=(f"{geo}.q",), polys=(polys,), connectivity="manual"):
+        with html.Div(style="flex:1; display:flex; flex-direction:column; min-width:0", classes="cape-view-body"):
+            # the caption in its own strip above the picture: it never covers the body
+            html.Div("{{ cape_caption }}", classes="cape-caption", title=CAPTION_HELP, style=cap)
+            with html.Div(style="flex:1; position:relative; min-height:0", classes="cape-view-canvas"):
+                with vtkw.VtkView(ref=names[0], background=([1, 1, 1],), interactor_events=(_EVENTS,), **_link(names[0])):
+                    colours = {"colorMode": 0, "scalarMode": 1, "scalarVisibility": True}   # direct RGB per point
+                    with vtkw.VtkGeometryRepresentation(property=(_js(prop),), mapper=(_js(colours),)):
+                        with vtkw.VtkPolyData("cape_body", points=(f"{geo}.p",), polys=(polys,), connectivity="manual"):
                             with vtkw.VtkPointData():
                                 vtkw.VtkDataArray(registration="setNormals", name="Normals", type="Float32Array",
-                                                  number_of_components=("3",), values=(f"{geo}.m",))
-                                vtkw.VtkDataArray(registration="setScalars", name="D", type="Float32Array",
-                                                  values=(f"{geo}.d",))
-                html.Div("|D|, canonical pose", classes="cape-caption",
-                         style="position:absolute; top:6px; left:10px; font:13px sans-serif; color:#222; pointer-events:none")
-                lo, hi = DISP_RANGE_MM
-                bar = ("position:absolute; right:4px; top:25%; height:50%; width:40px; display:flex;"
-                       "flex-direction:column; font:11px sans-serif; color:#222; padding-left:18px; background:"
-                       "linear-gradient(to top,#440154,#3b528b,#21918c,#5ec962,#fde725) no-repeat 0 0/14px 100%")
-                with html.Div(classes="cape-colour-bar", style=bar):
-                    html.Span(f"{hi:.0f} mm")
-                    html.Span(style="flex:1")
-                    html.Span(f"{lo:.0f}")
+                                                  number_of_components=("3",), values=(f"{geo}.n",))
+                                vtkw.VtkDataArray(registration="setScalars", name="colour", type="Uint8Array",
+                                                  number_of_components=("3",), values=(f"{geo}.c",))
+        if show_disp:
+            with html.Div(style="flex:1; display:flex; flex-direction:column; min-width:0", classes="cape-view-disp"):
+                html.Div("|D|, canonical pose", classes="cape-caption", title=DISP_HELP, style=cap)
+                with html.Div(style="flex:1; display:flex; min-height:0"):
+                    with html.Div(style="flex:1; position:relative; min-width:0", classes="cape-view-canvas"):
+                        with vtkw.VtkView(ref=names[1], background=([1, 1, 1],), interactor_events=(_EVENTS,),
+                                          **_link(names[1])):
+                            with vtkw.VtkGeometryRepresentation(
+                                    color_map_preset="Viridis (matplotlib)", color_data_range=(_js(list(DISP_RANGE_MM)),),
+                                    property=(_js({"ambient": 0.2, "diffuse": 0.85, "interpolation": 2}),),
+                                    mapper=(_js({"colorByArrayName": "D", "scalarMode": 1, "interpolateScalarsBeforeMapping": True,
+                                                 "scalarVisibility": True}),)):
+                                with vtkw.VtkPolyData("cape_disp", points=(f"{geo}.q",), polys=(polys,), connectivity="manual"):
+                                    with vtkw.VtkPointData():
+                                        vtkw.VtkDataArray(registration="setNormals", name="Normals", type="Float32Array",
+                                                          number_of_components=("3",), values=(f"{geo}.m",))
+                                        vtkw.VtkDataArray(registration="setScalars", name="D", type="Float32Array",
+                                                          values=(f"{geo}.d",))
+                    lo, hi = DISP_RANGE_MM
+                    # the colour bar beside the picture, not over it (T-pose hands reach the sides)
+                    bar = ("flex:0 0 44px; margin:25vh 4px 25vh 0; display:flex; flex-direction:column; font:11px sans-serif;"
+                           "color:#222; padding-left:18px; background:"
+                           "linear-gradient(to top,#440154,#3b528b,#21918c,#5ec962,#fde725) no-repeat 0 0/14px 100%")
+                    with html.Div(classes="cape-colour-bar", style=bar, title=DISP_HELP):
+                        html.Span(f"{hi:.0f} mm")
+                        html.Span(style="flex:1")
+                        html.Span(f"{lo:.0f}")
     client.ClientTriggers(ref="cape_view_triggers", mounted=f"window.capeInitViews({_js(names)}, {_js(camera)}, '{geo}')")
     return names
 
@@ -217,7 +334,8 @@ class Snapshot:
         pl.subplot(0, 0)
         pl.add_mesh(self.body, scalars="colour", rgb=True, smooth_shading=True, **kw)
         self.text = pl.add_text("", position="upper_left", font_size=9, color="black")
-        cam = camera_framing(span, W / shape[1], H, "front", pad=1.04)
+        c = view_cameras(span, W // shape[1], H)
+        cam = (tuple(c["position"]), tuple(c["focalPoint"]), tuple(c["viewUp"]))
         pl.camera_position, pl.camera.view_angle = list(cam), 30
         self.disp = None
         if show_disp:

@@ -27,11 +27,20 @@ from ..data.synthcape import SynthSpec, make_synthcape, synthcape_path
 __all__ = ["PRETRAINED_PATH", "load_pretrained", "dress", "Dressed", "clothing_one_hot", "dress_grid", "encode",
            "lerp", "slerp", "interpolate", "switch_type", "retarget", "animate", "write_obj", "unseen_betas",
            "fig5_samples", "fig6_pose_dependence", "posterior_codes", "posterior_axes", "factor_r2", "check_z",
-           "UNSEEN_BETA_SEED", "find_training_data", "training_data", "pretrained_digest"]
+           "UNSEEN_BETA_SEED", "find_training_data", "training_data", "pretrained_digest", "DEFAULT_SAMPLER", "resolve_sampler"]
 
 PRETRAINED_PATH = data_path("checkpoints", "cape-course.pt")
 DECODE_CHUNK = 4  # meshes per decoder call in dress(): the fastest per mesh on a 2-core CPU (bench_sample.py)
 _PRETRAINED = {}
+#: the sampler the course recommends, decided once by the generator measures
+#: (:func:`cape_lite.sample.measures.decide_sampler`; ``OMP_NUM_THREADS=1 python scripts/generator_measures.py
+#: --seed 3817`` prints the decision and whether this constant still matches it): ``dress()`` draws its
+#: codes so when no sampler is named (the 'gmm' sampler needs the model's latent density: a model
+#: without one falls back to the prior N(0, temperature² I)). Measured 2026-12 on the shipped
+#: generator, that script's error (mean of painted %, holes %, 100 − type switch %): the mixture
+#: 14.6 % at T = 1 and 14.7 % at T = 0.5 (its components are tight: the temperature barely moves
+#: the codes), the prior 29.9 % at T = 1 and 21.3 % at T = 0.5 (there diversity falls to 0.61).
+DEFAULT_SAMPLER = {"sampler": "gmm", "temperature": 1.0}
 
 
 def pretrained_digest(path=None) -> str:
@@ -93,8 +102,8 @@ def check_z(z, nz: int) -> torch.Tensor:
 
 
 def dress(body: BodyModel, betas, pose, clothing_type, z=None, n: int = 1, model=None,
-          generator: torch.Generator | None = None, temperature: float = 1.0, check_limits: bool = True,
-          sampler: str = "prior", density=None) -> Dressed:
+          generator: torch.Generator | None = None, temperature: float | None = None, check_limits: bool = True,
+          sampler: str | None = None, density=None) -> Dressed:
     """Dress ``body`` with the generator (the shipped one when ``model`` is None).
 
     betas (10,) or (B, 10); pose (72,), (B, 72) or (B, 24, 3); clothing_type a name in
@@ -109,12 +118,13 @@ def dress(body: BodyModel, betas, pose, clothing_type, z=None, n: int = 1, model
     ``'prior'``, N(0, temperature² I), the paper's; ``'gmm'``, the clothing type's Gaussian mixture
     fitted to the training codes after training (``density``, a
     :class:`~cape_lite.nn.latent.LatentDensity`; default the one the shipped checkpoint carries),
-    whose samples look like the training garments more often (notebook 06). Returns a :class:`Dressed`.
+    whose samples look like the training garments more often (notebook 06). ``sampler=None`` and
+    ``temperature=None`` (the defaults) take :data:`DEFAULT_SAMPLER`, the choice the generator
+    measures made (:mod:`cape_lite.sample.measures`); when that is 'gmm' and the model has no latent
+    density (neither ``density`` nor the shipped checkpoint's), the default falls back to 'prior'.
+    Returns a :class:`Dressed`.
     """
-    if sampler not in ("prior", "gmm"):
-        raise ValueError(f"sampler must be 'prior' (N(0, I)) or 'gmm' (the latent mixture), got {sampler!r}")
-    if not (isinstance(temperature, (int, float)) and temperature >= 0 and np.isfinite(temperature)):
-        raise ValueError(f"temperature must be a finite number ≥ 0, got {temperature!r}")
+    sampler, temperature = resolve_sampler(sampler, temperature, model, density)
     if model is None:
         model = load_pretrained()[0]
     if not isinstance(body, BodyModel):
@@ -183,8 +193,38 @@ def dress(body: BodyModel, betas, pose, clothing_type, z=None, n: int = 1, model
 UNSEEN_BETA_SEED = 20_060  # β for Fig. 5 come from this seed, which no SynthCAPE spec uses
 
 
+def resolve_sampler(sampler, temperature, model=None, density=None) -> tuple[str, float]:
+    """The sampler and temperature a draw of codes uses: ``None`` takes :data:`DEFAULT_SAMPLER`'s
+    (the choice the generator measures made); a default 'gmm' falls back to 'prior' when the model
+    has no latent density (neither ``density`` nor the shipped checkpoint's). Checked: 'prior' or
+    'gmm', and a finite temperature ≥ 0. Used by :func:`dress` and the user study's fakes."""
+    if temperature is None:
+        temperature = DEFAULT_SAMPLER["temperature"]
+    if sampler is None:
+        sampler = DEFAULT_SAMPLER["sampler"]
+        if sampler == "gmm" and density is None and not _has_shipped_density(model):
+            sampler = "prior"
+    if sampler not in ("prior", "gmm"):
+        raise ValueError(f"sampler must be 'prior' (N(0, I)) or 'gmm' (the latent mixture), got {sampler!r}")
+    if not (isinstance(temperature, (int, float)) and temperature >= 0 and np.isfinite(temperature)):
+        raise ValueError(f"temperature must be a finite number ≥ 0, got {temperature!r}")
+    return sampler, float(temperature)
+
+
 def _model(model):
     return load_pretrained()[0] if model is None else model
+
+
+def _has_shipped_density(model) -> bool:
+    """Whether ``model`` is the shipped generator (None: it is, loaded here) and its checkpoint carries a
+    latent density. A model not loaded by :func:`load_pretrained` is never the shipped one."""
+    if model is None:
+        if not PRETRAINED_PATH.exists():
+            return False
+        load_pretrained()
+    shipped = str(PRETRAINED_PATH.resolve()) if PRETRAINED_PATH.exists() else None
+    return any(key[0] == shipped and (model is None or m is model) and info.get("latent_density") is not None
+               for key, (m, info) in _PRETRAINED.items())
 
 
 def _mixture_codes(model, density, clothing_type, B: int, n: int, generator, temperature: float) -> torch.Tensor:

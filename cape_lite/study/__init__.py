@@ -16,14 +16,15 @@ from .stats import (
     bootstrap_ci, exclude_by_catch, fooling_rate, mixed_model, plot_study, raters_needed, rates_by, side_bias,
     summary)
 from .build import (
-    RenderSettings, StudyFields, catch_field, generator_data, heldout_frames, make_study, pair_fields,
+    RenderSettings, StudyFields, catch_field, catch_garment_field, fake_codes, generator_data, heldout_frames, make_study, normal_sampler,
+    pair_fields, study_size,
     pair_colours, render_study_image, study_camera)
 from .widget import NotebookRater
 from .judge import DisplacementJudge, judge_models, judge_table, run_judge, sample_generator, simulate_answers, two_afc
 
 __all__ = ["CASES", "KINDS", "Item", "PlanError", "StudyPlan", "Trial", "make_plan", "AnswerError", "SCHEMA_VERSION",
            "Store", "StoreError", "bootstrap_ci", "exclude_by_catch", "fooling_rate", "mixed_model", "plot_study",
-           "raters_needed", "rates_by", "side_bias", "summary", "RenderSettings", "StudyFields", "catch_field",
+           "raters_needed", "rates_by", "side_bias", "summary", "RenderSettings", "StudyFields", "catch_field", "catch_garment_field", "normal_sampler", "fake_codes", "study_size",
            "generator_data", "heldout_frames", "make_study", "pair_fields", "pair_colours", "render_study_image", "study_camera", "DisplacementJudge",
            "judge_table", "sample_generator", "simulate_answers", "two_afc", "judge_models", "run_judge", "NotebookRater", "create_app", "serve"]
 
@@ -34,6 +35,7 @@ def create_app(study_dir, admin_key=None):
     return _c(study_dir, admin_key)
 
 
-def serve(study_dir, host="127.0.0.1", port=8050, threads=8):
+def serve(study_dir, host="127.0.0.1", port=8050, threads=8, connection_limit=None, channel_timeout=30.0):
+    """Serve the study with waitress (see :func:`.app.serve` and :func:`.app.serve_limits`)."""
     from .app import serve as _s
-    return _s(study_dir, host, port, threads)
+    return _s(study_dir, host, port, threads, connection_limit, channel_timeout)

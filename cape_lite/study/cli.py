@@ -39,7 +39,15 @@ def _actions(s, fmt):
                "admin_key.txt (sizes from the profile's StudyConfig), and print one full rater link per person.")
     m.add_argument("--profile", default=None, help="sizes from this profile (default: $CAPE_LITE_PROFILE or course)")
     m.add_argument("--data", default=None, help="a packed dataset .npz (default: the profile's SynthCAPE)")
-    m.add_argument("--raters", type=int, default=None, help="number of raters (default: the fewest that cover every pair)")
+    m.add_argument("--raters", type=int, default=None,
+                   help="number of raters (default: the fewest that see every pair --raters-per-pair times)")
+    m.add_argument("--pairs", type=int, default=None,
+                   help="test pairs, split between varied poses and A-pose (a multiple of the 4 types) as the profile "
+                        "does (default: the profile's; ci 8, course 24, paper 700)")
+    m.add_argument("--raters-per-pair", type=int, default=None,
+                   help="raters who see each test pair (default: the profile's; ci 3, course 5, paper 10 as the paper); "
+                        "with --raters, each rater gets pairs × raters-per-pair / raters of the test pairs "
+                        "(e.g. --profile course --raters 30 --raters-per-pair 5: 4 each)")
     m.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
     m.add_argument("--overwrite", action="store_true", help="replace an existing study database")
     m.add_argument("--base-url", default=DEFAULT_BASE_URL,
@@ -50,6 +58,10 @@ def _actions(s, fmt):
     v.add_argument("--host", default="127.0.0.1", help="address to bind (default: 127.0.0.1; 0.0.0.0 for a class network)")
     v.add_argument("--port", type=int, default=8050, help="port (default: 8050)")
     v.add_argument("--threads", type=int, default=8, help="worker threads (default: 8)")
+    v.add_argument("--connection-limit", type=int, default=None,
+                   help="most connections open at once (default: what the file limit allows, at most 8192)")
+    v.add_argument("--channel-timeout", type=float, default=30.0,
+                   help="close a connection silent for this many seconds (default: 30)")
     k = action("links", "print the full rater links", "Print one full rater link per person, in rater order.")
     k.add_argument("--base-url", default=DEFAULT_BASE_URL, help=f"the address the raters open, e.g. http://myhost:8050 (default: {DEFAULT_BASE_URL})")
     e = action("export", "the answers as CSV (spreadsheet-safe)",
@@ -82,11 +94,20 @@ def _run(a, study) -> int:
     if a.action == "make":
         from .build import make_study
         _check_base(a.base_url)
+        from .build import study_size
+        from ..config import get_profile
+        size = study_size(get_profile(a.profile).study, n_pairs=a.pairs, raters_per_pair=a.raters_per_pair, n_raters=a.raters)
+        if (study / "study.sqlite").exists() and not a.overwrite:
+            raise FileExistsError(f"{study / 'study.sqlite'} exists; pass --overwrite to replace it")
+        print(f"{size['n_test']} test pairs ({size['varied_pairs']} in varied poses, {size['apose_per_type']} A-pose per type), "
+              f"{size['n_raters']} raters, each pair seen by {size['each_pair_seen']}"
+              + (f", {size['trials_per_rater']} test pairs per rater" if size["trials_per_rater"] else ""), flush=True)
         data = None
         if a.data:
             from ..data.datasets import load
             data = load(a.data, None)
-        s = make_study(study, a.profile, data=data, seed=a.seed, n_raters=a.raters, overwrite=a.overwrite)
+        s = make_study(study, a.profile, data=data, seed=a.seed, n_raters=a.raters, overwrite=a.overwrite,
+                       n_pairs=a.pairs, raters_per_pair=a.raters_per_pair)
         print(f"study in {study}: {len(s.tokens())} raters, {s.plan().n_answers()} answers expected")
         print(f"admin key in {study / 'admin_key.txt'}; rater links (one per person; the server is "
               f"`study serve --study {study}` reached at {a.base_url.rstrip('/')}):")
@@ -96,7 +117,10 @@ def _run(a, study) -> int:
     if a.action == "serve":
         from .app import serve
         Store(study / "study.sqlite")  # refuses a missing or foreign database before binding the port
-        serve(study, host=a.host, port=a.port, threads=a.threads)
+        if not 1 <= a.threads <= 256:
+            raise ValueError(f"--threads must be in 1..256, got {a.threads}")
+        serve(study, host=a.host, port=a.port, threads=a.threads, connection_limit=a.connection_limit,
+              channel_timeout=a.channel_timeout)
         return 0
     store = Store(study / "study.sqlite")
     if a.action == "links":
@@ -111,9 +135,16 @@ def _run(a, study) -> int:
             print(f"{store.count()} answers written to {a.out}")
         return 0
     from .stats import summary
+    if not 0 <= a.max_catch_fooled <= 1:
+        raise ValueError(f"--max-catch-fooled is a fraction in [0, 1], got {a.max_catch_fooled}")
+    if a.bootstrap < 10:
+        raise ValueError(f"--bootstrap needs at least 10 replicates, got {a.bootstrap}")
     res = summary(store.answers(), max_catch_fooled=a.max_catch_fooled, n_boot=a.bootstrap, seed=a.seed)
     p, b = res["paper"], res["bootstrap"]
-    print(f"answers {p['n_answers']} from {p['n_raters']} raters; excluded by catch trials: {res['excluded_raters']}")
+    ex = res["exclusion"]
+    print(f"answers {p['n_answers']} from {p['n_raters']} raters; excluded by catch trials: {res['excluded_raters']} "
+          f"({ex['excluded_raters']} of {ex['raters']} raters fooled on more than {ex['max_fooled']:.0%} of their catch trials, "
+          f"{ex['excluded_test_answers']} test answers set aside)")
     print(f"fooling rate (mean ± std over raters, as the paper): {100 * p['mean']:.1f} ± {100 * p['std']:.1f} %")
     print(f"pooled {100 * b['rate']:.1f} %, two-level bootstrap 95 % CI [{100 * b['lo']:.1f}, {100 * b['hi']:.1f}] %")
     if "mixed" in res:

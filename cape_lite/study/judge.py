@@ -105,10 +105,14 @@ def two_afc(score_real, score_fake) -> np.ndarray:
     return np.where(sf > sr, 1.0, np.where(sf == sr, 0.5, 0.0))
 
 
-def sample_generator(kind, data, train_idx, model=None, seed: int = 0, nz: int = 18):
+def sample_generator(kind, data, train_idx, model=None, seed: int = 0, nz: int = 18, sampler=None, density=None):
     """A generator f(pose (M,72), clothing names, torch.Generator) → (M, N, 3) numpy.
 
-    kind 'cape': a conditional CAPE ``model`` with z ~ N(0, I); 'coma': an auto-encoder ``model``
+    kind 'cape': a conditional CAPE ``model`` with z from ``sampler`` (:func:`.build.fake_codes`:
+    default the course's sampler, :data:`~cape_lite.sample.generate.DEFAULT_SAMPLER` — the latent
+    mixture of each sample's clothing type, or the prior N(0, I) for a model without a latent
+    density (``density``), as ``dress()`` falls back; 'prior' or :func:`.build.normal_sampler` for
+    N(0, I)); the sampler used is the generator's attribute ``sampler``; 'coma': an auto-encoder ``model``
     (unconditional, non-variational) decoding z ~ N(μ, Σ) fitted to its codes of the training
     frames; 'pca': a Gaussian in the PCA space of the training frames of the same clothing type
     (:class:`~cape_lite.nn.baselines.PCABaseline` of ``nz`` components, codes ~ N(0, diag(variance)));
@@ -137,12 +141,17 @@ def sample_generator(kind, data, train_idx, model=None, seed: int = 0, nz: int =
     mask = clothed_region_mask(load_body_cached(model.config.body))[:, None]
     prm = next(model.parameters())
     if kind == "cape":
+        from .build import fake_codes
+        # which sampler the default resolves to for this model (the mixture, or the prior without one)
+        used = fake_codes(model, [CLOTHING_TYPES[0]], torch.Generator().manual_seed(0), sampler=sampler, density=density)[1]
+
         def gen(pose, clothing, g):
-            z = torch.randn(len(clothing), model.config.nz, generator=g)
+            z = fake_codes(model, list(clothing), g, sampler=sampler, density=density)[0]
             with torch.no_grad():
                 out = model.decode(z.to(prm), pose_condition(torch.as_tensor(pose).double()).to(prm),
                                    clothing_one_hot(list(clothing)).to(prm))
             return out.double().cpu().numpy() * mask
+        gen.sampler = used
         return gen
     if kind == "coma":
         with torch.no_grad():
@@ -253,10 +262,12 @@ def judge_models(profile=None, data=None, splits=None, steps: int | None | str =
 def run_judge(profile=None, data=None, cape=None, steps="profile", seed: int = 0, progress: bool = False):
     """The automated judge's table for a profile (data default: ``build.generator_data``): CAPE (``cape`` or the shipped generator),
     CAPE w/o discriminator, CoMA-1 and PCA, each judged on held-out frames ('test',
-    'unseen_pose', 'unseen_outfit') against its own samples under the same pose, shape and type. ``steps``:
+    'unseen_pose', 'unseen_outfit') against its own samples under the same pose, shape and type (the CAPE
+    networks' codes from the course's sampler: the shipped CAPE's latent mixture; CAPE w/o discriminator has
+    none and samples the prior, as ``dress()`` falls back; the row's ``sampler`` says which). ``steps``:
     'profile' (the profile's StudyConfig.judge_steps), None (full training), 'auto' (the full
     training when Table 2's runs are in the cache, else the profile's) or a number.
-    Returns the rows of :func:`judge_table`, each with ``baseline_steps`` ('full' or the count)."""
+    Returns the rows of :func:`judge_table`, each with ``baseline_steps`` ('full' or the count) and ``sampler``."""
     prof = get_profile(profile)
     if data is None:
         from .build import generator_data
@@ -276,4 +287,6 @@ def run_judge(profile=None, data=None, cape=None, steps="profile", seed: int = 0
                        n_train=prof.study.judge_train, seed=seed)
     for r in rows:  # how long the two trained baselines were trained ('full': the profile's schedule)
         r["baseline_steps"] = "full" if steps is None else int(steps)
+        # the CAPE rows' sampler: the course's mixture where the network has one, else the prior
+        r["sampler"] = getattr(gens[r["method"]], "sampler", "-")
     return rows

@@ -127,7 +127,7 @@ def _token() -> str:
 
 
 def make_plan(items, pairs, n_raters: int | None = None, raters_per_pair: int = 10, trials_per_rater: int | None = None,
-              practice=(), catch=(), seed: int = 0, name: str = "study", tokens=None) -> StudyPlan:
+              practice=(), catch=(), seed: int = 0, name: str = "study", tokens=None, balanced: bool = False) -> StudyPlan:
     """Build a plan.
 
     items: Items; pairs: the test trials as dicts (real, fake, clothing, case) or Trials;
@@ -139,7 +139,9 @@ def make_plan(items, pairs, n_raters: int | None = None, raters_per_pair: int = 
     Every rater gets all practice trials first (shuffled), then their test and all catch trials
     shuffled together; the real image's side is drawn per rater and trial. ``tokens``: rater
     tokens (default: fresh random ones from ``secrets``, never from the seed: a token is a
-    rater's only identity and must not be guessable)."""
+    rater's only identity and must not be guessable). ``balanced``: refuse a rater count with
+    which some pairs would be seen more often than others (n_raters · k not a multiple of the
+    pairs)."""
     items = {i.item_id: i for i in items}
 
     def trials_of(rows, kind, prefix):
@@ -169,6 +171,9 @@ def make_plan(items, pairs, n_raters: int | None = None, raters_per_pair: int = 
     n_raters = int(n_raters)
     if n_raters < need:
         raise PlanError(f"{n} pairs × {raters_per_pair} raters each at {k} trials per rater need ≥ {need} raters, got {n_raters}")
+    if balanced and (n_raters * k) % n:
+        raise PlanError(f"{n_raters} raters × {k} trials each do not see the {n} pairs equally often "
+                        f"(n_raters · trials per rater must be a multiple of {n})")
     rng = np.random.default_rng(seed)
     circle = [test[i] for i in rng.permutation(n)]
     if tokens is None:

@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-__all__ = ["as_frame", "test_trials", "exclude_by_catch", "fooling_rate", "bootstrap_ci", "mixed_model", "rates_by",
+__all__ = ["as_frame", "test_trials", "exclude_by_catch", "exclusion_counts", "ExclusionError", "fooling_rate", "bootstrap_ci", "mixed_model", "rates_by",
            "side_bias", "raters_needed", "summary", "plot_study"]
 
 
@@ -159,11 +159,36 @@ def raters_needed(rate: float = 0.35, null: float = 0.5, trials_per_rater: int =
     return int(math.ceil(n))
 
 
+class ExclusionError(ValueError):
+    """Every rater with test answers was excluded: the message names the rule and the counts."""
+
+
+def exclusion_counts(answers, max_fooled: float = 0.0) -> dict:
+    """What :func:`exclude_by_catch` does, in counts: raters, excluded raters, test answers
+    before and set aside, the rule."""
+    df = as_frame(answers)
+    kept, bad = exclude_by_catch(df, max_fooled)
+    t = df[df["kind"] == "test"]
+    return {"raters": int(df["rater_index"].nunique()), "excluded_raters": len(bad), "max_fooled": float(max_fooled),
+            "test_answers": int(len(t)), "excluded_test_answers": int(t["rater_index"].isin(bad).sum()),
+            "rule": f"a rater fooled on more than {max_fooled:.0%} of their catch trials is excluded with all their answers"}
+
+
 def summary(answers, max_catch_fooled: float = 0.0, n_boot: int = 1000, seed: int = 0, mixed: bool = True) -> dict:
     """Everything at once: exclusion, the paper's rate, the bootstrap CI, the mixed model, per
-    clothing type and per test case."""
-    kept, bad = exclude_by_catch(answers, max_catch_fooled)
-    out = {"excluded_raters": bad, "paper": fooling_rate(kept), "bootstrap": bootstrap_ci(kept, n_boot, seed=seed),
+    clothing type and per test case. Raises :class:`ExclusionError` (naming the rule and the
+    counts) when answers exist but every rater with test answers is excluded."""
+    if answers is None or len(answers) == 0:
+        raise ValueError("no answers yet: nothing to analyse")
+    df = as_frame(answers)
+    kept, bad = exclude_by_catch(df, max_catch_fooled)
+    ex = exclusion_counts(df, max_catch_fooled)
+    if ex["test_answers"] and test_trials(kept).empty:
+        raise ExclusionError(
+            f"all {ex['test_answers']} test answers come from excluded raters: {ex['excluded_raters']} of {ex['raters']} raters "
+            f"were fooled on more than {max_catch_fooled:.0%} of their catch trials (the rule: {ex['rule']}); "
+            f"raise --max-catch-fooled (e.g. 0.5) to keep raters who missed some catch trials")
+    out = {"excluded_raters": bad, "exclusion": ex, "paper": fooling_rate(kept), "bootstrap": bootstrap_ci(kept, n_boot, seed=seed),
            "by_clothing": rates_by(kept, "clothing"), "by_case": rates_by(kept, "study_case"), "side": side_bias(kept)}
     if mixed:
         out["mixed"] = mixed_model(kept, seed=seed)

@@ -28,6 +28,13 @@ that show what the data makes easy, and the paper's own numbers alongside. Taugh
 
 Rows are dicts ``name, split, seed, mean, std, median, high_mm, low_mm, normal_deg, n_frames``
 (mm, degrees); ``std`` and ``median`` are over every clothed vertex of every frame, as the paper.
+
+* :data:`GENERATOR_FIELDS` — the generator measures of :mod:`cape_lite.sample.measures` (chapter 06)
+  as optional columns of the summary (:func:`add_generator_measures`): painted skin, holes, |D| on
+  always-bare skin, the change off the drape's moving region, type switch, diversity. Only rows whose
+  generator was measured carry them (NaN elsewhere), and the drape's own numbers stand in a reference
+  row of the split ``'generator'`` (:data:`DRAPE_ROW`), which :func:`load_table2` leaves out unless
+  asked (``references=True``): it has no auto-encoding error.
 """
 from __future__ import annotations
 
@@ -55,11 +62,18 @@ from ..nn.model import clothed_region_mask
 __all__ = ["run_table2", "summarize_table2", "table2_markdown", "save_table2", "load_table2", "load_runs",
            "first_frame_reconstructor", "sequence_mean_reconstructor", "REFERENCE_ROWS", "RELEASE_TABLE2", "PAPER_TABLE2",
            "release_table2_markdown",
-           "CSV_FIELDS", "SUMMARY_FIELDS", "FRAME_METRICS"]
+           "CSV_FIELDS", "SUMMARY_FIELDS", "FRAME_METRICS", "GENERATOR_FIELDS", "GENERATOR_SPLIT", "DRAPE_ROW",
+           "add_generator_measures"]
 
 CSV_FIELDS = ("name", "split", "seed", "mean", "std", "median", "high_mm", "low_mm", "normal_deg", "n_frames")
 SUMMARY_FIELDS = ("name", "split", "n_seeds", "mean", "seed_sd", "ci_lo", "ci_hi", "median", "high_mm",
                   "normal_deg", "n_frames")
+#: optional summary columns: the generator measures (:func:`cape_lite.sample.measures.summarize`)
+GENERATOR_FIELDS = ("painted_pct", "holes_pct", "bare_mm", "offregion_mm", "type_switch_pct", "diversity")
+#: the split of the rows that carry only generator measures (the drape's reference row)
+GENERATOR_SPLIT = "generator"
+#: the drape's reference row for the generator measures (fresh garments draped cold)
+DRAPE_ROW = "drape (fresh garments)"
 FRAME_METRICS = ("mean_mm", "high_mm", "low_mm", "normal_deg")
 _RUN_FILE = "table2_run.json"
 _METRICS_FILE = "metrics.npz"
@@ -291,18 +305,32 @@ def _fmt(k, v):
 
 
 def save_table2(rows, path_csv) -> Path:
-    """Write per-seed rows (CSV_FIELDS) or summary lines (SUMMARY_FIELDS) as CSV, atomically."""
+    """Write per-seed rows (CSV_FIELDS) or summary lines (SUMMARY_FIELDS, and GENERATOR_FIELDS when
+    any line has one) as CSV, atomically; a missing or NaN number is written as an empty cell."""
     fields = SUMMARY_FIELDS if rows and "n_seeds" in rows[0] else CSV_FIELDS
+    if fields == SUMMARY_FIELDS and any(k in r for r in rows for k in GENERATOR_FIELDS):
+        fields = fields + GENERATOR_FIELDS
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=fields, extrasaction="ignore", lineterminator="\n")
     w.writeheader()
     for r in rows:
-        w.writerow({k: _fmt(k, r.get(k, 0 if k == "seed" else math.nan)) for k in fields})
+        w.writerow({k: _cell(k, r.get(k, 0 if k == "seed" else math.nan)) for k in fields})
     return atomic_write_bytes(path_csv, buf.getvalue().encode())
 
 
-def load_table2(path_csv) -> list:
-    """Read a CSV written by :func:`save_table2` (per-seed rows or summary lines) back into dicts."""
+def _cell(k, v):
+    return "" if isinstance(v, float) and not math.isfinite(v) and k in GENERATOR_FIELDS else _fmt(k, v)
+
+
+def _number(x: str) -> float:
+    return float(x) if x not in ("", None) else math.nan
+
+
+def load_table2(path_csv, references: bool = False) -> list:
+    """Read a CSV written by :func:`save_table2` (per-seed rows or summary lines) back into dicts.
+    Summary lines carry the :data:`GENERATOR_FIELDS` too (NaN where a cell is empty or the file
+    has no such column); rows of the split :data:`GENERATOR_SPLIT` (the drape's reference row,
+    no auto-encoding error) only with ``references=True``."""
     try:
         with open(path_csv, newline="") as f:
             rows = list(csv.DictReader(f))
@@ -314,9 +342,36 @@ def load_table2(path_csv) -> list:
     if set(fields) - set(rows[0]):
         raise ValueError(f"{path_csv} is not a Table 2 CSV (expected the columns {list(fields)}, "
                          f"got {list(rows[0])})")
+    if fields == SUMMARY_FIELDS:
+        fields = fields + GENERATOR_FIELDS
     ints = ("seed", "n_frames", "n_seeds")
-    return [{k: (int(r[k]) if k in ints else r[k] if k in ("name", "split") else float(r[k])) for k in fields}
-            for r in rows]
+    return [{k: (int(r[k]) if k in ints else r[k] if k in ("name", "split") else _number(r.get(k))) for k in fields}
+            for r in rows if references or r.get("split") != GENERATOR_SPLIT]
+
+
+def add_generator_measures(path_csv, by_name: dict, drape: dict | None = None) -> Path:
+    """Put the generator measures into a Table 2 summary CSV, in place: ``by_name`` {row name:
+    :func:`cape_lite.sample.measures.summarize`'s dict} fills :data:`GENERATOR_FIELDS` on every split
+    of those rows; the other rows keep theirs (empty when never measured). ``drape``: a summary whose
+    ``drape_…`` values become the :data:`DRAPE_ROW` reference row (split :data:`GENERATOR_SPLIT`),
+    replacing an earlier one. Returns the path."""
+    rows = load_table2(path_csv, references=True)
+    if "n_seeds" not in rows[0]:
+        raise ValueError(f"{path_csv} holds per-seed rows: the generator measures go into the summary CSV")
+    names = {r["name"] for r in rows}
+    missing = set(by_name) - names
+    if missing:
+        raise ValueError(f"no rows named {sorted(missing)} in {path_csv} (it has {sorted(names)})")
+    for r in rows:
+        if r["name"] in by_name:
+            r.update({k: float(by_name[r["name"]].get(k, math.nan)) for k in GENERATOR_FIELDS})
+    rows = [r for r in rows if r["name"] != DRAPE_ROW]
+    if drape is not None:
+        ref = {k: math.nan for k in SUMMARY_FIELDS}
+        ref.update(name=DRAPE_ROW, split=GENERATOR_SPLIT, n_seeds=1, n_frames=0)
+        ref.update({k: float(drape.get(f"drape_{k}", math.nan)) for k in GENERATOR_FIELDS})
+        rows.append(ref)
+    return save_table2(rows, path_csv)
 
 
 # --------------------------------------------------------------------------------------
