@@ -14,8 +14,6 @@ the drape's reference row).
 from __future__ import annotations
 
 import argparse
-import csv
-import io
 import sys
 import time
 
@@ -32,31 +30,6 @@ def _table(head, rows):
     for r in rows:
         print("| " + " | ".join(str(c) for c in r) + " |")
     print()
-
-
-def _save_targets(path, targets, ramps):
-    """The drape's ground truth, cached (plain arrays, no pickles): reruns skip the draping."""
-    from cape_lite._io import atomic_savez
-    arrays = {f"t.{k}": np.asarray(v) for k, v in targets.items()}
-    arrays.update({f"r.{k}": np.asarray(ramps[k]) for k in ("types", "hem", "betas")})
-    for name in ramps:
-        if name not in ("types", "hem", "betas"):
-            arrays.update({f"r:{name}:{k}": np.asarray(v) for k, v in ramps[name].items()})
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_savez(path, **arrays)
-
-
-def _load_targets(path):
-    z = np.load(path, allow_pickle=False)
-    t = {k[2:]: z[k] for k in z.files if k.startswith("t.")}
-    t["types"], t["pose_names"], t["seed"] = [str(x) for x in t["types"]], [str(x) for x in t["pose_names"]], int(t["seed"])
-    r = {k[2:]: z[k] for k in z.files if k.startswith("r.")}
-    r["types"] = [str(x) for x in r["types"]]
-    for k in z.files:
-        if k.startswith("r:"):
-            _, name, field = k.split(":")
-            r.setdefault(name, {})[field] = z[k]
-    return t, r
 
 
 def main(argv=None) -> int:
@@ -78,7 +51,6 @@ def main(argv=None) -> int:
     from cape_lite.data.synthcape import SynthSpec, load_sample
     from cape_lite.sample import measures as M
     from cape_lite.sample.generate import DEFAULT_SAMPLER, load_pretrained
-    from cape_lite.sample.pose_response import ramp_targets
     from cape_lite.train.evaluate import ClothingTypeJudge
     if a.checkpoint:
         from cape_lite.train.checkpoint import load_checkpoint
@@ -91,17 +63,10 @@ def main(argv=None) -> int:
     sim = load_body_cached(SynthSpec.from_profile("course").sim_body)
     log = lambda *m: print(f"[{time.time() - t0:7.1f} s]", *m, file=sys.stderr, flush=True)  # noqa: E731
 
-    from cape_lite.config import cache_dir
-    cache = cache_dir() / "measures" / f"targets-{body.name}-s{a.seed}-n{a.n_per_type}-o{a.outfits_per_type}.npz"
-    if cache.exists():
-        targets, ramps = _load_targets(cache)
-        log(f"read the drape's targets from {cache}")
-    else:
-        targets = M.fresh_targets(body, n_per_type=a.n_per_type, seed=a.seed, sim_body=sim, progress=True)
-        log(f"draped {len(targets['types'])} fresh garments × {len(targets['pose_names'])} poses")
-        ramps = ramp_targets(body, outfits_per_type=a.outfits_per_type, seed=a.seed, sim_body=sim)
-        log(f"draped {len(ramps['types'])} fresh outfits along {len(M.RAMPS)} ramps")
-        _save_targets(cache, targets, ramps)
+    # the drape's ground truth, read back from the cache chapter 06 and the demo share when drawn before
+    targets, ramps = M.cached_targets(body, a.n_per_type, a.outfits_per_type, a.seed, sim, progress=True)
+    log(f"the drape: {len(targets['types'])} fresh garments × {len(targets['pose_names'])} poses, "
+        f"{len(ramps['types'])} fresh outfits along {len(M.RAMPS)} ramps")
     sample = load_sample()
     sp = split(sample)
     judge = ClothingTypeJudge(sample, sp["train"])
@@ -168,20 +133,14 @@ def main(argv=None) -> int:
           f"{'' if chosen == default else ' — DIFFERS: set generate.DEFAULT_SAMPLER to the choice'}")
 
     if a.csv:
-        from pathlib import Path
-        from cape_lite._io import atomic_write_bytes
+        from cape_lite._io import write_csv_rows
         out = []
         for c, r in results.items():
             for measure in ("type_control", "locality", "type_switch", "diversity"):
                 out += [{"measure": measure, "sampler": name(c), "seed": a.seed, **row} for row in r[measure]]
             out.append({"measure": "summary", "sampler": name(c), "seed": a.seed, **r["summary"],
                         "error_pct": decision["error_pct"][c], "chosen": c == chosen})
-        fields = list(dict.fromkeys(k for row in out for k in row))
-        buf = io.StringIO()
-        w = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n")
-        w.writeheader()
-        w.writerows(out)
-        atomic_write_bytes(Path(a.csv), buf.getvalue().encode())
+        write_csv_rows(a.csv, out)
         log(f"wrote {len(out)} rows to {a.csv}")
     if a.table2:
         from cape_lite.train import table2
