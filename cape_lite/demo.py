@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ._io import atomic_write_bytes
+from ._io import atomic_write_bytes, write_csv_rows
 from .body.smpl import load_body
 from .body.poses import named_pose
 from .viz import render_meshes, clothing_rgb
@@ -139,11 +139,5 @@ def run_dressing(out, seed=0, model=None, temperature: float = DRESS_TEMPERATURE
         rows = picture_numbers({k: np.stack(v) for k, v in disps.items()},
                                regions if regions is not None else picture_regions(body))
         print_picture_numbers(rows)
-        import csv
-        import io
-        buf = io.StringIO()
-        w = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
-        w.writeheader()
-        w.writerows(rows)
-        written.append(atomic_write_bytes(out / "measures.csv", buf.getvalue().encode()))
+        written.append(write_csv_rows(out / "measures.csv", rows))
     return written
