@@ -45,12 +45,15 @@ class LossWeights:
     gan: float = 0.1      # γ_gan
     edge_form: str = "paper"
     label_smoothing: float = 0.0  # GAN targets 1 − s / s (the release: 0.1)
+    coverage: float = 1.0  # γ_cov: the coverage output's cross-entropy (ModelConfig.coverage only)
 
     def __post_init__(self):
         if self.edge_form not in ("paper", "squared"):
             raise ValueError(f"edge_form must be 'paper' or 'squared', got {self.edge_form!r}")
         if not 0 <= self.label_smoothing < 0.5:
             raise ValueError(f"label_smoothing must be in [0, 0.5), got {self.label_smoothing!r}")
+        if not (self.coverage >= 0 and math.isfinite(self.coverage)):
+            raise ValueError(f"coverage (γ_cov) must be a finite weight ≥ 0, got {self.coverage!r}")
 
 
 @dataclass(frozen=True)
@@ -101,6 +104,18 @@ class ModelConfig:
     # the blend shapes' coefficients also read the code z (bilinear in R(θ) − I and [c, z]): each
     # garment its own correctives (where it ends, how its folds move) instead of one map per clothing type
     pose_blend_code: bool = False
+    # a pose path local by construction (STAR's sparse correctives, Osman et al. 2020): per clothing
+    # joint a rank-`pose_local` map from (R_j − I) ⊗ [c, z] to the displacements, multiplied by the
+    # joint's fixed support (its own, its parent's and its children's skinning weights): raising
+    # the arms can move the shoulders, chest and sleeves, never the trousers; 0: none
+    pose_local: int = 0
+    # False: the decoder's condition is the clothing label alone, so the pose reaches the cloth only
+    # through the local correctives (with pose_local) — the network cannot move the legs for the arms
+    decoder_pose: bool = True
+    # a coverage output: a per-vertex logit of "a garment covers this vertex", trained on the data's
+    # `covered` masks (LossWeights.coverage), whose probability multiplies the displacement, so that
+    # bare skin gets no cloth wherever the garment ends
+    coverage: bool = False
     name: str = "cape"
 
     def to_dict(self) -> dict:

@@ -147,3 +147,27 @@ def test_gan_label_smoothing():
     assert t["gan"].item() == pytest.approx(g.item())
     with pytest.raises(ValueError, match="label_smoothing"):
         losses.discriminator_gan_loss(real, fake, label_smoothing=0.6)
+
+
+def test_the_coverage_term_is_the_cross_entropy_of_the_covered_masks():
+    """coverage_loss is the mean binary cross-entropy (log 2 at logit 0; near 0 for confident right
+    logits), joins Eq. 9 with γ_cov only when both logits and masks are given, and refuses a shape
+    mismatch or one of the pair alone."""
+    import math
+    from cape_lite.config import LossWeights
+    from cape_lite.nn.losses import coverage_loss, generator_loss
+    cov = torch.tensor([[1.0, 0.0, 1.0]])
+    assert float(coverage_loss(torch.zeros(1, 3), cov)) == pytest.approx(math.log(2))
+    assert float(coverage_loss(20 * (2 * cov - 1), cov)) < 1e-6
+    pred, target = torch.zeros(1, 3, 3), torch.zeros(1, 3, 3)
+    mu, lv, edges = torch.zeros(1, 2), torch.zeros(1, 2), torch.tensor([[0, 1], [1, 2]])
+    plain = generator_loss(pred, target, mu, lv, edges)
+    t = generator_loss(pred, target, mu, lv, edges, weights=LossWeights(coverage=2.0),
+                       coverage_logits=torch.zeros(1, 3), covered=cov)
+    assert "coverage" not in plain and float(t["total"] - plain["total"]) == pytest.approx(2 * math.log(2), rel=1e-5)
+    with pytest.raises(ValueError, match="one shape"):
+        coverage_loss(torch.zeros(1, 4), cov)
+    with pytest.raises(ValueError, match="both"):
+        generator_loss(pred, target, mu, lv, edges, coverage_logits=torch.zeros(1, 3))
+    with pytest.raises(ValueError, match="γ_cov"):
+        LossWeights(coverage=-1.0)

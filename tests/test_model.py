@@ -422,3 +422,83 @@ def test_pose_blend_shapes_that_read_the_code_are_each_garments_own():
         G.pose_blend(rot, clo)
     with pytest.raises(ValueError, match="pose_blend > 0"):
         CAPE(model_config("ci", pose_blend_code=True), _sampling(cfg))
+
+
+def test_joint_supports_reach_the_bones_a_joint_moves_and_no_arm_joint_reaches_a_leg():
+    """joint_supports: (14, N) in [0, 1], the skinning weights of a joint's own bone, its parent's
+    and children's; a shoulder and a collar have no weight on the thighs and shins, a knee none on
+    the forearms; a body without skinning weights is refused."""
+    from cape_lite.body.smpl import CLOTHING_JOINTS, PART_NAMES
+    body = load_body_cached("openbody-2k")
+    S = model.joint_supports(body)
+    assert S.shape == (len(CLOTHING_JOINTS), body.num_vertices) and S.min() >= 0 and S.max() <= 1
+    part = lambda *names: np.isin(body.part_labels, [PART_NAMES.index(n) for n in names])  # noqa: E731
+    legs, forearms = part("thigh", "shin"), part("forearm")
+    for j in (13, 14, 16, 17):                      # collars and shoulders: the arms-up ramp's joints
+        row = S[CLOTHING_JOINTS.index(j)]
+        assert row[legs].max() == 0 and row[part("upper_arm")].max() > 0.5
+    for j in (4, 5):                                 # knees
+        row = S[CLOTHING_JOINTS.index(j)]
+        assert row[forearms].max() == 0 and row[part("shin")].max() > 0.5
+    assert (S > 0).sum(1).min() > 0.05 * body.num_vertices  # no joint's support is empty
+    with pytest.raises(ValueError, match="skinning weights"):
+        model.joint_supports(object())
+
+
+def test_local_pose_correctives_vanish_at_rest_and_never_move_what_the_joint_does_not_reach():
+    """pose_local = r with decoder_pose=False: rotating the shoulders changes no thigh or shin vertex
+    however the correctives are set (the decoder reads the label alone); the correctives vanish at
+    the rest pose, are linear in R − I and read the code; the config is refused without a pose path
+    or beside the global blend shapes."""
+    from cape_lite.body.smpl import CLOTHING_JOINTS, PART_NAMES
+    cfg = model_config("ci", pose_local=4, decoder_pose=False)
+    torch.manual_seed(0)
+    G = CAPE(cfg, _sampling(cfg)).eval()
+    body = load_body_cached(cfg.body)
+    legs = np.isin(body.part_labels, [PART_NAMES.index(n) for n in ("thigh", "shin")])
+    z, clo = torch.randn(B, cfg.nz), torch.eye(N_CLOTHING)[[0, 1, 3]]
+    rest = torch.eye(3).reshape(9).repeat(POSE_DIM // 9).expand(B, -1).clone()
+    raised = rest.clone()
+    for j in (16, 17, 13, 14):
+        k = CLOTHING_JOINTS.index(j)
+        raised[:, 9 * k:9 * k + 9] += 0.4 * torch.randn(B, 9)
+    with torch.no_grad():
+        G.local_pose.out.normal_()
+        g = torch.cat([clo, z], -1)
+        assert G.local_pose(rest, g).abs().max() == 0
+        a = G.local_pose(raised, g)
+        torch.testing.assert_close(G.local_pose(2 * raised - rest, g), 2 * a)       # linear in R − I
+        assert not torch.allclose(a, G.local_pose(raised, torch.cat([clo, 0 * z], -1)))  # reads the code
+        moved = G.decode(z, raised, clo) - G.decode(z, rest, clo)
+        assert moved[:, ~legs].abs().max() > 1e-3 and moved[:, legs].abs().max() == 0
+    assert ModelConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ValueError, match="pose_local"):
+        CAPE(model_config("ci", decoder_pose=False), _sampling(cfg))
+    with pytest.raises(ValueError, match="pose_blend=0"):
+        CAPE(model_config("ci", pose_local=4, pose_blend=4), _sampling(cfg))
+
+
+def test_the_coverage_output_gates_the_displacements_in_metres():
+    """coverage=True: decode multiplies the metre displacements by the coverage probability, so a
+    vertex the logit calls bare gets exactly no cloth (the standardisation's mean included), and
+    ``coverage`` returns that probability; a model without the output refuses to give logits."""
+    cfg = model_config("ci", coverage=True)
+    torch.manual_seed(0)
+    G = CAPE(cfg, _sampling(cfg)).eval()
+    with torch.no_grad():
+        G.disp_mean.fill_(0.01)
+        z, rot = torch.randn(B, cfg.nz), torch.randn(B, POSE_DIM)
+        clo = torch.eye(N_CLOTHING)[[0, 1, 2]]
+        y, logit = G.decode(z, rot, clo, coverage_logits=True)
+        assert logit.shape == (B, G.num_vertices)
+        torch.testing.assert_close(G.coverage(z, rot, clo), torch.sigmoid(logit))
+        G.coverage_out.weight.zero_()
+        G.coverage_bias.zero_()
+        G.coverage_out.bias.fill_(-60.0)                      # bare everywhere
+        assert G.decode(z, rot, clo).abs().max() < 1e-20
+        G.coverage_out.bias.fill_(60.0)                       # covered everywhere: the ungated decoder
+        ungated = CAPE(model_config("ci"), _sampling(cfg)).eval()
+        ungated.load_state_dict({k: v for k, v in G.state_dict().items() if not k.startswith("coverage_")})
+        torch.testing.assert_close(G.decode(z, rot, clo), ungated.decode(z, rot, clo))
+    with pytest.raises(ValueError, match="coverage"):
+        ungated.decode(z, rot, clo, coverage_logits=True)

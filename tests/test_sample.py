@@ -260,6 +260,17 @@ def test_fig5_grid_has_every_type_and_shape(setup):
     torch.testing.assert_close(g.z[:4], g.z[4:])                # the same codes on every shape
     ref = dress(body, S_unseen(2)[1], named_pose("a-pose")[0], "longlong", z=g.z[6], model=model)
     torch.testing.assert_close(g.vertices[6], ref.vertices[0], atol=1e-5, rtol=0)
+    # one pose per shape (the paper's figure: each subject in a pose of its own)
+    poses = torch.cat([named_pose("arms-up"), named_pose("a-pose")])
+    _, h = fig5_samples(body, n_shapes=2, n_z=2, types=("shortlong", "longlong"), model=model, window_size=(200, 160),
+                        sampler="gmm", density=dens, pose=poses)
+    torch.testing.assert_close(h.pose[:4], poses[:1].expand(4, -1))
+    torch.testing.assert_close(h.pose[4:], poses[1:].expand(4, -1))
+    torch.testing.assert_close(h.vertices[6], ref.vertices[0], atol=1e-5, rtol=0)   # shape 1 in the A-pose
+    ref0 = dress(body, S_unseen(2)[0], poses[0], "shortlong", z=h.z[1], model=model)
+    torch.testing.assert_close(h.vertices[1], ref0.vertices[0], atol=1e-5, rtol=0)  # shape 0 with its arms up
+    with pytest.raises(ValueError, match="one per shape"):
+        fig5_samples(body, n_shapes=2, n_z=1, model=model, pose=torch.zeros(3, 72))
 
 
 def test_posterior_axes_and_factor_r2():

@@ -510,3 +510,32 @@ def test_blend_weight_decay_penalises_the_blend_shapes_alone(data, tmp_path):
                 tmp_path / "none", progress=False)
     with pytest.raises(ValueError, match="blend_weight_decay"):
         _tc(blend_weight_decay=-1.0)
+
+
+def test_a_coverage_model_learns_the_covered_masks_and_its_refusals(data, tmp_path):
+    """A generator with a coverage output and local pose correctives trains on the data's covered
+    masks: the coverage term is logged and falls, and the learnt probability separates the frames'
+    covered vertices from their bare ones; data without masks and a closed-form refit of a gated,
+    local model are refused before training."""
+    mc = config.model_config("ci", discriminator=False, coverage=True, pose_local=2, decoder_pose=False,
+                             condition_encoder=True)
+    tr = Trainer(mc, _tc(epochs=25, lr=1e-2, pose_refit_rank=0), data, FRAMES, tmp_path / "cov", progress=False)
+    hist = tr.fit()
+    assert hist[-1]["coverage"] < 0.8 * hist[0]["coverage"], [h["coverage"] for h in hist]
+    G = tr.model.eval()
+    with torch.no_grad():
+        d = torch.as_tensor(data.disp[FRAMES], dtype=torch.float32)
+        rot, clo = torch.as_tensor(data.rot[FRAMES], dtype=torch.float32), torch.as_tensor(data.clo_label[FRAMES], dtype=torch.float32)
+        p = G.coverage(G.encode(d, rot, clo)[0], rot, clo).numpy()
+    cov = data.covered[FRAMES].astype(bool)
+    def bce(q):
+        q = np.clip(q, 1e-6, 1 - 1e-6)
+        return float(-(cov * np.log(q) + ~cov * np.log(1 - q)).mean())
+    # the start is each vertex's rate; trained, the code and label tell the frames' garments apart
+    prior = np.clip(np.broadcast_to(cov.mean(0), p.shape), 0.02, 0.98)
+    assert bce(p) < 0.7 * bce(prior), (bce(p), bce(prior))
+    bare = dataclasses.replace(data, covered=None)
+    with pytest.raises(ValueError, match="covered masks"):
+        Trainer(mc, _tc(pose_refit_rank=0), bare, FRAMES, tmp_path / "bare", progress=False)
+    with pytest.raises(ValueError, match="pose_refit_rank=0"):
+        Trainer(mc, _tc(pose_refit_rank=8), data, FRAMES, tmp_path / "refit", progress=False)

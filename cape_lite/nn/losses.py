@@ -90,9 +90,19 @@ def _smoothing(s: float) -> float:
     return float(s)
 
 
-def generator_loss(pred, target, mu, logvar, edges, mask=None, fake_logits=None, weights: LossWeights = LossWeights()):
+def coverage_loss(logits, covered):
+    """The coverage output's binary cross-entropy against the data's ``covered`` masks, both (B, N),
+    averaged over every vertex (head, hands and feet too: they are bare, and learn to stay so)."""
+    if logits.shape != covered.shape:
+        raise ValueError(f"coverage logits {tuple(logits.shape)} and covered masks {tuple(covered.shape)} must have one shape (B, N)")
+    return torch.nn.functional.binary_cross_entropy_with_logits(logits, covered.to(logits.dtype))
+
+
+def generator_loss(pred, target, mu, logvar, edges, mask=None, fake_logits=None, weights: LossWeights = LossWeights(),
+                   coverage_logits=None, covered=None):
     """Eq. 9: L = L_recon + γ_edge L_edge + γ_kl L_KL (+ γ_gan L_GAN when discriminator logits of
-    ``pred`` are given). Returns a dict of the terms and their weighted sum under 'total'."""
+    ``pred`` are given; + γ_cov L_cov when coverage logits and the ``covered`` masks are). Returns a
+    dict of the terms and their weighted sum under 'total'."""
     terms = {"recon": reconstruction_l1(pred, target, mask),
              "edge": edge_loss(pred, target, edges, mask, form=weights.edge_form),
              "kl": kl_divergence(mu, logvar)}
@@ -100,5 +110,10 @@ def generator_loss(pred, target, mu, logvar, edges, mask=None, fake_logits=None,
     if fake_logits is not None:
         terms["gan"] = generator_gan_loss(fake_logits, weights.label_smoothing)
         total = total + weights.gan * terms["gan"]
+    if (coverage_logits is None) != (covered is None):
+        raise ValueError("the coverage term needs both the coverage logits and the covered masks")
+    if coverage_logits is not None:
+        terms["coverage"] = coverage_loss(coverage_logits, covered)
+        total = total + weights.coverage * terms["coverage"]
     terms["total"] = total
     return terms

@@ -13,6 +13,11 @@ The encoder (as in the official release, unless ``condition_encoder``) sees only
 discriminator see the conditions, embedded by the small networks C1 (pose) and C2 (clothing) and
 appended both to z and to every vertex's features before each decoder block. The same class with
 ``conditional=False, residual=False`` and CoMA's filters is the CoMA baseline.
+
+Two departures from the paper, each a switch measured in ``scripts/generator_screen.py``:
+``pose_local`` (:class:`LocalPoseCorrectives`, STAR-style per-joint pose correctives limited to the
+vertices each joint moves, with ``decoder_pose=False`` the pose's only path) and ``coverage`` (a
+per-vertex probability of cloth, trained on the data's ``covered`` masks, that multiplies D).
 """
 from __future__ import annotations
 
@@ -23,10 +28,11 @@ from torch import nn
 from ..config import ModelConfig, model_config
 from ..mesh.graph import ChebConv, Pool, ResBlock, Unpool
 from ..mesh.mesh_sampling import MeshSampling, mesh_sampling
-from ..body.smpl import PART_NAMES, load_body_cached
+from ..body.smpl import CLOTHING_JOINTS, PART_NAMES, load_body_cached
 
 __all__ = ["ModelConfig", "model_config", "CAPE", "PatchDiscriminator", "ConditionNets",
-           "clothed_region_mask", "POSE_DIM", "N_CLOTHING", "pose_blend_features"]
+           "clothed_region_mask", "POSE_DIM", "N_CLOTHING", "pose_blend_features", "joint_supports",
+           "LocalPoseCorrectives"]
 
 POSE_DIM = 126     # 14 clothing joints × 3 × 3
 N_CLOTHING = 4     # shortlong, shortshort, longshort, longlong
@@ -124,6 +130,51 @@ def pose_blend_features(rot, g):
     return ((rot - eye)[:, None, :] * g[:, :, None]).reshape(len(rot), -1)
 
 
+def joint_supports(body) -> np.ndarray:
+    """(14, N) float in [0, 1]: where each clothing joint's rotation (``CLOTHING_JOINTS``) may
+    correct the cloth — the sum of the skinning weights of the joint's own bone, its parent's and
+    its children's, clipped to 1 (how STAR initialises its learned activations; kept fixed here, so
+    the locality holds by construction). A shoulder reaches the collar, upper arm and forearm, a
+    knee the thigh, shin and foot; no arm joint reaches a leg."""
+    weights = np.asarray(getattr(body, "weights", None) if body is not None else None, dtype=np.float64)
+    parents = tuple(getattr(body, "parents", ()))
+    if weights.ndim != 2 or weights.shape[1] != len(parents) or len(parents) <= max(CLOTHING_JOINTS):
+        raise ValueError("joint_supports needs an SMPL-format body with skinning weights (N, 24) and its "
+                         f"kinematic tree (24 parents); got weights {weights.shape} and {len(parents)} parents")
+    out = np.zeros((len(CLOTHING_JOINTS), len(weights)))
+    for k, j in enumerate(CLOTHING_JOINTS):
+        near = [j] + ([parents[j]] if parents[j] >= 0 else []) + [c for c, p in enumerate(parents) if p == j]
+        out[k] = np.clip(weights[:, near].sum(1), 0.0, 1.0)
+    return out
+
+
+class LocalPoseCorrectives(nn.Module):
+    """Per clothing joint j, a rank-r linear map from (R_j − I) ⊗ g (g: the clothing one-hot and the
+    code) to every vertex's displacement, multiplied by the joint's support (:func:`joint_supports`):
+    STAR's sparse pose correctives with the garment in their input. Zero at the rest pose (R = I)
+    and exactly zero wherever no rotated joint reaches. ``forward(rot (B, 126), g (B, G))`` →
+    (B, N, 3), in the decoder's standardised units."""
+
+    def __init__(self, supports, n_inputs: int, rank: int):
+        super().__init__()
+        supports = torch.as_tensor(np.asarray(supports), dtype=torch.float32)
+        n_joints, n = supports.shape
+        if n_joints != len(CLOTHING_JOINTS) or rank < 1 or n_inputs < 1:
+            raise ValueError(f"LocalPoseCorrectives needs supports ({len(CLOTHING_JOINTS)}, N), rank ≥ 1 and "
+                             f"n_inputs ≥ 1; got {tuple(supports.shape)}, rank {rank}, n_inputs {n_inputs}")
+        self.register_buffer("support", supports)
+        self.inp = nn.Parameter(torch.randn(n_joints, 9 * n_inputs, rank) / np.sqrt(9 * n_inputs))
+        self.out = nn.Parameter(torch.zeros(n_joints, rank, n * 3))  # starts as the paper's decoder
+
+    def forward(self, rot, g):
+        B, (J, n) = len(rot), self.support.shape
+        eye = torch.eye(3, dtype=rot.dtype, device=rot.device).reshape(1, 1, 9)
+        f = (rot.reshape(B, J, 9) - eye)[..., None] * g[:, None, None, :]      # (B, J, 9, G)
+        h = torch.einsum("bjf,jfr->bjr", f.reshape(B, J, -1), self.inp)
+        y = torch.einsum("bjr,jrn->bjn", h, self.out).reshape(B, J, n, 3)
+        return torch.einsum("bjnc,jn->bnc", y, self.support)
+
+
 class CAPE(nn.Module):
     """The conditional Mesh-VAE generator (encoder + decoder + condition networks).
 
@@ -146,13 +197,18 @@ class CAPE(nn.Module):
         Ls = sampling.laplacians()
         cond = c.nz_cond + c.nz_cond2 if c.conditional else 0
         self.cond = ConditionNets(c.nz_cond, c.nz_cond2) if c.conditional else None
+        if not c.decoder_pose and not (c.conditional and c.pose_local):
+            raise ValueError("decoder_pose=False needs local pose correctives (pose_local > 0) of a conditional "
+                             "model: the pose must reach the cloth some way")
+        enc_cond = cond
+        cond = cond if c.decoder_pose else (c.nz_cond2 if c.conditional else 0)  # what the decoder reads
         n = len(c.filters)
         if any(not 0 <= i < n for i in c.pool_after):
             raise ValueError(f"pool_after {c.pool_after} must index the {n} layers")
         # encoder
         if c.condition_encoder and not c.conditional:
             raise ValueError("condition_encoder=True needs a conditional model (conditional=True)")
-        level, cin = 0, 3 + (cond if c.condition_encoder else 0)
+        level, cin = 0, 3 + (enc_cond if c.condition_encoder else 0)
         self.enc, self.enc_pool = nn.ModuleList(), nn.ModuleDict()
         for i, f in enumerate(c.filters):
             self.enc.append(ResBlock(cin, f, c.K, Ls[level], "full") if c.encoder_residual
@@ -190,6 +246,10 @@ class CAPE(nn.Module):
         with torch.no_grad():
             self.out.weight.mul_(OUTPUT_INIT_SCALE)
         self.out_bias = nn.Parameter(torch.zeros(self.num_vertices, 3))  # a per-vertex output bias
+        # the coverage logit reads what the output conv reads, plus a per-vertex bias (where cloth
+        # usually is); it starts at probability ½ everywhere
+        self.coverage_out = ChebConv(cin + (cond if c.condition_output else 0), 1, c.K, Ls[0]) if c.coverage else None
+        self.coverage_bias = nn.Parameter(torch.zeros(self.num_vertices)) if c.coverage else None
         # a tiled global condition reaches every vertex through a graph conv as nearly the same
         # vector, so a pose effect local to the hem or an elbow must be carried by the coarse linear
         # layer alone; blend shapes give the pose a direct, per-vertex path (SMPL's pose correctives)
@@ -203,6 +263,18 @@ class CAPE(nn.Module):
             if c.pose_blend_code:
                 raise ValueError("pose_blend_code needs pose blend shapes (pose_blend > 0)")
             self.blend_in = self.blend_out = None
+        if c.pose_local:
+            if not c.conditional:
+                raise ValueError("pose_local needs a conditional model (conditional=True)")
+            if c.pose_blend:
+                raise ValueError("pose_local replaces the global pose blend shapes: set pose_blend=0")
+            body = load_body_cached(c.body)
+            if body.num_vertices != self.num_vertices:
+                raise ValueError(f"the config's body {c.body!r} has {body.num_vertices} vertices, the sampling "
+                                 f"{self.num_vertices}")
+            self.local_pose = LocalPoseCorrectives(joint_supports(body), N_CLOTHING + c.nz, c.pose_local)
+        else:
+            self.local_pose = None
         self.register_buffer("_sizes", torch.tensor(sampling.sizes), persistent=False)
         # the networks see standardised displacements (as CoMA's data loader): raw D is a few mm,
         # so an encoder fed metres gives μ ~ 1e-3 next to ε ~ 1 and the decoder learns only the mean
@@ -239,6 +311,19 @@ class CAPE(nn.Module):
         else:
             self.disp_scale.copy_(torch.as_tensor(np.maximum(np.sqrt(sq / len(d)), 0.1 * scale)))
 
+    @torch.no_grad()
+    def set_coverage_prior(self, covered) -> None:
+        """Start the coverage output at the training frames' coverage rate per vertex (M, N): its
+        per-vertex bias becomes the rate's logit (clipped to 2–98 %), so training learns what the
+        code and label add to where cloth usually is."""
+        if self.coverage_bias is None:
+            raise ValueError("this model has no coverage output (ModelConfig.coverage=False)")
+        c = np.asarray(covered.detach().cpu() if isinstance(covered, torch.Tensor) else covered, dtype=np.float64)
+        if c.ndim != 2 or c.shape[1] != self.num_vertices or len(c) == 0:
+            raise ValueError(f"set_coverage_prior needs the training frames' covered masks (M, {self.num_vertices}), got {c.shape}")
+        rate = np.clip(c.mean(0), 0.02, 0.98)
+        self.coverage_bias.copy_(torch.as_tensor(np.log(rate / (1 - rate))))
+
     @property
     def scale_m(self) -> float:
         """The standardisation's scale in metres (the mean over vertices for 'per_vertex'): how
@@ -268,15 +353,21 @@ class CAPE(nn.Module):
         x = x.reshape(len(x), -1)
         return self.to_mu(x), (self.to_logvar(x) if self.to_logvar is not None else None)
 
-    def decode(self, z, rot=None, clo=None):
-        """z (B, nz) [+ conditions] → displacements (B, N, 3)."""
+    def decode(self, z, rot=None, clo=None, *, coverage_logits: bool = False):
+        """z (B, nz) [+ conditions] → displacements (B, N, 3); with ``coverage_logits`` (a model
+        with ``coverage``) also the coverage logits (B, N) whose sigmoid multiplied them."""
         c = self.config
         if not isinstance(z, torch.Tensor) or z.ndim != 2 or z.shape[1] != c.nz:
             raise ValueError(f"z must be a (B, {c.nz}) tensor, got {tuple(z.shape) if hasattr(z, 'shape') else type(z).__name__}")
         if not z.is_floating_point():
             raise TypeError(f"z must be floating point, got {z.dtype}")
+        if coverage_logits and self.coverage_out is None:
+            raise ValueError("this model has no coverage output (ModelConfig.coverage=False)")
         _check_inputs(None, rot, clo, self.num_vertices, c.conditional, batch=len(z))
-        h = self.condition(rot, clo)
+        if c.conditional and not c.decoder_pose:
+            h = self.cond.clothing(clo)  # the label alone: the pose comes in through the local correctives
+        else:
+            h = self.condition(rot, clo)
         x = self.from_z(torch.cat([z, h], -1) if h is not None else z).reshape(len(z), self.n_coarse, -1)
         if self.expand is not None:
             x = self.expand(x)
@@ -291,7 +382,19 @@ class CAPE(nn.Module):
         y = self.out(x) + self.out_bias
         if self.blend_out is not None:
             y = y + self.pose_blend(rot, clo, z)
-        return y * self.disp_scale + self.disp_mean
+        if self.local_pose is not None:
+            y = y + self.local_pose(rot, torch.cat([clo, z.to(clo.dtype)], -1))
+        y = y * self.disp_scale + self.disp_mean
+        if self.coverage_out is None:
+            return y
+        logit = self.coverage_out(x)[..., 0] + self.coverage_bias
+        y = torch.sigmoid(logit)[..., None] * y  # in metres: no cloth, no displacement
+        return (y, logit) if coverage_logits else y
+
+    @torch.no_grad()
+    def coverage(self, z, rot, clo):
+        """(B, N) the probability that a garment covers each vertex, for a model with ``coverage``."""
+        return torch.sigmoid(self.decode(z, rot, clo, coverage_logits=True)[1])
 
     def pose_blend(self, rot, clo, z=None):
         """(B, N, 3) the blend shapes' displacement (standardised units) for the poses ``rot``: zero

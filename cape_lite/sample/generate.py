@@ -419,28 +419,31 @@ def fig5_samples(body: BodyModel, n_shapes: int = 3, n_z: int = 3, types=CLOTHIN
                  seed: int = 0, temperature: float = 1.0, beta_scale: float = 1.0, window_size=None, path=None,
                  sampler: str = "prior", density=None):
     """CAPE's Fig. 5: ``n_shapes`` unseen body shapes (:func:`unseen_betas`) × ``n_z`` codes per
-    clothing type, one row per type, all in one scene (one scale, one floor per row). Returns
-    (Picture, Dressed) with the meshes in :func:`dress_grid` order (shape, pose, type, code).
+    clothing type, one row per type, all in one scene (one scale, one floor per row). ``pose``: a
+    named pose or one (72,) pose for every shape, or ``n_shapes`` poses (S, 72), one per shape (the
+    paper's figure: each subject in a pose of its own, from motions not used in training). Returns
+    (Picture, Dressed) with the meshes in shape, type, code order (``.disp.view(S, T, K, N, 3)``).
     ``sampler='prior'``: the same ``n_z`` codes from N(0, temperature² I) for every type;
     ``'gmm'``: each type's codes from its mixture (``density``, as :func:`dress`)."""
     model = _model(model)
+    if sampler not in ("prior", "gmm"):
+        raise ValueError(f"sampler must be 'prior' (N(0, I)) or 'gmm' (the latent mixture), got {sampler!r}")
     g = torch.Generator().manual_seed(int(seed))
     betas = unseen_betas(n_shapes, beta_scale, num_betas=body.num_betas)
-    p = named_pose(pose) if isinstance(pose, str) else pose
-    if sampler == "gmm":
-        zs = _mixture_codes(model, density, list(types), len(types), n_z, g, temperature).view(len(types), n_z, -1)
-        parts = [dress_grid(body, betas, p, zs[t], [ty], model=model) for t, ty in enumerate(types)]
-        S_, K_ = n_shapes, n_z
-        order = [torch.arange(len(types) * S_ * K_).view(len(types), S_, K_).permute(1, 0, 2).reshape(-1)]
-        cat = lambda f: torch.cat([getattr(q, f) for q in parts])[order[0]]  # noqa: E731  (type-major → shape-major)
-        d = Dressed(cat("vertices"), cat("body_vertices"), cat("disp"), cat("z"), cat("pose"),
-                    [parts[t].clothing[0] for s in range(S_) for t in range(len(types)) for _ in range(K_)], parts[0].faces)
-    elif sampler == "prior":
-        z = temperature * torch.randn(n_z, model.config.nz, generator=g)
-        d = dress_grid(body, betas, p, z, list(types), model=model)
-    else:
-        raise ValueError(f"sampler must be 'prior' (N(0, I)) or 'gmm' (the latent mixture), got {sampler!r}")
+    p = _as_rows(named_pose(pose) if isinstance(pose, str) else pose, 72, "pose", "a name, (72,) or (n_shapes, 72)")
     S, T, K = n_shapes, len(types), n_z
+    if len(p) not in (1, S):
+        raise ValueError(f"pose must be one pose or one per shape ({S}, 72), got {len(p)} poses")
+    p = p.expand(S, -1) if len(p) == 1 else p
+    if sampler == "gmm":
+        zs = _mixture_codes(model, density, list(types), T, K, g, temperature).view(T, K, -1)
+    else:
+        zs = (temperature * torch.randn(K, model.config.nz, generator=g)).expand(T, -1, -1)
+    parts = [dress_grid(body, betas[s:s + 1], p[s:s + 1], zs[t], [ty], model=model)
+             for s in range(S) for t, ty in enumerate(types)]
+    cat = lambda f: torch.cat([getattr(q, f) for q in parts])  # noqa: E731
+    d = Dressed(cat("vertices"), cat("body_vertices"), cat("disp"), cat("z"), cat("pose"),
+                [c for q in parts for c in q.clothing], parts[0].faces)
     v = d.vertices.view(S, T, K, -1, 3)
     D = d.disp.view(S, T, K, -1, 3)
     rows = [[v[s, t, k] for s in range(S) for k in range(K)] for t in range(T)]

@@ -43,6 +43,9 @@ def _check(model, data, idx, alphas, rank, folds):
         raise TypeError(f"refit_pose_blend needs a cape_lite CAPE generator, got {type(model).__name__}")
     if not model.config.conditional:
         raise ValueError("refit_pose_blend needs a conditional generator (the blend shapes read the pose condition)")
+    if model.config.pose_local or model.config.coverage:
+        raise ValueError("refit_pose_blend fits the global pose blend shapes of an ungated decoder; this generator's "
+                         "pose path is local (pose_local) or its output gated (coverage): train it with pose_refit_rank=0")
     if not (isinstance(rank, int) and rank >= 1):
         raise ValueError(f"rank must be a positive integer, got {rank!r}")
     alphas = tuple(alphas)

@@ -34,6 +34,8 @@ class GeneratorStep(nn.Module):
         # cross-frame training encodes another frame (enc_disp, enc_rot) and decodes under rot
         mu, logvar = self.G.encode(disp if enc_disp is None else enc_disp, rot if enc_rot is None else enc_rot, clo)
         z = mu + torch.exp(0.5 * logvar) * eps if logvar is not None else mu
+        if self.G.coverage_out is not None:  # (recon, coverage logits), μ, log σ²
+            return self.G.decode(z, rot, clo, coverage_logits=True), mu, logvar
         return self.G.decode(z, rot, clo), mu, logvar
 
 
@@ -94,7 +96,7 @@ def discriminator_update(state: TrainState, ctx: StepContext, real_in, fake_in, 
 
 
 def generator_update(state: TrainState, ctx: StepContext, recon, disp, mu, logvar, fake_logits, weight: float,
-                     share: float, vote: bool, guard: Callable) -> tuple:
+                     share: float, vote: bool, guard: Callable, coverage_logits=None, covered=None) -> tuple:
     """The generator's update on Eq. 9 (reconstruction, edges, KL, and the adversarial term from
     ``fake_logits`` when there is a discriminator); returns (the loss terms as floats, means over
     the global batch; whether any process voted for a checkpoint — the vote rides on the losses'
@@ -104,7 +106,8 @@ def generator_update(state: TrainState, ctx: StepContext, recon, disp, mu, logva
     # release's normalised data): in metres an L1 of ~3e-3 would leave γ_kl·KL dominant and
     # collapse the posterior; the discriminator sees the same units
     terms = generator_loss(G.normalize(recon), G.normalize(disp), mu.float(), None if logvar is None else logvar.float(),
-                           ctx.edges, ctx.mask, fake_logits=fake_logits, weights=tc.loss_weights)
+                           ctx.edges, ctx.mask, fake_logits=fake_logits, weights=tc.loss_weights,
+                           coverage_logits=None if coverage_logits is None else coverage_logits.float(), covered=covered)
     stacked = torch.stack([terms[k].detach().float() for k in terms])  # one device sync for all terms
     if ctx.ranks.world_size > 1:
         reduced = ctx.ranks.all_reduce(torch.cat([(stacked * share).cpu(), torch.tensor([float(vote)])]),

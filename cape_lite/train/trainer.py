@@ -154,11 +154,19 @@ class Trainer:
             D = PatchDiscriminator(model_config, condition_nets=G.cond if model_config.disc_shared_condition else None) \
                 if model_config.discriminator else None
         G.set_normalization(data.disp[self.train_idx])  # the training frames' statistics only
+        if model_config.coverage:
+            if getattr(data, "covered", None) is None:
+                raise ValueError("a model with a coverage output (ModelConfig.coverage=True) trains on the data's "
+                                 "covered masks (M, N); this dataset has none")
+            G.set_coverage_prior(data.covered[self.train_idx])
         G = G.to(self.device)
         D = D.to(self.device) if D is not None else None
         params = G.parameters()
         if tc.pose_refit_rank and not model_config.conditional:  # refuse now, not after the last step
             raise ValueError("pose_refit_rank needs a conditional model (its blend shapes read the pose condition)")
+        if tc.pose_refit_rank and (model_config.pose_local or model_config.coverage):
+            raise ValueError("pose_refit_rank refits global blend shapes of an ungated decoder: a model with local pose "
+                             "correctives (pose_local) or a coverage output trains with pose_refit_rank=0")
         if tc.blend_weight_decay > 0:  # a group of its own only then: older runs' optimiser states keep one group
             if not model_config.pose_blend:
                 raise ValueError("blend_weight_decay needs a model with pose blend shapes (ModelConfig.pose_blend > 0)")
@@ -183,6 +191,12 @@ class Trainer:
         # zero-copy views of the data: batches are gathered from them, then moved to the device
         self._arrays = tuple(torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))
                              for a in (data.disp, data.rot, data.clo_label))
+        self._covered = None  # the coverage output's targets (ModelConfig.coverage)
+        if model_config.coverage:
+            if getattr(data, "covered", None) is None:
+                raise ValueError("a model with a coverage output (ModelConfig.coverage=True) trains on the data's "
+                                 "covered masks (M, N); this dataset has none")
+            self._covered = torch.from_numpy(np.ascontiguousarray(data.covered, dtype=np.float32))
         self._order = (None, None)
         self._groups = self._partner_groups() if tc.cross_frame > 0 else None
         self._saved_step, self._last_save = None, time.monotonic()  # the checkpoint's step, when written
@@ -341,6 +355,10 @@ class Trainer:
         G.train()
         with self._autocast():
             recon, mu, logvar = ctx.g_step(disp, rot, clo, eps, enc_disp, enc_rot)
+        coverage_logits = covered = None
+        if self._covered is not None:
+            recon, coverage_logits = recon
+            covered = self._covered[torch.from_numpy(np.asarray(local))].to(self.device, non_blocking=True)
         recon = recon.float()
         out, fake_logits = {}, None
         if D is not None:
@@ -351,7 +369,8 @@ class Trainer:
             D.requires_grad_(False)
             with self._autocast():
                 fake_logits = D(G.normalize(recon), rot, clo).float()
-        values, due = generator_update(st, ctx, recon, disp, mu, logvar, fake_logits, weight, share, vote, guard)
+        values, due = generator_update(st, ctx, recon, disp, mu, logvar, fake_logits, weight, share, vote, guard,
+                                       coverage_logits, covered)
         if D is not None:
             D.requires_grad_(True)
         return {**values, **out}, due
