@@ -168,8 +168,7 @@ class LocalPoseCorrectives(nn.Module):
 
     def forward(self, rot, g):
         B, (J, n) = len(rot), self.support.shape
-        eye = torch.eye(3, dtype=rot.dtype, device=rot.device).reshape(1, 1, 9)
-        f = (rot.reshape(B, J, 9) - eye)[..., None] * g[:, None, None, :]      # (B, J, 9, G)
+        f = pose_blend_features(rot, g).reshape(B, -1, J, 9).permute(0, 2, 3, 1)  # (B, J, 9, G)
         h = torch.einsum("bjf,jfr->bjr", f.reshape(B, J, -1), self.inp)
         y = torch.einsum("bjr,jrn->bjn", h, self.out).reshape(B, J, n, 3)
         return torch.einsum("bjnc,jn->bnc", y, self.support)
@@ -247,7 +246,7 @@ class CAPE(nn.Module):
             self.out.weight.mul_(OUTPUT_INIT_SCALE)
         self.out_bias = nn.Parameter(torch.zeros(self.num_vertices, 3))  # a per-vertex output bias
         # the coverage logit reads what the output conv reads, plus a per-vertex bias (where cloth
-        # usually is); it starts at probability ½ everywhere
+        # usually is: set_coverage_prior starts it at the training frames' rate)
         self.coverage_out = ChebConv(cin + (cond if c.condition_output else 0), 1, c.K, Ls[0]) if c.coverage else None
         self.coverage_bias = nn.Parameter(torch.zeros(self.num_vertices)) if c.coverage else None
         # a tiled global condition reaches every vertex through a graph conv as nearly the same

@@ -154,10 +154,12 @@ class Trainer:
             D = PatchDiscriminator(model_config, condition_nets=G.cond if model_config.disc_shared_condition else None) \
                 if model_config.discriminator else None
         G.set_normalization(data.disp[self.train_idx])  # the training frames' statistics only
+        self._covered = None  # the coverage output's targets (ModelConfig.coverage)
         if model_config.coverage:
             if getattr(data, "covered", None) is None:
                 raise ValueError("a model with a coverage output (ModelConfig.coverage=True) trains on the data's "
                                  "covered masks (M, N); this dataset has none")
+            self._covered = torch.from_numpy(np.ascontiguousarray(data.covered, dtype=np.float32))
             G.set_coverage_prior(data.covered[self.train_idx])
         G = G.to(self.device)
         D = D.to(self.device) if D is not None else None
@@ -191,12 +193,6 @@ class Trainer:
         # zero-copy views of the data: batches are gathered from them, then moved to the device
         self._arrays = tuple(torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))
                              for a in (data.disp, data.rot, data.clo_label))
-        self._covered = None  # the coverage output's targets (ModelConfig.coverage)
-        if model_config.coverage:
-            if getattr(data, "covered", None) is None:
-                raise ValueError("a model with a coverage output (ModelConfig.coverage=True) trains on the data's "
-                                 "covered masks (M, N); this dataset has none")
-            self._covered = torch.from_numpy(np.ascontiguousarray(data.covered, dtype=np.float32))
         self._order = (None, None)
         self._groups = self._partner_groups() if tc.cross_frame > 0 else None
         self._saved_step, self._last_save = None, time.monotonic()  # the checkpoint's step, when written
